@@ -1,0 +1,7 @@
+# Environment B of the paper: the main corridor twice as long as A's, 46 driving steps.
+defaults:
+  - A
+  - _self_
+name: B
+corridor_scale: 2.0        # [1] junction at y = 300 d.u.
+horizon: 46                # [steps]

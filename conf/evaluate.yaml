@@ -1,0 +1,28 @@
+# Stage `evaluate`: closed-loop test of a train run's controller.
+defaults:
+  - config_schema
+  - env: A
+  - robot: sensors7
+  - demonstrator: default
+  - trainer: default
+  - evaluator: default
+  - protocol: paper
+  - model: esn
+  - tracking: sqlite
+  - experiment: null
+  - sweep: null
+  - debug: null
+  - override hydra/job_logging: tmaze
+  - _self_
+
+stage: evaluate
+seed: 0                    # the one seed every random stream is derived from
+study: tmaze               # MLflow experiment name
+force: false               # recompute even if a finished run with the same config exists
+
+hydra:
+  run:
+    dir: outputs/${stage}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${stage}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}

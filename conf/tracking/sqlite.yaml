@@ -1,0 +1,5 @@
+# Embedded MLflow store: a SQLite database and artifacts under the project's mlruns/ folder.
+enabled: true
+uri: sqlite:///mlruns/mlflow.db
+artifact_root: mlruns/artifacts
+experiment: ${study}
