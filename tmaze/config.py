@@ -1,5 +1,8 @@
 """Typed configuration schemas and their validation.
 
+The values live in the YAML files under ``conf/`` only (every field here is ``MISSING``), so a
+dimension or default is written once.
+
 Every YAML file under ``conf/`` is merged onto one of these dataclasses (registered in Hydra's
 ``ConfigStore`` by :func:`register_configs`), so a mistyped value fails at composition time.
 Range checks that types cannot express live in each dataclass's ``validate`` method and raise
@@ -12,7 +15,7 @@ Units are given in brackets: [d.u.] distance units of the paper's simulator, [de
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -45,25 +48,25 @@ class EnvConfig:
     """
 
     name: str = MISSING
-    corridor_left_x: float = 300.0  # [d.u.]
-    corridor_right_x: float = 400.0  # [d.u.]
-    corridor_length: float = 150.0  # [d.u.] bottom wall to junction, before scaling
-    corridor_scale: float = 1.0  # [1] 2.0 gives the paper's env B
-    arm_width: float = 100.0  # [d.u.]
-    arm_left_end_x: float = 50.0  # [d.u.]
-    arm_right_end_x: float = 650.0  # [d.u.]
-    sign_y_min: float = 50.0  # [d.u.] sign extent along the corridor wall
-    sign_y_max: float = 100.0  # [d.u.]
-    wall_hue: float = 240.0 / 360.0  # [1] normalised HSV hue of the walls (blue)
-    sign_hue: float = 0.0  # [1] normalised HSV hue of the sign (red)
-    start_x: float = 350.0  # [d.u.]
-    start_y: float = 40.0  # [d.u.]
-    start_heading_deg: float = 90.0  # [deg] 0 = +x, counter-clockwise positive; 90 faces up
-    start_jitter_xy: float = 10.0  # [d.u.] uniform ±, applied to x and y independently
-    start_jitter_heading_deg: float = 15.0  # [deg] uniform ±
-    warmup_steps: int = 20  # [steps] robot stands still, sensors read
-    horizon: int = 38  # [steps] driving steps after the warm-up
-    goal_depth: float = 75.0  # [d.u.] goal G1/G2 reached this far from an arm's end wall
+    corridor_left_x: float = MISSING  # [d.u.]
+    corridor_right_x: float = MISSING  # [d.u.]
+    corridor_length: float = MISSING  # [d.u.] bottom wall to junction, before scaling
+    corridor_scale: float = MISSING  # [1] 2.0 gives the paper's env B
+    arm_width: float = MISSING  # [d.u.]
+    arm_left_end_x: float = MISSING  # [d.u.]
+    arm_right_end_x: float = MISSING  # [d.u.]
+    sign_y_min: float = MISSING  # [d.u.] sign extent along the corridor wall
+    sign_y_max: float = MISSING  # [d.u.]
+    wall_hue: float = MISSING  # [1] normalised HSV hue of the walls (blue)
+    sign_hue: float = MISSING  # [1] normalised HSV hue of the sign (red)
+    start_x: float = MISSING  # [d.u.]
+    start_y: float = MISSING  # [d.u.]
+    start_heading_deg: float = MISSING  # [deg] 0 = +x, counter-clockwise positive; 90 faces up
+    start_jitter_xy: float = MISSING  # [d.u.] uniform ±, applied to x and y independently
+    start_jitter_heading_deg: float = MISSING  # [deg] uniform ±
+    warmup_steps: int = MISSING  # [steps] robot stands still, sensors read
+    horizon: int = MISSING  # [steps] driving steps after the warm-up
+    goal_depth: float = MISSING  # [d.u.] goal G1/G2 reached this far from an arm's end wall
 
     @property
     def junction_y(self) -> float:
@@ -77,9 +80,7 @@ class EnvConfig:
             self.corridor_right_x,
             f"> {prefix}.corridor_left_x ({self.corridor_left_x})",
         )
-        _require(
-            self.corridor_length > 0, f"{prefix}.corridor_length", self.corridor_length, "> 0"
-        )
+        _require(self.corridor_length > 0, f"{prefix}.corridor_length", self.corridor_length, "> 0")
         _require(self.corridor_scale > 0, f"{prefix}.corridor_scale", self.corridor_scale, "> 0")
         _require(self.arm_width > 0, f"{prefix}.arm_width", self.arm_width, "> 0")
         _require(
@@ -110,7 +111,9 @@ class EnvConfig:
             (self.start_x, self.start_y),
             "a point inside the main corridor",
         )
-        _require(self.start_jitter_xy >= 0, f"{prefix}.start_jitter_xy", self.start_jitter_xy, ">= 0")
+        _require(
+            self.start_jitter_xy >= 0, f"{prefix}.start_jitter_xy", self.start_jitter_xy, ">= 0"
+        )
         _require(
             self.start_jitter_heading_deg >= 0,
             f"{prefix}.start_jitter_heading_deg",
@@ -131,21 +134,21 @@ class RobotConfig:
     nearest hit in the cone (distance, and hue of the object hit).
     """
 
-    n_sensors: int = 7  # [1] sensor positions
-    fov_deg: float = 180.0  # [deg] angular spread of the sensor positions
-    aperture_deg: float = 20.0  # [deg] cone width of each sensor position
-    rays_per_sensor: int = 3  # [1] rays sampling each cone (1 = a single ray)
-    radius: float = 10.0  # [d.u.] robot body radius; distances are measured from the body
-    sensor_range: float = 300.0  # [d.u.] distance reading saturates to 1 at this range
-    empty_hue: float = 1.0  # [1] colour reading when nothing is within range
-    sensor_noise: float = 0.05  # [1] σ of Gaussian noise on every reading (training data)
-    max_turn_deg: float = 15.0  # [deg per step] turn command clipped to ±max_turn_deg
-    min_speed: float = 0.0  # [d.u. per step]
-    max_speed: float = 17.0  # [d.u. per step]
-    turn_noise_deg: float = 2.0  # [deg] σ of actuator noise on the executed turn
-    speed_noise: float = 0.5  # [d.u.] σ of actuator noise on the executed speed
-    collision_step_back: float = 3.0  # [d.u.] step back along the heading after a collision
-    collision_turn_deg: float = 5.0  # [deg] heading change away from the wall after a collision
+    n_sensors: int = MISSING  # [1] sensor positions
+    fov_deg: float = MISSING  # [deg] angular spread of the sensor positions
+    aperture_deg: float = MISSING  # [deg] cone width of each sensor position
+    rays_per_sensor: int = MISSING  # [1] rays sampling each cone (1 = a single ray)
+    radius: float = MISSING  # [d.u.] robot body radius; distances are measured from the body
+    sensor_range: float = MISSING  # [d.u.] distance reading saturates to 1 at this range
+    empty_hue: float = MISSING  # [1] colour reading when nothing is within range
+    sensor_noise: float = MISSING  # [1] σ of Gaussian noise on every reading (training data)
+    max_turn_deg: float = MISSING  # [deg per step] turn command clipped to ±max_turn_deg
+    min_speed: float = MISSING  # [d.u. per step]
+    max_speed: float = MISSING  # [d.u. per step]
+    turn_noise_deg: float = MISSING  # [deg] σ of actuator noise on the executed turn
+    speed_noise: float = MISSING  # [d.u.] σ of actuator noise on the executed speed
+    collision_step_back: float = MISSING  # [d.u.] step back along the heading after a collision
+    collision_turn_deg: float = MISSING  # [deg] heading change away from the wall after a collision
 
     @property
     def n_inputs(self) -> int:
@@ -155,9 +158,14 @@ class RobotConfig:
     def validate(self, prefix: str = "robot") -> None:
         _require(self.n_sensors >= 1, f"{prefix}.n_sensors", self.n_sensors, "an int >= 1")
         _require(0 < self.fov_deg <= 360, f"{prefix}.fov_deg", self.fov_deg, "(0, 360]")
-        _require(0 <= self.aperture_deg < 180, f"{prefix}.aperture_deg", self.aperture_deg, "[0, 180)")
         _require(
-            self.rays_per_sensor >= 1, f"{prefix}.rays_per_sensor", self.rays_per_sensor, "an int >= 1"
+            0 <= self.aperture_deg < 180, f"{prefix}.aperture_deg", self.aperture_deg, "[0, 180)"
+        )
+        _require(
+            self.rays_per_sensor >= 1,
+            f"{prefix}.rays_per_sensor",
+            self.rays_per_sensor,
+            "an int >= 1",
         )
         _require(self.radius > 0, f"{prefix}.radius", self.radius, "> 0")
         _require(self.sensor_range > 0, f"{prefix}.sensor_range", self.sensor_range, "> 0")
@@ -196,14 +204,14 @@ class DemonstratorConfig:
     the recorded target stays the intended one (noise-injected demonstrations, DART).
     """
 
-    n_demos: int = 50  # [1] balanced left/right
-    cruise_speed: float = 17.0  # [d.u. per step]
-    turn_speed: float = 13.0  # [d.u. per step] speed while turning at the junction
-    turn_lead: float = 50.0  # [d.u.] start turning this far before the arm's centre line
-    heading_gain: float = 0.8  # [1] turn per degree of heading error
-    lateral_gain: float = 0.5  # [deg per d.u.] heading set-point per d.u. off the centre line
-    perturb_turn_deg: float = 0.0  # [deg] σ of extra executed turn noise (DART), 0 = paper
-    perturb_speed: float = 0.0  # [d.u.] σ of extra executed speed noise (DART), 0 = paper
+    n_demos: int = MISSING  # [1] balanced left/right
+    cruise_speed: float = MISSING  # [d.u. per step]
+    turn_speed: float = MISSING  # [d.u. per step] speed while turning at the junction
+    turn_lead: float = MISSING  # [d.u.] start turning this far before the arm's centre line
+    heading_gain: float = MISSING  # [1] turn per degree of heading error
+    lateral_gain: float = MISSING  # [deg per d.u.] heading set-point per d.u. off the centre line
+    perturb_turn_deg: float = MISSING  # [deg] σ of extra executed turn noise (DART), 0 = paper
+    perturb_speed: float = MISSING  # [d.u.] σ of extra executed speed noise (DART), 0 = paper
 
     def validate(self, prefix: str = "demonstrator") -> None:
         _require(self.n_demos >= 2, f"{prefix}.n_demos", self.n_demos, "an int >= 2")
@@ -222,17 +230,17 @@ class DemonstratorConfig:
 class TrackingConfig:
     """Where results go (``conf/tracking/*.yaml``); ``enabled: false`` turns MLflow off."""
 
-    enabled: bool = True
-    uri: str = "sqlite:///mlruns/mlflow.db"  # relative paths resolve against the project root
-    artifact_root: str = "mlruns/artifacts"
-    experiment: str = "tmaze"
+    enabled: bool = MISSING
+    uri: str = MISSING  # relative paths resolve against the project root
+    artifact_root: str = MISSING
+    experiment: str = MISSING
 
 
 @dataclass
 class TrainerConfig:
     """Readout training (``conf/trainer/*.yaml``)."""
 
-    batched: bool = True  # collect states with the batched engine (False: reservoirpy's fit)
+    batched: bool = MISSING  # collect states with the batched engine (False: reservoirpy's fit)
 
     def validate(self, prefix: str = "trainer") -> None:
         pass
@@ -242,9 +250,9 @@ class TrainerConfig:
 class EvaluatorConfig:
     """Closed-loop test (``conf/evaluator/*.yaml``)."""
 
-    sensor_noise: float = 0.01  # [1] σ of sensor noise during the test
-    engine: str = "batched"  # batched | reference
-    dtype: str = "float64"  # float64 | float32 (batched engine only)
+    sensor_noise: float = MISSING  # [1] σ of sensor noise during the test
+    engine: str = MISSING  # batched | reference
+    dtype: str = MISSING  # float64 | float32 (batched engine only)
 
     def validate(self, prefix: str = "evaluator") -> None:
         _require(self.sensor_noise >= 0, f"{prefix}.sensor_noise", self.sensor_noise, ">= 0")
@@ -263,11 +271,13 @@ class EvaluatorConfig:
 class ProtocolConfig:
     """The paper's statistics protocol (``conf/protocol/*.yaml``)."""
 
-    reservoirs: int = 10  # [1] independently seeded, independently trained controllers per cell
-    runs_per_reservoir: int = 30  # [1] test episodes per controller, half per goal side
-    envs: list[str] = field(default_factory=lambda: ["A", "B"])
-    sensors: list[int] = field(default_factory=lambda: [3, 7])
-    noises: list[float] = field(default_factory=lambda: [0.01, 0.05])
+    reservoirs: int = (
+        MISSING  # [1] independently seeded, independently trained controllers per cell
+    )
+    runs_per_reservoir: int = MISSING  # [1] test episodes per controller, half per goal side
+    envs: list[str] = MISSING
+    sensors: list[int] = MISSING
+    noises: list[float] = MISSING
 
     def validate(self, prefix: str = "protocol") -> None:
         _require(self.reservoirs >= 1, f"{prefix}.reservoirs", self.reservoirs, "an int >= 1")
@@ -293,12 +303,12 @@ class Config:
     force: bool = False
     env: EnvConfig = MISSING
     robot: RobotConfig = MISSING
-    demonstrator: DemonstratorConfig = field(default_factory=DemonstratorConfig)
+    demonstrator: DemonstratorConfig = MISSING
     model: Any = None
-    trainer: TrainerConfig = field(default_factory=TrainerConfig)
-    evaluator: EvaluatorConfig = field(default_factory=EvaluatorConfig)
-    protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
-    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    trainer: TrainerConfig = MISSING
+    evaluator: EvaluatorConfig = MISSING
+    protocol: ProtocolConfig = MISSING
+    tracking: TrackingConfig = MISSING
     inputs: Any = None  # upstream run ids / paths for stages that chain (train, evaluate)
     experiment: Any = None
     sweep: Any = None

@@ -19,4 +19,4 @@ start_jitter_xy: 10.0      # [d.u.] uniform ± on x and on y
 start_jitter_heading_deg: 15.0  # [deg] uniform ± on the heading
 warmup_steps: 20           # [steps] stand-still steps; sensors read, robot does not move
 horizon: 38                # [steps] driving steps after the warm-up (paper: 38 in A)
-goal_depth: 75.0           # [d.u.] goal reached when this close to an arm's end wall
+goal_depth: 35.0           # [d.u.] goal G1/G2 reached this close to an arm's end wall (calibrates expert steps)
