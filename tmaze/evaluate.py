@@ -1,0 +1,236 @@
+"""Closed-loop evaluation: trained controllers drive the simulated robot.
+
+Each episode: the controller is reset (x(0) = 0), the reservoir sees the sensors during the
+``warmup_steps`` stand-still steps while the robot does not move, then drives for ``horizon``
+steps; its outputs are clipped to the actuator limits and actuator noise is added by the
+simulator. A diverging or NaN output is executed as the simulator defines (NaN → 0) and the
+episode is scored as it ends.
+
+Two engines run the same episodes: ``batched`` advances every episode of every controller
+together (:mod:`tmaze.models.batched`); ``reference`` steps each episode's reservoirpy
+``Model`` one timestep at a time. Graphs the batched engine cannot vectorise fall back to the
+reference engine automatically.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from tmaze.config import EnvConfig, RobotConfig
+from tmaze.models.batched import compile_batched
+from tmaze.models.controller import Controller
+from tmaze.rng import generator
+from tmaze.sim.batch import BatchSim
+
+# |heading - 90 deg| [deg] beyond which the robot counts as turning out of the corridor
+TURN_HEADING_THRESHOLD_DEG = 10.0
+
+
+@dataclass
+class EpisodeResults:
+    """Everything recorded of ``E`` closed-loop episodes of ``T = warmup + horizon`` steps.
+
+    Attributes
+    ----------
+    controller : ndarray of int, shape (E,)
+        Index of the controller that drove each episode.
+    sign_side : ndarray of int, shape (E,)
+        0 left, 1 right (also the goal side).
+    trajectory : ndarray, shape (E, T + 1, 3)
+        Pose at every observation and after the last step: x, y [d.u.], heading [deg].
+    inputs : ndarray, shape (E, T, 2 n)
+        Sensor readings fed to the controller.
+    outputs : ndarray, shape (E, T, 2)
+        Controller outputs, turn [deg] and speed [d.u.], before clipping (may be non-finite).
+    collisions : ndarray of bool, shape (E, T)
+    sees_sign : ndarray of bool, shape (E, T)
+        Whether any sensor's nearest hit was the sign at each observation.
+    outcome : ndarray of int, shape (E,)
+        0 left arm, 1 right arm, 2 neither (final position).
+    warmup : int
+        Stand-still steps at the start of every episode.
+    """
+
+    controller: np.ndarray
+    sign_side: np.ndarray
+    trajectory: np.ndarray
+    inputs: np.ndarray
+    outputs: np.ndarray
+    collisions: np.ndarray
+    sees_sign: np.ndarray
+    outcome: np.ndarray
+    warmup: int
+
+    @property
+    def success(self) -> np.ndarray:
+        """Whether each episode ended in the arm its sign pointed to, shape (E,)."""
+        return self.outcome == self.sign_side
+
+    @property
+    def cue_lost(self) -> np.ndarray:
+        """Driving step at which the sign was last seen (negative: during the warm-up; NaN:
+        never seen), shape (E,)."""
+        T = self.sees_sign.shape[1]
+        seen = self.sees_sign.any(axis=1)
+        last = T - 1 - np.argmax(self.sees_sign[:, ::-1], axis=1)
+        return np.where(seen, last - self.warmup, np.nan)
+
+    @property
+    def turn_start(self) -> np.ndarray:
+        """Driving step at which the turn out of the corridor began (the paper's Fig. 5):
+        the last step with the heading within ``TURN_HEADING_THRESHOLD_DEG`` of straight up
+        the corridor; NaN if the robot never turned, shape (E,)."""
+        heading = self.trajectory[:, self.warmup :, 2]
+        straight = np.abs((heading - 90.0 + 180.0) % 360.0 - 180.0) <= TURN_HEADING_THRESHOLD_DEG
+        n = straight.shape[1]
+        last = n - 1 - np.argmax(straight[:, ::-1], axis=1)
+        turned = ~straight[:, -1] & straight.any(axis=1)
+        return np.where(turned, last, np.nan)
+
+    def select(self, mask: np.ndarray) -> EpisodeResults:
+        """The episodes where ``mask`` (shape (E,)) is true."""
+        fields = {k: v[mask] if isinstance(v, np.ndarray) else v for k, v in vars(self).items()}
+        return EpisodeResults(**fields)
+
+
+def episode_plan(n_controllers: int, runs_per_controller: int) -> tuple[np.ndarray, np.ndarray]:
+    """Controller index and sign side of every test episode: half of each controller's runs
+    per goal side, alternating.
+
+    Returns
+    -------
+    controller, sign_side : ndarray of int, shape (n_controllers * runs_per_controller,)
+    """
+    controller = np.repeat(np.arange(n_controllers), runs_per_controller)
+    sign_side = np.tile(np.arange(runs_per_controller) % 2, n_controllers)
+    return controller, sign_side
+
+
+def evaluate_closed_loop(
+    controllers: Sequence[Controller],
+    env: EnvConfig,
+    robot: RobotConfig,
+    sensor_noise: float,
+    runs_per_controller: int,
+    seed: int,
+    key: tuple = (),
+    engine: str = "batched",
+    dtype: str = "float64",
+    progress: bool = True,
+) -> EpisodeResults:
+    """Test every controller on ``runs_per_controller`` closed-loop episodes.
+
+    Parameters
+    ----------
+    controllers : sequence of Controller
+        Trained controllers; all take the same ``2 * robot.n_sensors`` inputs.
+    env, robot : EnvConfig, RobotConfig
+    sensor_noise : float
+        σ of the test sensor noise (the paper: 0.01 or 0.05).
+    runs_per_controller : int
+        Episodes per controller, half per goal side.
+    seed : int
+        Run seed. Episode ``j`` of controller ``k`` draws from stream ``(*key, "test", k, j)``,
+        so both engines — and any batch composition — see the same noise.
+    key : tuple
+        Names this test among others of the same run (e.g. its table cell).
+    engine : {"batched", "reference"}
+    dtype : {"float64", "float32"}
+        Precision of the batched engine's network arithmetic.
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    EpisodeResults
+    """
+    index, sides = episode_plan(len(controllers), runs_per_controller)
+    rngs = [
+        generator(seed, *key, "test", int(k), j % runs_per_controller) for j, k in enumerate(index)
+    ]
+    policy = None
+    if engine == "batched":
+        policy = compile_batched(controllers, dtype=np.dtype(dtype))
+    elif engine != "reference":
+        raise ValueError(f"evaluator.engine: got {engine!r}; allowed: batched, reference")
+    if policy is None:
+        return _run_reference(controllers, env, robot, sensor_noise, index, sides, rngs, progress)
+    sim = BatchSim(env, robot, sensor_noise)
+    policy.reset(index)
+    return _run(
+        sim, policy.step, index, sides, rngs, progress, f"closed loop ({len(index)} episodes)"
+    )
+
+
+def _run(
+    sim: BatchSim,
+    policy_step,
+    index: np.ndarray,
+    sides: np.ndarray,
+    rngs: Sequence[np.random.Generator],
+    progress: bool,
+    desc: str,
+) -> EpisodeResults:
+    E, T = len(index), sim.n_steps
+    trajectory = np.zeros((E, T + 1, 3))
+    inputs = np.zeros((E, T, sim.n_inputs))
+    outputs = np.zeros((E, T, 2))
+    collisions = np.zeros((E, T), dtype=bool)
+    sees_sign = np.zeros((E, T), dtype=bool)
+    obs = sim.reset(sides, rngs)
+    for t in tqdm(range(T), desc=desc, disable=not progress, leave=False):
+        trajectory[:, t], inputs[:, t] = sim.poses, obs
+        sees_sign[:, t] = sim.sees_sign.any(axis=1)
+        outputs[:, t] = policy_step(obs)
+        obs, collisions[:, t] = sim.step(outputs[:, t])
+    trajectory[:, T] = sim.poses
+    return EpisodeResults(
+        controller=index,
+        sign_side=sides,
+        trajectory=trajectory,
+        inputs=inputs,
+        outputs=outputs,
+        collisions=collisions,
+        sees_sign=sees_sign,
+        outcome=sim.outcome(),
+        warmup=sim.env.warmup_steps,
+    )
+
+
+def _run_reference(
+    controllers: Sequence[Controller],
+    env: EnvConfig,
+    robot: RobotConfig,
+    sensor_noise: float,
+    index: np.ndarray,
+    sides: np.ndarray,
+    rngs: Sequence[np.random.Generator],
+    progress: bool,
+) -> EpisodeResults:
+    """One episode at a time, each through reservoirpy's own ``Model.step``."""
+    sim = BatchSim(env, robot, sensor_noise)
+    episodes = []
+    for j in tqdm(
+        range(len(index)), desc="closed loop (reference)", disable=not progress, leave=False
+    ):
+        controller = controllers[index[j]]
+        controller.reset()
+
+        def step(obs: np.ndarray, controller: Controller = controller) -> np.ndarray:
+            return controller.step(obs[0])[None]
+
+        episodes.append(
+            _run(sim, step, index[j : j + 1], sides[j : j + 1], rngs[j : j + 1], False, "")
+        )
+    return EpisodeResults(
+        **{
+            k: np.concatenate([getattr(e, k) for e in episodes])
+            for k in vars(episodes[0])
+            if k != "warmup"
+        },
+        warmup=env.warmup_steps,
+    )

@@ -1,0 +1,220 @@
+"""Tables and figures: the paper's Tables I–II and Figs. 4–7, for datasets and test results.
+
+Figures use matplotlib's object API (``matplotlib.figure.Figure``), so no display or pyplot
+state is involved and every function writes one PNG.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from tmaze.sim.geometry import LEFT, MazeGeometry
+
+SIDE_COLOURS = ("tab:orange", "tab:green")  # left goal, right goal
+SIDE_MARKERS = ("*", "o")  # the paper's Figs. 6-7: asterisk left goal, circle right goal
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (default 95 %).
+
+    Parameters
+    ----------
+    successes, n : int
+        Successes out of ``n`` trials.
+    z : float
+        Standard-normal quantile of the two-sided level.
+
+    Returns
+    -------
+    (low, high) : tuple of float, within [0, 1]
+    """
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def draw_maze(ax, geometry: MazeGeometry, sign_side: int | None = None) -> None:
+    """Draw the maze walls (blue) and, if ``sign_side`` is given, that side's sign (red)."""
+    for k in range(geometry.n_segments):
+        (x0, y0), (x1, y1) = geometry.starts[k], geometry.ends[k]
+        sign = sign_side is not None and geometry.is_sign[sign_side, k]
+        ax.plot([x0, x1], [y0, y1], color="red" if sign else "tab:blue", lw=4 if sign else 1.5)
+    e = geometry.env
+    ax.axvline(e.corridor_left_x, color="grey", lw=0.5, ls=":")
+    ax.axvline(e.corridor_right_x, color="grey", lw=0.5, ls=":")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [d.u.]")
+    ax.set_ylabel("y [d.u.]")
+
+
+def plot_trajectories(
+    geometry: MazeGeometry,
+    trajectories: np.ndarray,
+    sign_side: np.ndarray,
+    path: Path,
+    title: str,
+) -> Path:
+    """All trajectories in the maze, coloured by goal side.
+
+    Parameters
+    ----------
+    trajectories : ndarray, shape (N, T, >= 2)
+        Positions [d.u.] of each episode.
+    sign_side : ndarray of int, shape (N,)
+    """
+    fig = Figure(figsize=(7, 5.5), layout="constrained")
+    ax = fig.add_subplot()
+    draw_maze(ax, geometry)
+    for traj, side in zip(trajectories, sign_side, strict=True):
+        ax.plot(traj[:, 0], traj[:, 1], color=SIDE_COLOURS[side], lw=0.7, alpha=0.6)
+    for side, label in ((0, "sign left"), (1, "sign right")):
+        ax.plot([], [], color=SIDE_COLOURS[side], label=label)
+    ax.legend(loc="lower right")
+    ax.set_title(title)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_episode(
+    geometry: MazeGeometry,
+    n_sensors: int,
+    warmup: int,
+    inputs: np.ndarray,
+    commands: np.ndarray,
+    trajectory: np.ndarray,
+    sign_side: int,
+    path: Path,
+    title: str,
+    reference_commands: np.ndarray | None = None,
+    reference_trajectory: np.ndarray | None = None,
+    marks: dict[str, int] | None = None,
+    label: str = "controller",
+) -> Path:
+    """One episode in the paper's Fig. 4 layout: trajectory, sensor traces, actuator traces.
+
+    Parameters
+    ----------
+    inputs : ndarray, shape (T, 2 n)
+        Sensor readings (distances then colours); only the post-warm-up part is drawn.
+    commands : ndarray, shape (T, 2)
+        Turn [deg] and speed [d.u.] given by the controller.
+    trajectory : ndarray, shape (T + 1, >= 2) or (T, >= 2)
+    reference_commands, reference_trajectory : optional
+        The demonstrator's commands and path, drawn dashed.
+    marks : dict, optional
+        Named driving steps (e.g. ``{"cue lost": 9, "turn starts": 14}``) circled on the path
+        and drawn as vertical lines on the traces (the paper's Fig. 5).
+    """
+    fig = Figure(figsize=(13, 6), layout="constrained")
+    grid = fig.add_gridspec(2 * n_sensors, 3, width_ratios=[1.3, 1, 1])
+    ax = fig.add_subplot(grid[:, 0])
+    draw_maze(ax, geometry, sign_side)
+    drive = trajectory[warmup:]
+    ax.plot(drive[:, 0], drive[:, 1], "-o", color="k", ms=2.5, lw=1, label=label)
+    if reference_trajectory is not None:
+        ref = reference_trajectory[warmup:]
+        ax.plot(ref[:, 0], ref[:, 1], "--s", color="tab:purple", ms=2, lw=0.8, label="demonstrator")
+    for name, step in (marks or {}).items():
+        if 0 <= step < len(drive):
+            ax.plot(*drive[step, :2], "o", mfc="none", mec="tab:red", ms=12, mew=2)
+            ax.annotate(
+                f"{name} (t={step})", drive[step, :2], xytext=(8, 8), textcoords="offset points"
+            )
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(title)
+    steps = np.arange(inputs.shape[0] - warmup)
+    for i in range(2 * n_sensors):
+        a = fig.add_subplot(grid[i, 1])
+        a.plot(steps, inputs[warmup:, i], lw=1, color="tab:blue" if i < n_sensors else "tab:red")
+        a.set_ylim(-0.05, 1.05)
+        a.set_yticks([])
+        kind = "d" if i < n_sensors else "c"
+        a.set_ylabel(f"{kind}{i % n_sensors}", rotation=0, fontsize=7, labelpad=10)
+        if i < 2 * n_sensors - 1:
+            a.set_xticks([])
+        for step in (marks or {}).values():
+            a.axvline(step, color="tab:red", lw=0.5)
+    a.set_xlabel("step")
+    for j, (label, unit) in enumerate((("turn", "deg"), ("speed", "d.u."))):
+        a = fig.add_subplot(grid[j * n_sensors : (j + 1) * n_sensors, 2])
+        a.plot(steps, commands[warmup:, j], lw=1.2, color="k", label=label)
+        if reference_commands is not None:
+            ref = reference_commands[warmup:, j]
+            a.plot(np.arange(len(ref)), ref, "--", color="tab:purple", label="demonstrator")
+        a.set_ylabel(f"{label} [{unit}]")
+        a.legend(fontsize=7)
+    a.set_xlabel("step")
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_final_positions(
+    geometry: MazeGeometry, final_xy: np.ndarray, sign_side: np.ndarray, path: Path, title: str
+) -> Path:
+    """Final positions of all runs, marker by goal side (the paper's Figs. 6 and 7).
+
+    Parameters
+    ----------
+    final_xy : ndarray, shape (N, 2)  [d.u.]
+    sign_side : ndarray of int, shape (N,)
+    """
+    fig = Figure(figsize=(7, 5.5), layout="constrained")
+    ax = fig.add_subplot()
+    draw_maze(ax, geometry)
+    for side, label in ((LEFT, "left goal"), (1 - LEFT, "right goal")):
+        pts = final_xy[sign_side == side]
+        ax.scatter(
+            pts[:, 0],
+            pts[:, 1],
+            marker=SIDE_MARKERS[side],
+            s=30 if side == LEFT else 18,
+            facecolors=SIDE_COLOURS[side] if side == LEFT else "none",
+            edgecolors=SIDE_COLOURS[side],
+            label=f"{label} ({len(pts)})",
+            alpha=0.8,
+        )
+    ax.legend(loc="lower right")
+    ax.set_title(title)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def table_markdown(cells: Sequence[dict], noise: float, number: str) -> str:
+    """One of the paper's tables: rows env, columns sensors × goal side.
+
+    Every entry shows our success rate, its 95 % Wilson interval and the paper's value.
+    """
+    mine = [c for c in cells if math.isclose(c["noise"], noise)]
+    envs = sorted({c["env"] for c in mine})
+    sensors = sorted({c["sensors"] for c in mine})
+    head = "| env | " + " | ".join(f"{s} sensors {g}" for s in sensors for g in ("L", "R")) + " |"
+    rule = "|---|" + "---|" * (2 * len(sensors))
+    lines = [
+        f"**Table {number}: % correct trajectories, {noise:.0%} sensor noise**",
+        "",
+        head,
+        rule,
+    ]
+    for env in envs:
+        row = [f"| {env} |"]
+        for s in sensors:
+            cell = next((c for c in mine if c["env"] == env and c["sensors"] == s), None)
+            for side in ("left", "right"):
+                if cell is None:
+                    row.append(" – |")
+                    continue
+                lo, hi = cell[f"{side}_ci"]
+                paper = cell.get(f"paper_{side}")
+                ref = f" (paper {paper:.0%})" if paper is not None else ""
+                row.append(f" **{cell[side]:.0%}** [{lo:.0%}, {hi:.0%}]{ref} |")
+        lines.append("".join(row))
+    return "\n".join(lines)
