@@ -175,16 +175,18 @@ class _Engine:
 
     def _stack_reservoir(self, op: _Op, nodes: list[Reservoir]) -> None:
         dt, n = self.dtype, op.dim
-        # Transposed so a row-vector batch multiplies from the left: x @ W.T == (W @ x.T).T
-        op.params["WT"] = np.stack([_dense(r.W, dt).T for r in nodes])
-        win_t = np.stack([_dense(r.Win, dt).T for r in nodes])
-        op.params["WinT"] = self._split(op, win_t)
+        # One GEMM per step: [x, u_1, .., u_k] @ [W.T; Win.T] (transposed because robots are
+        # rows), so the recurrent and input terms are accumulated in the same BLAS call.
+        op.params["M"] = np.stack(
+            [np.concatenate([_dense(r.W, dt).T, _dense(r.Win, dt).T], axis=0) for r in nodes]
+        )
         op.params["bias"] = np.stack(
             [np.broadcast_to(_dense(r.bias, dt).reshape(-1), (n,)) for r in nodes]
         )[:, None, :]
         lr = np.stack([np.broadcast_to(_dense(r.lr, dt).reshape(-1), (n,)) for r in nodes])
         # lr == 1 gives (1-1)*x + 1*f == f exactly for finite x; skip the leak then.
         op.params["lr"] = None if np.all(lr == 1) else lr[:, None, :]
+        op.params["oml"] = None if np.all(lr == 1) else (1 - lr)[:, None, :]
 
     def _stack_ridge(self, op: _Op, nodes: list[Ridge], names: Sequence[str]) -> None:
         dt = self.dtype
@@ -214,13 +216,16 @@ class _Engine:
         return {o.index: {k: take(v) for k, v in o.params.items()} for o in self.ops}
 
     def new_state(self, n_groups: int, n_rows: int) -> dict[object, np.ndarray]:
-        """Zero reservoir states (G, R, N) and delay rings (d, G, R, dim), x(0) = 0."""
+        """Zero reservoir workspaces (G, R, N + F_in) and delay rings (d, G, R, dim), x(0) = 0."""
         dims = {o.index: o.dim for o in self.ops}
-        state: dict[object, np.ndarray] = {
-            o.index: np.zeros((n_groups, n_rows, o.dim), self.dtype)
-            for o in self.ops
-            if o.kind == "reservoir"
-        }
+        state: dict[object, np.ndarray] = {}
+        for o in self.ops:
+            if o.kind == "reservoir":
+                # Preallocated so a step allocates nothing large: Z = [x(t), inputs], whose
+                # first N columns hold the state; "pre" receives Z @ M.
+                width = o.dim + sum(b[2] for b in o.blocks)
+                state[o.index] = np.zeros((n_groups, n_rows, width), self.dtype)
+                state[("pre", o.index)] = np.empty((n_groups, n_rows, o.dim), self.dtype)
         for s, d in self.delays:
             state[(s, d)] = np.zeros((d, n_groups, n_rows, dims[s]), self.dtype)
         return state
@@ -255,18 +260,23 @@ class _Engine:
             if op.kind == "input":
                 outs[op.index] = ins[0]
             elif op.kind == "reservoir":
-                prev = state[op.index]
-                pre = np.matmul(prev, p["WT"])
-                for u, w in zip(ins, p["WinT"], strict=True):
-                    pre += np.matmul(u, w)
+                z, pre, n = state[op.index], state[("pre", op.index)], op.dim
+                col = n
+                for u, (_s, _d, w) in zip(ins, op.blocks, strict=True):
+                    z[..., col : col + w] = u
+                    col += w
+                np.matmul(z, p["M"], out=pre)
                 pre += p["bias"]
                 if op.activation is act.tanh:
                     np.tanh(pre, out=pre)
                 elif op.activation is not act.identity:
-                    pre = np.asarray(op.activation(pre), dtype=self.dtype)
+                    pre[...] = op.activation(pre)
+                prev = z[..., :n]
                 if p["lr"] is not None:
-                    pre = (1 - p["lr"]) * prev + p["lr"] * pre
-                state[op.index] = pre
+                    # reservoirpy: (1 - lr) * x + lr * f; same products, same (commutative) sum
+                    pre *= p["lr"]
+                    pre += p["oml"] * prev
+                prev[...] = pre  # x(t + 1), read by the next step's GEMM
                 outs[op.index] = pre
             else:  # ridge
                 y = p["bias"] + np.matmul(ins[0], p["Wout"][0])
