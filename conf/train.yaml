@@ -26,3 +26,6 @@ hydra:
   sweep:
     dir: multirun/${stage}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
+inputs:
+  demos: null              # demos.npz path or demonstrate run id; null = latest matching run
+  controller: null         # controller.pkl path or train run id; null = latest matching run

@@ -7,7 +7,7 @@ from omegaconf import DictConfig
 
 from tmaze import tracking
 from tmaze.app import output_dir, stage_main
-from tmaze.stages import demonstrate
+from tmaze.stages import demonstrate, product_tags
 
 
 @stage_main("demonstrate")
@@ -18,8 +18,10 @@ def main(cfg: DictConfig) -> float:
         if run.reused:
             return run.metrics()["steps_mean"]
         summary = demonstrate(cfg, out)
+        run.set_tags(product_tags(cfg, "demonstrate"))
         run.log_metrics(summary)
-        run.log_artifacts(out, exclude=(".hydra",))
+        for name in ("demos.npz", "summary.json", "demos_trajectories.png", "demo_episode.png"):
+            run.log_artifacts(out / name)
         return summary["steps_mean"]
 
 

@@ -138,3 +138,15 @@ def cell_summary(env: str, sensors: int, noise: float, results: EpisodeResults) 
     paper = PAPER_TABLES.get((env, int(sensors), round(float(noise), 4)))
     out["paper_left"], out["paper_right"] = paper if paper else (None, None)
     return out
+
+
+def cell_metrics(cell: dict, prefix: str = "") -> dict[str, float]:
+    """The numeric entries of a :func:`cell_summary` as flat MLflow metrics
+    (``left``, ``right``, ``overall``, ``neither``, ``*_ci_low`` / ``*_ci_high``, …)."""
+    out: dict[str, float] = {}
+    for key, value in cell.items():
+        if key.endswith("_ci"):
+            out[f"{prefix}{key}_low"], out[f"{prefix}{key}_high"] = map(float, value)
+        elif isinstance(value, float) and key != "noise":
+            out[f"{prefix}{key}"] = value
+    return out

@@ -7,14 +7,19 @@ them directly. Each writes its outputs into ``out`` and returns the metrics it m
 from __future__ import annotations
 
 import json
+import pickle
 from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object
+from tmaze.app import CONF_DIR
+from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object, validate
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
-from tmaze.report import plot_episode, plot_trajectories
+from tmaze.evaluate import EpisodeResults
+from tmaze.models.controller import Controller
+from tmaze.protocol import cell_summary, evaluate_controllers, train_one
+from tmaze.report import plot_episode, plot_final_positions, plot_trajectories, table_markdown
 from tmaze.sim.geometry import MazeGeometry
 
 
@@ -68,3 +73,251 @@ def write_demo_figures(
             label="demonstrator",
         ),
     ]
+
+
+def save_controller(controller: Controller, path: Path) -> Path:
+    """Pickle a trained controller (reservoirpy nodes pickle with their weights)."""
+    path.write_bytes(pickle.dumps(controller))
+    return path
+
+
+def load_controller_file(path: Path) -> Controller:
+    """Inverse of :func:`save_controller`; only load files this project wrote."""
+    return pickle.loads(Path(path).read_bytes())
+
+
+def train(cfg: DictConfig, demos: Demonstrations, out: Path) -> tuple[Controller, dict[str, float]]:
+    """Fit one controller (reservoir index 0 of the config's seed) on ``demos``; write
+    ``controller.pkl`` and ``metrics.json``.
+
+    Returns
+    -------
+    controller, metrics
+        ``nrmse_turn``, ``nrmse_speed`` (training NRMSE per output) and ``n_samples``.
+    """
+    trained = train_one(cfg, reservoir=0, demos=demos)
+    out.mkdir(parents=True, exist_ok=True)
+    save_controller(trained.controller, out / "controller.pkl")
+    (out / "metrics.json").write_text(json.dumps(trained.metrics, indent=2))
+    return trained.controller, trained.metrics
+
+
+def evaluate(
+    cfg: DictConfig, controllers: list[Controller], out: Path, progress: bool = True
+) -> tuple[dict, EpisodeResults]:
+    """Closed-loop test of ``controllers`` in the config's cell; write ``tables.json``,
+    ``episodes.npz`` and the figures (an episode in Fig. 4 layout, final positions).
+    """
+    env = to_object(cfg.env, EnvConfig)
+    robot = to_object(cfg.robot, RobotConfig)
+    results = evaluate_controllers(cfg, controllers, progress=progress)
+    cell = cell_summary(env.name, robot.n_sensors, cfg.evaluator.sensor_noise, results)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tables.json").write_text(json.dumps({"cells": [cell]}, indent=2))
+    save_episodes(results, out / "episodes.npz")
+    geometry = MazeGeometry.from_config(env)
+    tag = cell_name(cell)
+    plot_episode_of(geometry, robot, results, 0, out / "episode.png", f"{tag}: episode 0")
+    plot_final_positions(
+        geometry,
+        results.trajectory[:, -1, :2],
+        results.sign_side,
+        out / "final_positions.png",
+        f"{tag}: final positions of {len(results.outcome)} runs",
+    )
+    return cell, results
+
+
+def save_episodes(results: EpisodeResults, path: Path) -> Path:
+    """Write every array of ``results`` (plus the derived cue/turn steps) to ``.npz``."""
+    arrays = {k: v for k, v in vars(results).items() if isinstance(v, np.ndarray)}
+    np.savez_compressed(
+        path,
+        **arrays,
+        warmup=np.array(results.warmup),
+        cue_lost=results.cue_lost,
+        turn_start=results.turn_start,
+        success=results.success,
+    )
+    return path
+
+
+def cell_name(cell: dict) -> str:
+    """Short human name of a table cell, e.g. ``A sensors7 noise0.01``."""
+    return f"{cell['env']} sensors{cell['sensors']} noise{cell['noise']:g}"
+
+
+def plot_episode_of(
+    geometry: MazeGeometry,
+    robot: RobotConfig,
+    results: EpisodeResults,
+    j: int,
+    path: Path,
+    title: str,
+    demos: Demonstrations | None = None,
+    marks: bool = False,
+) -> Path:
+    """Episode ``j`` of ``results`` in the Fig. 4 layout (with a demonstration of the same
+    goal side dashed, if ``demos`` is given; cue-lost / turn-start circled if ``marks``)."""
+    side = int(results.sign_side[j])
+    ref_cmd = ref_traj = None
+    if demos is not None:
+        d = int(np.flatnonzero(demos.sign_side == side)[0])
+        ref_cmd = demos.targets[d]
+        ref_traj = np.concatenate([demos.poses[d], demos.final_poses[d][None]])
+    named = {}
+    if marks:
+        for name, step in (
+            ("cue lost", results.cue_lost[j]),
+            ("turn starts", results.turn_start[j]),
+        ):
+            if np.isfinite(step) and step >= 0:
+                named[name] = int(step)
+    return plot_episode(
+        geometry,
+        robot.n_sensors,
+        results.warmup,
+        results.inputs[j],
+        results.outputs[j],
+        results.trajectory[j],
+        side,
+        path,
+        title,
+        reference_commands=ref_cmd,
+        reference_trajectory=ref_traj,
+        marks=named,
+    )
+
+
+def cell_configs(cfg: DictConfig, overrides: list[str]) -> list[DictConfig]:
+    """One composed config per (env, sensors, noise) of ``cfg.protocol``.
+
+    Each is the stage's primary config composed with the user's ``overrides`` (so e.g. a
+    model or demonstrator change applies to every cell) and the cell's env, robot and
+    ``evaluator.sensor_noise``. Needs an initialised Hydra (inside a stage, or a test's
+    ``initialize_config_dir``).
+    """
+    from hydra import compose
+
+    cell_keys = ("env", "robot", "evaluator.sensor_noise", "hydra")
+    kept = [o for o in overrides if not o.lstrip("+~").split("=")[0].startswith(cell_keys)]
+    configs = []
+    for env_name in cfg.protocol.envs:
+        for n in cfg.protocol.sensors:
+            robot = [f"robot=sensors{n}"]
+            if not (CONF_DIR / "robot" / f"sensors{n}.yaml").exists():
+                robot = ["robot=sensors7", f"robot.n_sensors={n}"]
+            for noise in cfg.protocol.noises:
+                cell = [*kept, f"env={env_name}", *robot, f"evaluator.sensor_noise={noise}"]
+                composed = compose(config_name=str(cfg.stage), overrides=cell)
+                validate(composed)
+                configs.append(composed)
+    return configs
+
+
+def write_paper_outputs(
+    cells: list[dict],
+    results: dict[str, EpisodeResults],
+    demos: dict[str, Demonstrations],
+    cfgs: dict[str, DictConfig],
+    out: Path,
+) -> list[Path]:
+    """``tables.json``, ``tables.md`` and the paper's Figs. 4–7 for a finished protocol.
+
+    Parameters
+    ----------
+    cells : list of dict
+        :func:`tmaze.protocol.cell_summary` of every cell.
+    results, demos, cfgs : dict keyed by :func:`cell_name`
+        Episodes, the first controller's demonstrations and the composed config of each cell.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "tables.json", out / "tables.md"]
+    written[0].write_text(json.dumps({"cells": cells}, indent=2))
+    noises = sorted({c["noise"] for c in cells})
+    numbers = {0.01: "I", 0.05: "II"}
+    md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
+    written[1].write_text("\n\n".join(md) + "\n")
+    for name, res in results.items():
+        save_episodes(res, out / f"episodes_{name.replace(' ', '_')}.npz")
+
+    def pick(env: str) -> str | None:
+        # the paper's figures show 7 sensors at 1 % noise; fall back to the richest cell
+        mine = [c for c in cells if c["env"] == env]
+        if not mine:
+            return None
+        best = max(mine, key=lambda c: (c["sensors"] == 7, -c["noise"], c["sensors"]))
+        return cell_name(best)
+
+    figure_of = {"A": ("fig4_episode_A.png", "fig6_final_positions_A.png")}
+    figure_of["B"] = ("fig5_time_gap_B.png", "fig7_final_positions_B.png")
+    for env, (episode_png, final_png) in figure_of.items():
+        name = pick(env)
+        if name is None:
+            continue
+        res, c = results[name], cfgs[name]
+        geometry = MazeGeometry.from_config(to_object(c.env, EnvConfig))
+        robot = to_object(c.robot, RobotConfig)
+        ok = np.flatnonzero(res.success & (res.sign_side == 0))
+        j = int(ok[0]) if ok.size else 0
+        gap = res.turn_start[j] - res.cue_lost[j]
+        title = f"{name}: run {j}" + (f", time gap {gap:.0f} steps" if np.isfinite(gap) else "")
+        written.append(
+            plot_episode_of(
+                geometry, robot, res, j, out / episode_png, title, demos.get(name), env == "B"
+            )
+        )
+        written.append(
+            plot_final_positions(
+                geometry,
+                res.trajectory[:, -1, :2],
+                res.sign_side,
+                out / final_png,
+                f"{name}: final positions of {len(res.outcome)} runs (* left goal, o right goal)",
+            )
+        )
+    return written
+
+
+# Config keys that determine a stage's product: a train run looks for the demonstrate run
+# whose dataset hash matches its own, an evaluate run for the matching controller.
+DATASET_KEYS = ("seed", "env", "robot", "demonstrator")
+CONTROLLER_KEYS = (*DATASET_KEYS, "model", "trainer")
+PRODUCT_TAGS = {"demonstrate": ("tmaze.dataset_hash", DATASET_KEYS)}
+PRODUCT_TAGS["train"] = ("tmaze.controller_hash", CONTROLLER_KEYS)
+
+
+def product_tags(cfg: DictConfig, stage: str) -> dict[str, str]:
+    """The tag by which later stages find this stage's product (empty for other stages)."""
+    from tmaze import tracking
+
+    if stage not in PRODUCT_TAGS:
+        return {}
+    tag, keys = PRODUCT_TAGS[stage]
+    return {tag: tracking.config_hash(cfg, keys=keys)}
+
+
+def upstream_artifact(cfg: DictConfig, spec: str | None, stage: str, rel_path: str) -> Path | None:
+    """Locate the artifact ``rel_path`` a previous ``stage`` produced for this config.
+
+    Parameters
+    ----------
+    spec : str or None
+        A local file path, an MLflow run id, or None for the latest finished ``stage`` run
+        whose product hash matches ``cfg``.
+
+    Returns
+    -------
+    Path or None
+        None when ``spec`` is None and no matching run exists (or tracking is off).
+    """
+    from tmaze import tracking
+
+    if spec is not None and Path(str(spec)).exists():
+        return Path(str(spec))
+    if spec is not None:
+        return tracking.download_artifact(str(spec), rel_path)
+    if not cfg.tracking.enabled:
+        return None
+    run_id = tracking.find_latest_finished(stage, tags=product_tags(cfg, stage))
+    return None if run_id is None else tracking.download_artifact(run_id, rel_path)
