@@ -1,0 +1,86 @@
+"""Shared fixtures: the real configs from ``conf/``, composed by Hydra as the stages do.
+
+Tests use the shipped YAML files rather than hand-written copies, so a changed dimension in
+``conf/`` is tested as it will run; shrink or tweak them with ``dataclasses.replace``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import pytest
+from omegaconf import DictConfig
+
+from tmaze.config import EnvConfig, RobotConfig
+from tmaze.sim.geometry import MazeGeometry
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+
+def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) -> DictConfig:
+    """Compose ``conf/<stage>.yaml`` with Hydra overrides, as the stage's ``main`` would.
+
+    Parameters
+    ----------
+    stage : str
+        Primary config name (``demonstrate``, ``train``, ``evaluate``, ``paper``).
+    overrides : sequence of str
+        e.g. ``["env=B", "robot=sensors3"]``.
+
+    Returns
+    -------
+    DictConfig
+        Without the ``hydra`` node.
+    """
+    from hydra import compose, initialize_config_dir
+
+    from tmaze.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        return compose(stage, overrides=list(overrides))
+
+
+def load_env(name: str) -> EnvConfig:
+    """``conf/env/<name>.yaml`` as an :class:`EnvConfig`."""
+    from tmaze.config import to_object
+
+    return to_object(compose_config(overrides=[f"env={name}"]).env, EnvConfig)
+
+
+def load_robot(name: str) -> RobotConfig:
+    """``conf/robot/<name>.yaml`` as a :class:`RobotConfig`."""
+    from tmaze.config import to_object
+
+    return to_object(compose_config(overrides=[f"robot={name}"]).robot, RobotConfig)
+
+
+@pytest.fixture(scope="session")
+def env_a() -> EnvConfig:
+    return load_env("A")
+
+
+@pytest.fixture(scope="session")
+def env_b() -> EnvConfig:
+    return load_env("B")
+
+
+@pytest.fixture(scope="session")
+def robot3() -> RobotConfig:
+    return load_robot("sensors3")
+
+
+@pytest.fixture(scope="session")
+def robot7() -> RobotConfig:
+    return load_robot("sensors7")
+
+
+@pytest.fixture(scope="session")
+def geometry_a(env_a: EnvConfig) -> MazeGeometry:
+    return MazeGeometry.from_config(env_a)
+
+
+@pytest.fixture(scope="session")
+def geometry_b(env_b: EnvConfig) -> MazeGeometry:
+    return MazeGeometry.from_config(env_b)
