@@ -1,0 +1,268 @@
+"""A single-robot ``gymnasium.Env`` view of the batched simulator.
+
+:class:`TMazeEnv` drives a :class:`~tmaze.sim.batch.BatchSim` of batch size 1, so it has the
+same physics, sensors and noise model as the evaluator; nothing here is simulated twice.
+:func:`register` adds it to gymnasium's registry as ``tmaze/TMaze-v0`` on request (never at
+import time).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+
+from tmaze.config import EnvConfig, RobotConfig
+from tmaze.sim.batch import BatchSim
+from tmaze.sim.geometry import OUTCOME_NAMES
+
+ENV_ID = "tmaze/TMaze-v0"
+
+# conf/ sits beside the package: tmaze/sim/gym_env.py -> <project>/conf
+_CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
+
+
+def load_configs(
+    env_name: str = "A",
+    robot_name: str = "sensors7",
+    overrides: Sequence[str] = (),
+) -> tuple[EnvConfig, RobotConfig]:
+    """Compose the project's Hydra configs and return the env and robot groups.
+
+    Parameters
+    ----------
+    env_name : str
+        A file in ``conf/env`` without ``.yaml`` (``A``, ``B``, ``long``).
+    robot_name : str
+        A file in ``conf/robot`` (``sensors3``, ``sensors7``).
+    overrides : sequence of str
+        Further Hydra overrides, e.g. ``["env.corridor_scale=3"]``.
+
+    Returns
+    -------
+    EnvConfig, RobotConfig
+        Validated.
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from tmaze.config import register_configs, to_object
+
+    register_configs()
+    args = [f"env={env_name}", f"robot={robot_name}", *overrides]
+    if GlobalHydra.instance().is_initialized():
+        # inside a running Hydra app (or an outer initialize): its config search path is
+        # already set up and a second initialize would raise
+        cfg = compose("demonstrate", overrides=args)
+    else:
+        with initialize_config_dir(config_dir=str(_CONF_DIR), version_base="1.3"):
+            cfg = compose("demonstrate", overrides=args)
+    env = to_object(cfg.env, EnvConfig)
+    robot = to_object(cfg.robot, RobotConfig)
+    env.validate("env")
+    robot.validate("robot")
+    return env, robot
+
+
+class TMazeEnv(gymnasium.Env):
+    """The road-sign T-maze (Antonelo et al., ICRA 2008) for a single robot.
+
+    The robot starts near the bottom of the main corridor facing up, passes a red sign on the
+    left or right corridor wall, and must turn into the arm on the sign's side at the
+    junction. The sign is only visible early, so the controller has to remember it.
+
+    Observation
+    -----------
+    ``Box(0, 1, (2 n,), float64)``, ``n = robot.n_sensors``:
+
+    ========  =========================================================================
+    index     meaning
+    ========  =========================================================================
+    0..n-1    distance readings of sensor positions -fov/2 (right) .. +fov/2 (left):
+              ``(d - radius) / sensor_range`` clipped to [0, 1]; 0 touching, 1 nothing
+              within ``robot.sensor_range`` [d.u.]
+    n..2n-1   colour readings (normalised hue of the object seen): walls ``env.wall_hue``
+              (blue, 0.667), sign ``env.sign_hue`` (red, 0.0), ``robot.empty_hue`` when
+              nothing is within range
+    ========  =========================================================================
+
+    Gaussian noise of σ ``sensor_noise`` is added to every reading, then clipped to [0, 1].
+
+    Action
+    ------
+    ``Box([-max_turn_deg, min_speed], [max_turn_deg, max_speed], float64)``:
+
+    ======  =========================================================================
+    index   meaning
+    ======  =========================================================================
+    0       turn [deg per step], counter-clockwise positive, clipped to ±max_turn_deg
+    1       speed [d.u. per step], clipped to [min_speed, max_speed]
+    ======  =========================================================================
+
+    Actions outside the box are clipped, NaN acts as 0 and ±inf as the limit, never an
+    error. Actuator noise N(0, turn_noise_deg), N(0, speed_noise) is added to the executed
+    command. During the first ``env.warmup_steps`` steps the robot stands still whatever the
+    action (the sensors still read).
+
+    Rewards
+    -------
+    +1 on the last step when the final position lies in the arm on the sign's side (the
+    paper's success criterion: left arm ``x < corridor_left_x``, right arm
+    ``x > corridor_right_x``), 0 on every other step. The episode return is therefore the
+    paper's per-run success indicator.
+
+    Episode end
+    -----------
+    *Truncated* after ``env.warmup_steps + env.horizon`` steps (58 in env A, 66 in env B).
+    *Terminated* never: the paper scores the position at the end of the fixed horizon, and a
+    robot at the goal may still be judged only then. Collisions step the robot back and never
+    end the episode.
+
+    Starting state
+    --------------
+    ``(start_x, start_y, start_heading_deg)`` of the env config, jittered uniformly by
+    ±``start_jitter_xy`` [d.u.] in x and y and ±``start_jitter_heading_deg`` [deg]; the sign
+    side is 0 (left) or 1 (right) with equal probability, or ``options["sign_side"]``.
+
+    Info
+    ----
+    ``sign_side`` (0/1), ``pose`` (x, y, heading [deg]), ``t`` (steps taken), ``collided``,
+    ``sees_sign`` (per sensor position), and on the last step ``outcome``
+    (``"left"``, ``"right"``, ``"neither"``) and ``is_success``.
+
+    Parameters
+    ----------
+    env : EnvConfig
+    robot : RobotConfig
+    sensor_noise : float, optional
+        σ of the sensor noise; defaults to ``robot.sensor_noise``.
+    render_mode : None
+        No rendering is implemented; accepted for gymnasium's ``make``.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
+
+    def __init__(
+        self,
+        env: EnvConfig,
+        robot: RobotConfig,
+        sensor_noise: float | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode {render_mode!r} not supported; allowed: None")
+        self.render_mode = render_mode
+        self.sim = BatchSim(env, robot, sensor_noise=sensor_noise)
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(robot.n_inputs,), dtype=np.float64)
+        self.action_space = spaces.Box(
+            low=np.array([-robot.max_turn_deg, robot.min_speed]),
+            high=np.array([robot.max_turn_deg, robot.max_speed]),
+            dtype=np.float64,
+        )
+        self.max_episode_steps = self.sim.n_steps
+
+    @classmethod
+    def from_names(
+        cls,
+        env_name: str = "A",
+        robot_name: str = "sensors7",
+        sensor_noise: float | None = None,
+        overrides: Sequence[str] = (),
+        render_mode: str | None = None,
+    ) -> TMazeEnv:
+        """Make an env from config names, e.g. ``TMazeEnv.from_names("B", "sensors3")``.
+
+        See :func:`load_configs` for the arguments.
+        """
+        env, robot = load_configs(env_name, robot_name, overrides)
+        return cls(env, robot, sensor_noise=sensor_noise, render_mode=render_mode)
+
+    @property
+    def env_config(self) -> EnvConfig:
+        return self.sim.env
+
+    @property
+    def robot_config(self) -> RobotConfig:
+        return self.sim.robot
+
+    def _info(self, collided: bool = False) -> dict[str, Any]:
+        return {
+            "sign_side": int(self.sim.sign_side[0]),
+            "pose": self.sim.poses[0].copy(),
+            "t": int(self.sim.t),
+            "collided": bool(collided),
+            "sees_sign": self.sim.sees_sign[0].copy(),
+        }
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode.
+
+        Parameters
+        ----------
+        seed : int, optional
+            Reseeds ``self.np_random`` (gymnasium's seeding); the episode's randomness is
+            drawn from it only.
+        options : dict, optional
+            ``{"sign_side": 0 | 1}`` fixes the sign side (0 left, 1 right).
+
+        Returns
+        -------
+        observation : ndarray, shape (2 n,)
+        info : dict
+        """
+        super().reset(seed=seed)
+        # Both draws always happen, so the robot's noise stream is the same whether or not
+        # the sign side is given in the options.
+        drawn_side = int(self.np_random.integers(2))
+        robot_seed = int(self.np_random.integers(np.iinfo(np.int64).max))
+        side = drawn_side
+        if options is not None and options.get("sign_side") is not None:
+            side = int(options["sign_side"])
+            if side not in (0, 1):
+                raise ValueError(f"options['sign_side'] must be 0 (left) or 1 (right), got {side}")
+        obs = self.sim.reset(np.array([side]), [np.random.default_rng(robot_seed)])
+        return obs[0], self._info()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Advance one step.
+
+        Parameters
+        ----------
+        action : array_like, shape (2,)
+            Turn [deg], speed [d.u.].
+
+        Returns
+        -------
+        observation, reward, terminated, truncated, info
+        """
+        if self.sim.tape is None:
+            raise RuntimeError("call reset() before step()")
+        command = np.asarray(action, dtype=np.float64).reshape(1, 2)
+        obs, collided = self.sim.step(command)
+        info = self._info(bool(collided[0]))
+        truncated = self.sim.t >= self.sim.n_steps
+        reward = 0.0
+        if truncated:
+            outcome = int(self.sim.outcome()[0])
+            success = outcome == int(self.sim.sign_side[0])
+            info["outcome"] = OUTCOME_NAMES[outcome]
+            info["is_success"] = success
+            reward = 1.0 if success else 0.0
+        return obs[0], reward, False, bool(truncated), info
+
+
+def register() -> None:
+    """Register ``tmaze/TMaze-v0`` with gymnasium (idempotent).
+
+    ``gymnasium.make("tmaze/TMaze-v0", env_name="B", robot_name="sensors3")`` then builds a
+    :class:`TMazeEnv` from the project's configs; the env truncates itself, so no
+    ``TimeLimit`` wrapper is added.
+    """
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point=TMazeEnv.from_names)
