@@ -24,6 +24,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import hydra.utils
+from hydra.errors import InstantiationException
 from omegaconf import DictConfig, OmegaConf
 from reservoirpy import Model
 from reservoirpy.node import Node
@@ -104,7 +105,7 @@ def build_model(model_cfg: DictConfig | Mapping[str, Any], seed: int, key: tuple
     ------
     tmaze.config.ConfigError
         (a ``ValueError``) naming the config key, for: a missing/empty ``nodes``, a node named
-        ``input``, a node that is not a reservoirpy ``Node``, an edge to an unknown node, a bad
+        ``input``, a node that cannot be instantiated or is not a reservoirpy ``Node``, an edge to an unknown node, a bad
         or duplicate edge or delay, a cycle without delay, or a graph that does not have
         exactly one trainable node as its one output.
     """
@@ -132,7 +133,11 @@ def build_model(model_cfg: DictConfig | Mapping[str, Any], seed: int, key: tuple
             overrides["seed"] = int_seed(seed, *key, "node", n)
         # _convert_="all": reservoirpy does numpy maths on its arguments and must not get
         # ListConfig/DictConfig objects (e.g. a per-input input_scaling list).
-        node = hydra.utils.instantiate(node_cfg, _convert_="all", **overrides)
+        try:
+            node = hydra.utils.instantiate(node_cfg, _convert_="all", **overrides)
+        except InstantiationException as err:
+            problem = str(err).splitlines()[1] if "\n" in str(err) else str(err)
+            raise ConfigError(nkey, problem, f"valid arguments of {node_cfg._target_}") from err
         if not isinstance(node, Node):
             raise ConfigError(
                 f"{nkey}._target_", f"built a {type(node).__name__}", "a reservoirpy Node"
