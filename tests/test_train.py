@@ -1,0 +1,125 @@
+"""Readout training: the batched solve equals reservoirpy's Ridge/Model fit; warm-up is dropped."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from reservoirpy.nodes import Ridge
+
+from tests.test_models import N_IN, model_config
+from tmaze.models.batched import compile_batched
+from tmaze.models.graph import build_model
+from tmaze.rng import generator
+from tmaze.train import fit_controller
+
+SCALE = np.array([15.0, 17.0])
+WARMUP = 5
+RIDGE = 1e-3  # well-conditioned, so the two solvers' rounding stays far below 1e-8
+
+
+def demos(n: int = 6, t: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    rng = generator(0, "test", "train")
+    x = rng.random((n, t, N_IN))
+    y = np.stack([15 * np.tanh(x[..., 0] - x[..., 3]), 17 * x[..., 1]], axis=-1)
+    return x, y + rng.normal(scale=0.5, size=y.shape)
+
+
+def fit(name: str, x: np.ndarray, y: np.ndarray, batched: bool = True, seed: int = 0):
+    model = build_model(model_config(name, units=20, ridge=RIDGE), seed=seed)
+    controller, metrics = fit_controller(model, x, y, WARMUP, SCALE, batched=batched)
+    return controller, metrics, model.named_nodes["readout"]
+
+
+@pytest.mark.parametrize("name", ["esn", "deep_esn", "esn_skip", "no_memory"])
+def test_batched_readout_equals_reservoirpy_model_fit(name: str) -> None:
+    x, y = demos()
+    _, m_b, ro_b = fit(name, x, y, batched=True)
+    _, m_r, ro_r = fit(name, x, y, batched=False)
+    np.testing.assert_allclose(ro_b.Wout, ro_r.Wout, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(ro_b.bias, ro_r.bias, rtol=0, atol=1e-8)
+    assert m_b["nrmse_turn"] == pytest.approx(m_r["nrmse_turn"], abs=1e-8)
+    assert m_b["nrmse_speed"] == pytest.approx(m_r["nrmse_speed"], abs=1e-8)
+
+
+def test_batched_readout_equals_ridge_fit_on_reservoirpy_states() -> None:
+    x, y = demos()
+    controller, _, ro = fit("esn", x, y)
+    model = controller.model
+    reservoir = model.named_nodes["reservoir"]
+    states = []
+    for episode in x:  # reservoirpy's own states, each episode from x(0) = 0
+        model.reset()
+        states.append(reservoir.run(episode))
+    ridge = Ridge(ridge=RIDGE).fit(states, list(y / SCALE), warmup=WARMUP)
+    np.testing.assert_allclose(ro.Wout, ridge.Wout, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(ro.bias, ridge.bias, rtol=0, atol=1e-8)
+    # and the open-loop prediction of the trained controller is the readout of those states
+    pred = controller.run(x[0])
+    np.testing.assert_allclose(pred, (states[0] @ ridge.Wout + ridge.bias) * SCALE, atol=1e-8)
+
+
+@pytest.mark.parametrize("batched", [True, False])
+def test_warmup_steps_are_dropped(batched: bool) -> None:
+    x, y = demos()
+    _, _, ro = fit("esn", x, y, batched)
+    corrupt = y.copy()
+    corrupt[:, :WARMUP] = 1e3
+    _, _, ro_c = fit("esn", x, corrupt, batched)
+    np.testing.assert_allclose(ro_c.Wout, ro.Wout, rtol=0, atol=1e-12)
+    # ... while the first kept step does count
+    corrupt = y.copy()
+    corrupt[:, WARMUP] = 1e3
+    _, _, ro_k = fit("esn", x, corrupt, batched)
+    assert np.abs(ro_k.Wout - ro.Wout).max() > 1e-3
+
+
+@pytest.mark.parametrize("batched", [True, False])
+def test_every_episode_starts_from_zero_state(batched: bool) -> None:
+    # If a state leaked from one episode into the next, the order would matter.
+    x, y = demos()
+    _, _, ro = fit("leaky_esn", x, y, batched)
+    _, _, ro_rev = fit("leaky_esn", x[::-1], y[::-1], batched)
+    np.testing.assert_allclose(ro_rev.Wout, ro.Wout, rtol=0, atol=1e-8)
+    # reservoirpy starts every series of a fit from the model's current state: a model that
+    # has already run must still be trained from x(0) = 0
+    model = build_model(model_config("leaky_esn", units=20, ridge=RIDGE), seed=0)
+    model.initialize(x[0], y[0] / SCALE)
+    model.named_nodes["reservoir"].run(x[0])
+    assert np.abs(model.named_nodes["reservoir"].state["out"]).max() > 0.01
+    fit_controller(model, x, y, WARMUP, SCALE, batched=batched)
+    np.testing.assert_allclose(model.named_nodes["readout"].Wout, ro.Wout, rtol=0, atol=1e-8)
+
+
+def test_metrics_are_finite_nrmse_and_the_model_is_ready_to_step() -> None:
+    x, y = demos()
+    controller, metrics, _ = fit("esn", x, y)
+    assert {"nrmse_turn", "nrmse_speed"} <= metrics.keys()
+    assert all(np.isfinite(v) for v in metrics.values())
+    # the targets are a noisy function of the current inputs: well below 1 (the mean)
+    assert 0 < metrics["nrmse_turn"] < 0.5 and 0 < metrics["nrmse_speed"] < 0.5
+    assert metrics["n_samples"] == x.shape[0] * (x.shape[1] - WARMUP)
+    # a fitted model is left at x = 0: stepping equals a fresh run
+    first = controller.step(x[0, 0])
+    np.testing.assert_allclose(first, controller.run(x[0])[0], atol=1e-12)
+
+
+def test_a_nan_weight_gives_nan_commands_without_raising() -> None:
+    x, y = demos()
+    controller, _, ro = fit("esn", x, y)
+    ro.Wout[0, 0] = np.nan
+    controller.reset()
+    out = controller.step(x[0, 0])
+    assert np.isnan(out[0]) and np.isfinite(out[1])
+    policy = compile_batched([controller])
+    policy.reset(np.array([0, 0]))
+    out = policy.step(x[:2, 0])
+    assert np.isnan(out[:, 0]).all() and np.isfinite(out[:, 1]).all()
+
+
+def test_bad_shapes_raise() -> None:
+    x, y = demos()
+    model = build_model(model_config("esn"), seed=0)
+    with pytest.raises(ValueError, match="warmup"):
+        fit_controller(model, x, y, x.shape[1], SCALE)
+    with pytest.raises(ValueError, match="must match"):
+        fit_controller(model, x, y[:, :-1], WARMUP, SCALE)
