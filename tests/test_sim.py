@@ -506,13 +506,6 @@ def test_classification_of_hand_picked_points(geometry_a, geometry_b) -> None:
     )
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="robot.move steps back along the heading, not against the motion: a robot that "
-    "reverses into a wall (negative executed speed, e.g. actuator noise on a 0 command) gets "
-    "its 'step back' pointed further into that wall, which is_free rejects, so it does not "
-    "step back at all",
-)
 def test_reversing_into_a_wall_steps_away_from_it(geometry_a, robot7) -> None:
     from tmaze.sim.robot import move
 

@@ -2,8 +2,8 @@
 
 A step turns first, then drives straight along the new heading. A move that would leave the
 free space (disc of ``radius`` inside the maze) or cross a wall is a collision: the robot
-stays at its previous position, steps back ``collision_step_back`` [d.u.] along the new heading
-when that spot is free, and turns ``collision_turn_deg`` [deg] away from the nearest wall.
+stays at its previous position, steps back ``collision_step_back`` [d.u.] against the attempted
+motion when that spot is free, and turns ``collision_turn_deg`` [deg] away from the nearest wall.
 Collisions never end an episode, and every step ends inside the free space.
 """
 
@@ -65,7 +65,9 @@ def move(
     new_xy = np.where(collided[:, None], xy, target)
     if collided.any():
         idx = np.flatnonzero(collided)
-        back = xy[idx] - robot.collision_step_back * direction[idx]
+        # back off against the attempted motion (a robot reversing into a wall moves forward)
+        backwards = np.where(executed[idx, 1] >= 0, 1.0, -1.0)[:, None]
+        back = xy[idx] - robot.collision_step_back * backwards * direction[idx]
         back_ok = geometry.is_free(back, robot.radius) & ~geometry.crosses_wall(xy[idx], back)
         new_xy[idx] = np.where(back_ok[:, None], back, xy[idx])
         _, nearest = geometry.wall_distance(target[idx])

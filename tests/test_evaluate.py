@@ -1,0 +1,94 @@
+"""Closed-loop evaluation: determinism, robustness to a diverged readout, both engines agree,
+and memory is what solves the task."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.conftest import compose_config
+from tmaze.config import EnvConfig, to_object
+from tmaze.protocol import cell_summary, evaluate_controllers, train_controllers, train_one
+
+QUICK = ["protocol.reservoirs=2", "protocol.runs_per_reservoir=6", "demonstrator.n_demos=12"]
+
+
+def small_cfg(model: str = "esn", *extra: str):
+    overrides = [f"model={model}", *QUICK, "model.nodes.reservoir.units=120", *extra]
+    if model == "no_memory":
+        overrides.remove("model.nodes.reservoir.units=120")
+    if model == "deep_esn":
+        overrides.remove("model.nodes.reservoir.units=120")
+        overrides += ["model.nodes.reservoir1.units=80", "model.nodes.reservoir2.units=80"]
+    return compose_config("paper", overrides)
+
+
+@pytest.mark.parametrize("model", ["esn", "leaky_esn", "deep_esn", "esn_skip"])
+def test_batched_and_reference_engines_agree(model):
+    cfg = small_cfg(model)
+    controllers = [t.controller for t in train_controllers(cfg, progress=False)]
+    cfg.evaluator.engine = "batched"
+    fast = evaluate_controllers(cfg, controllers, progress=False)
+    cfg.evaluator.engine = "reference"
+    slow = evaluate_controllers(cfg, controllers, progress=False)
+    np.testing.assert_allclose(fast.outputs, slow.outputs, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fast.outcome, slow.outcome)
+    np.testing.assert_allclose(fast.trajectory, slow.trajectory, rtol=0, atol=1e-9)
+
+
+def test_evaluation_is_deterministic_for_a_seed():
+    cfg = small_cfg()
+    controllers = [t.controller for t in train_controllers(cfg, progress=False)]
+    a = evaluate_controllers(cfg, controllers, progress=False)
+    b = evaluate_controllers(cfg, controllers, progress=False)
+    assert a.outputs.tobytes() == b.outputs.tobytes()
+    assert a.trajectory.tobytes() == b.trajectory.tobytes()
+    cfg.seed = 1
+    c = evaluate_controllers(cfg, controllers, progress=False)
+    assert not np.array_equal(a.trajectory, c.trajectory)
+
+
+@pytest.mark.parametrize("engine", ["batched", "reference"])
+def test_nan_readout_does_not_crash_an_episode(engine):
+    cfg = small_cfg("esn", f"evaluator.engine={engine}")
+    controller = train_one(cfg, 0).controller
+    readout = controller.model.named_nodes["readout"]
+    readout.Wout = np.full_like(readout.Wout, np.nan)
+    results = evaluate_controllers(cfg, [controller], progress=False)
+    assert np.isnan(results.outputs[:, cfg.env.warmup_steps :]).all()
+    # NaN executes as "no turn, no speed": the robot stays near its start, scored "neither"
+    assert (results.outcome == 2).all()
+    assert np.isfinite(results.trajectory).all()
+
+
+def test_cell_summary_fields_and_consistency():
+    cfg = small_cfg()
+    results = evaluate_controllers(
+        cfg, [t.controller for t in train_controllers(cfg, False)], False
+    )
+    cell = cell_summary("A", 7, 0.01, results)
+    assert cell["n_left"] == cell["n_right"] == 6
+    assert cell["paper_left"] == 0.95 and cell["paper_right"] == 0.93
+    assert 0 <= cell["left_ci"][0] <= cell["left"] <= cell["left_ci"][1] <= 1
+    expected = np.mean(results.outcome == results.sign_side)
+    assert cell["overall"] == pytest.approx(expected)
+    assert cell["neither"] == pytest.approx(np.mean(results.outcome == 2))
+
+
+def test_reservoir_memory_beats_feedforward_at_the_junction():
+    """Open loop on held-out demonstrations: around the junction the expert's turn depends on
+    the sign seen long before; the ESN predicts it, the memoryless readout cannot."""
+    esn_cfg = compose_config("paper", ["demonstrator.n_demos=40"])
+    ff_cfg = compose_config("paper", ["model=no_memory", "demonstrator.n_demos=40"])
+    esn, ff = train_one(esn_cfg, 0).controller, train_one(ff_cfg, 0).controller
+    held_out = train_one(esn_cfg, 1).demos  # another reservoir's (fresh) dataset
+    junction_y = to_object(esn_cfg.env, EnvConfig).junction_y
+    errors = {}
+    for name, controller in (("esn", esn), ("no_memory", ff)):
+        err = []
+        for u, target, pose in zip(held_out.inputs, held_out.targets, held_out.poses, strict=True):
+            pred = controller.run(u)
+            junction = (pose[:, 1] > junction_y - 40) & (pose[:, 1] < junction_y + 60)
+            err.append((pred[junction, 0] - target[junction, 0]) ** 2)
+        errors[name] = float(np.sqrt(np.mean(np.concatenate(err))))
+    assert errors["esn"] < 0.7 * errors["no_memory"], errors
