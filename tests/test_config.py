@@ -1,0 +1,103 @@
+"""Every config group composes and validates; bad values fail early with one clear line."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import CONF_DIR, compose_config
+from tmaze.config import ConfigError, validate
+
+STAGES = ("demonstrate", "train", "evaluate", "paper")
+GROUPS = {
+    group: sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml"))
+    for group in (
+        "env",
+        "robot",
+        "demonstrator",
+        "model",
+        "trainer",
+        "evaluator",
+        "protocol",
+        "tracking",
+    )
+}
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_every_stage_composes_on_defaults(stage):
+    cfg = compose_config(stage)
+    validate(cfg)
+    assert cfg.stage == stage
+
+
+@pytest.mark.parametrize(
+    "override", [f"{g}={o}" for g, options in GROUPS.items() for o in options], ids=str
+)
+def test_every_group_option_composes_and_validates(override):
+    validate(compose_config("paper", [override]))
+
+
+@pytest.mark.parametrize(
+    "experiment", sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))
+)
+def test_every_experiment_composes(experiment):
+    cfg = compose_config("paper", [f"experiment={experiment}"])
+    validate(cfg)
+    assert cfg.experiment == experiment
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("robot.n_sensors=0", "robot.n_sensors"),
+        ("robot.sensor_noise=-0.1", "robot.sensor_noise"),
+        ("robot.max_speed=-1", "robot.max_speed"),
+        ("env.horizon=0", "env.horizon"),
+        ("env.corridor_scale=0", "env.corridor_scale"),
+        ("evaluator.engine=gpu", "evaluator.engine"),
+        ("evaluator.sensor_noise=-1", "evaluator.sensor_noise"),
+        ("protocol.runs_per_reservoir=7", "protocol.runs_per_reservoir"),
+        ("demonstrator.n_demos=1", "demonstrator.n_demos"),
+    ],
+)
+def test_bad_values_name_the_key_and_what_is_allowed(override, key):
+    with pytest.raises(ConfigError) as err:
+        validate(compose_config("paper", [override]))
+    assert str(err.value).startswith(f"{key}:")
+    assert "allowed:" in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_a_mistyped_value_fails_at_composition():
+    with pytest.raises(Exception, match="n_sensors"):
+        compose_config("paper", ["robot.n_sensors=seven"])
+
+
+@pytest.mark.parametrize(
+    ("override", "expect"),
+    [("robot.n_sensors=0", "robot.n_sensors: got 0; allowed: an int >= 1"), ("env=C", "env/C")],
+)
+def test_bad_override_exits_nonzero_and_writes_nothing(tmp_path: Path, override, expect):
+    run_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipelines.demonstrate",
+            override,
+            "tracking=off",
+            f"hydra.run.dir={run_dir}",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert proc.returncode != 0
+    assert expect in proc.stderr
+    assert not run_dir.exists()
+    assert not (tmp_path / "mlruns").exists()
