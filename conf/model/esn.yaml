@@ -14,6 +14,9 @@ nodes:
     rc_connectivity: 0.1
   readout:
     _target_: reservoirpy.nodes.Ridge
+    # The paper solves plain least squares; a tiny ridge keeps that fit (targets are
+    # command / [15 deg, 17 d.u.], ~2000 samples x 500 states) but makes the solve well posed
+    # when states are nearly collinear (tanh units barely driven at input_scaling 0.1).
     ridge: 1.0e-6
 edges:
   - [input, reservoir]
