@@ -8,17 +8,25 @@ from __future__ import annotations
 
 import json
 import pickle
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
 
 from tmaze.app import CONF_DIR
 from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object, validate
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
-from tmaze.protocol import cell_summary, evaluate_controllers, train_one
+from tmaze.protocol import (
+    TrainedController,
+    cell_summary,
+    evaluate_controllers,
+    train_controllers,
+    train_one,
+)
 from tmaze.report import plot_episode, plot_final_positions, plot_trajectories, table_markdown
 from tmaze.sim.geometry import MazeGeometry
 
@@ -321,3 +329,49 @@ def upstream_artifact(cfg: DictConfig, spec: str | None, stage: str, rel_path: s
         return None
     run_id = tracking.find_latest_finished(stage, tags=product_tags(cfg, stage))
     return None if run_id is None else tracking.download_artifact(run_id, rel_path)
+
+
+def run_protocol(
+    cfg: DictConfig,
+    overrides: list[str],
+    out: Path,
+    on_cell: Callable[[dict, list[TrainedController], bool], None] | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    """The ``paper`` stage: every cell of ``cfg.protocol``, then tables and figures.
+
+    Parameters
+    ----------
+    overrides : list of str
+        The user's Hydra overrides, applied to every cell (see :func:`cell_configs`).
+    on_cell : callable, optional
+        Called after each cell with its summary, its controllers and whether they were
+        trained for this cell (False when an earlier noise level trained them).
+
+    Returns
+    -------
+    list of dict
+        :func:`tmaze.protocol.cell_summary` of every cell.
+    """
+    trained: dict[tuple, list[TrainedController]] = {}
+    cells, results, demos, cfgs = [], {}, {}, {}
+    for cell_cfg in tqdm(cell_configs(cfg, overrides), desc="cells", disable=not progress):
+        pair = (str(cell_cfg.env.name), int(cell_cfg.robot.n_sensors))
+        fresh = pair not in trained
+        if fresh:  # both noise levels test the same controllers
+            trained[pair] = train_controllers(cell_cfg, progress=progress)
+        controllers = [t.controller for t in trained[pair]]
+        res = evaluate_controllers(cell_cfg, controllers, progress=progress)
+        cell = cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res)
+        if on_cell is not None:
+            on_cell(cell, trained[pair], fresh)
+        name = cell_name(cell)
+        cells.append(cell)
+        results[name], demos[name], cfgs[name] = res, trained[pair][0].demos, cell_cfg
+    write_paper_outputs(cells, results, demos, cfgs, out)
+    return cells
+
+
+def mean_success(cells: list[dict]) -> float:
+    """Mean of the table entries (left and right of every cell): the sweep objective."""
+    return sum(c["left"] + c["right"] for c in cells) / (2 * len(cells))
