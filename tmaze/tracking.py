@@ -687,6 +687,7 @@ class StageRun:
         run = mlflow.start_run(
             experiment_id=self.experiment_id,
             run_name=name,
+            nested=True,
             parent_run_id=parent,
             tags={
                 TAG_KIND: "cell",
@@ -1052,7 +1053,8 @@ class MLflowSweepCallback(Callback):
     blas_threads : int or None
         Threads per worker for BLAS/OpenMP; None leaves them alone.
     summary_metrics : list of str, optional
-        Metrics to plot; default every metric whose name contains ``"success"``, else the jobs'
+        Metrics to plot; default every metric whose name contains ``"success"``, else
+        ``left``/``right``/``overall``/``neither`` (the evaluate stage's), else the jobs'
         return values.
     """
 
@@ -1268,8 +1270,11 @@ def _summary_plot(
 ) -> bool:
     """Grouped bars of the chosen metrics per job, labelled by the swept values; False if none."""
     if metrics is None:
-        names = sorted({k for r in rows for k in r if "success" in k and _is_number(r[k])})
-        metrics = names or (["return_value"] if any("return_value" in r for r in rows) else [])
+        numeric = {k for r in rows for k in r if _is_number(r[k])}
+        names = sorted(k for k in numeric if "success" in k)
+        # The evaluate stage's cell metrics are named after the outcome (tmaze.protocol).
+        names = names or [k for k in ("left", "right", "overall", "neither") if k in numeric]
+        metrics = names or (["return_value"] if "return_value" in numeric else [])
     metrics = [m for m in metrics if any(_is_number(r.get(m)) for r in rows)][:8]
     if not metrics:
         return False

@@ -4,4 +4,4 @@
 mlflow:
   _target_: tmaze.tracking.MLflowSweepCallback
   blas_threads: 1          # BLAS/OpenMP threads per launcher worker (null: leave alone)
-  summary_metrics: null    # metrics to plot; null: every metric named *success*, else returns
+  summary_metrics: null    # metrics to plot; null: *success*, else left/right/overall/neither
