@@ -28,4 +28,4 @@ hydra:
     subdir: ${hydra.job.num}
 inputs:
   demos: null              # demos.npz path or demonstrate run id; null = latest matching run
-  controller: null         # controller.pkl path or train run id; null = latest matching run
+  controllers: null        # controllers.pkl path or train run id; null = latest matching run

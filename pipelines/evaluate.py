@@ -1,10 +1,11 @@
-"""Stage `evaluate`: closed-loop test of a train run's controller.
+"""Stage `evaluate`: one table cell — closed-loop test of a train run's controllers.
 
-    python -m pipelines.evaluate env=A robot=sensors7 evaluator.sensor_noise=0.05 \
-        [inputs.controller=<run id | path>]
+    python -m pipelines.evaluate env=B robot=sensors7 evaluator.sensor_noise=0.05 \
+        [inputs.controllers=<train run id | controllers.pkl path>]
 
-Without ``inputs.controller`` it takes the latest finished train run with the same seed, env,
-robot, demonstrator, model and trainer, or trains one itself if there is none.
+By default it tests the latest finished train run with the same seed, env, robot,
+demonstrator, model and trainer, or trains the ``protocol.reservoirs`` controllers itself
+(logging them as MLflow models) if there is none. Its numbers equal the paper stage's cell.
 """
 
 import logging
@@ -13,8 +14,8 @@ from omegaconf import DictConfig
 
 from tmaze import tracking
 from tmaze.app import output_dir, stage_main
-from tmaze.protocol import cell_metrics, train_one
-from tmaze.stages import evaluate, load_controller_file, upstream_artifact
+from tmaze.protocol import cell_metrics, train_controllers
+from tmaze.stages import evaluate, load_controllers, upstream_artifact
 
 log = logging.getLogger(__name__)
 
@@ -26,13 +27,18 @@ def main(cfg: DictConfig) -> float:
     with tracking.stage_run(cfg, "evaluate", out) as run:
         if run.reused:
             return run.metrics()["overall"]
-        path = upstream_artifact(cfg, cfg.inputs.controller, "train", "controller.pkl")
-        if path is None:
-            log.info("no matching train run: training the controller here")
-            controller = train_one(cfg, reservoir=0).controller
+        path = upstream_artifact(cfg, cfg.inputs.controllers, "train", "controllers.pkl")
+        if path is not None:
+            controllers = load_controllers(path)
+            run.set_tags({"tmaze.controllers": str(path)})
         else:
-            controller = load_controller_file(path)
-        cell, _ = evaluate(cfg, [controller], out)
+            log.info("no matching train run: training the controllers here")
+            trained = train_controllers(cfg)
+            controllers = [t.controller for t in trained]
+            for r, t in enumerate(trained):
+                run.log_metrics({f"train_{k}": v for k, v in t.metrics.items()}, step=r)
+                run.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
+        cell, _ = evaluate(cfg, controllers, out)
         run.log_metrics(cell_metrics(cell))
         run.log_table([cell], "tables/success.json")
         for name in ("tables.json", "episodes.npz", "episode.png", "final_positions.png"):

@@ -1,9 +1,11 @@
-"""Stage `train`: fit a controller's readout on a demonstrate run's dataset.
+"""Stage `train`: fit the ``protocol.reservoirs`` controllers of one (env, sensors) pair.
 
     python -m pipelines.train env=A robot=sensors7 model=esn [inputs.demos=<run id | path>]
 
-Without ``inputs.demos`` it takes the latest finished demonstrate run with the same seed,
-env, robot and demonstrator, or collects the demonstrations itself if there is none.
+Controller 0 trains on a demonstrate run's dataset: ``inputs.demos``, or by default the latest
+finished demonstrate run with the same seed, env, robot and demonstrator. The others (and
+controller 0 when there is no such run) collect their own demonstrations, on the same streams
+the paper stage uses, so the controllers equal the paper stage's.
 """
 
 import logging
@@ -13,7 +15,7 @@ from omegaconf import DictConfig
 from tmaze import tracking
 from tmaze.app import output_dir, stage_main
 from tmaze.demonstrator import Demonstrations
-from tmaze.stages import demonstrate, product_tags, train, upstream_artifact
+from tmaze.stages import product_tags, train, upstream_artifact
 
 log = logging.getLogger(__name__)
 
@@ -27,16 +29,17 @@ def main(cfg: DictConfig) -> float:
             return run.metrics()["nrmse_turn"]
         path = upstream_artifact(cfg, cfg.inputs.demos, "demonstrate", "demos.npz")
         if path is None:
-            log.info("no matching demonstrate run: collecting the demonstrations here")
-            demonstrate(cfg, out / "demos")
-            path = out / "demos" / "demos.npz"
-        demos = Demonstrations.load(path)
-        controller, metrics = train(cfg, demos, out)
+            log.info(
+                "no matching demonstrate run: every controller collects its own demonstrations"
+            )
+        trained, metrics = train(cfg, None if path is None else Demonstrations.load(path), out)
         run.set_tags({"tmaze.demos": str(path), **product_tags(cfg, "train")})
         run.log_metrics(metrics)
-        run.log_artifacts(out / "controller.pkl")
+        for r, t in enumerate(trained):
+            run.log_metrics({f"controller_{k}": v for k, v in t.metrics.items()}, step=r)
+            run.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
+        run.log_artifacts(out / "controllers.pkl")
         run.log_artifacts(out / "metrics.json")
-        run.log_controller(controller, "controller", demos.inputs[0])
         return metrics["nrmse_turn"]
 
 

@@ -65,3 +65,33 @@ def test_paper_stage_writes_tables_and_figures_reproducibly(tmp_path):
         "fig7_final_positions_B.png",
     ):
         assert imread(first / png).shape[0] > 100
+
+
+def test_stages_chained_through_mlflow_equal_the_paper_cell(tmp_path):
+    """demonstrate → train → evaluate, each finding its input in MLflow, reproduces the
+    paper stage's cell exactly (same streams), and a rerun reuses instead of recomputing."""
+    cell = ["env=A", "robot=sensors7", "evaluator.sensor_noise=0.05", *QUICK]
+    run_stage("demonstrate", tmp_path, *cell, name="demo")
+    run_stage("train", tmp_path, *cell, name="train")
+    evaluated = run_stage("evaluate", tmp_path, *cell, name="evaluate")
+    paper = run_stage("paper", tmp_path, *QUICK, "tracking=off", name="paper")
+    mine = json.loads((evaluated / "tables.json").read_text())["cells"][0]
+    cells = json.loads((paper / "tables.json").read_text())["cells"]
+    theirs = next(c for c in cells if (c["env"], c["sensors"], c["noise"]) == ("A", 7, 0.05))
+    assert mine == theirs
+
+    import mlflow
+
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
+    runs = mlflow.search_runs(search_all_experiments=True)
+    assert sorted(runs["tags.tmaze.stage"].dropna()) == ["demonstrate", "evaluate", "train"]
+    assert (runs["status"] == "FINISHED").all()
+    train_run = runs[runs["tags.tmaze.stage"] == "train"].iloc[0]
+    assert train_run["tags.tmaze.demos"].endswith("demos.npz")  # found the demonstrate run
+    model = mlflow.pyfunc.load_model(train_run["tags.tmaze.model_uri.controller_1"])
+    commands = model.predict(np.random.default_rng(0).random((25, 14)))
+    assert np.asarray(commands).shape == (25, 2) and np.isfinite(commands).all()
+
+    again = run_stage("evaluate", tmp_path, *cell, name="evaluate_again")
+    assert not (again / "tables.json").exists()  # reused, not recomputed
+    assert len(mlflow.search_runs(search_all_experiments=True)) == len(runs)

@@ -81,11 +81,18 @@ def train_one(
     return TrainedController(controller, demos, metrics)
 
 
-def train_controllers(cfg: DictConfig, progress: bool = True) -> list[TrainedController]:
-    """The ``protocol.reservoirs`` controllers of one (env, sensors) pair."""
+def train_controllers(
+    cfg: DictConfig, progress: bool = True, first_demos: Demonstrations | None = None
+) -> list[TrainedController]:
+    """The ``protocol.reservoirs`` controllers of one (env, sensors) pair.
+
+    ``first_demos`` (e.g. a demonstrate run's dataset, which uses reservoir 0's stream key)
+    trains controller 0; the others collect their own on their own streams.
+    """
     n = cfg.protocol.reservoirs
     desc = f"train env {cfg.env.name}, {cfg.robot.n_sensors} sensors"
-    return [train_one(cfg, r) for r in tqdm(range(n), desc=desc, disable=not progress, leave=False)]
+    bar = tqdm(range(n), desc=desc, disable=not progress, leave=False)
+    return [train_one(cfg, r, first_demos if r == 0 else None) for r in bar]
 
 
 def evaluate_controllers(

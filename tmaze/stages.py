@@ -25,7 +25,7 @@ from tmaze.protocol import (
     cell_summary,
     evaluate_controllers,
     train_controllers,
-    train_one,
+    training_key,
 )
 from tmaze.report import plot_episode, plot_final_positions, plot_trajectories, table_markdown
 from tmaze.sim.geometry import MazeGeometry
@@ -43,9 +43,10 @@ def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, 
     env = to_object(cfg.env, EnvConfig)
     robot = to_object(cfg.robot, RobotConfig)
     demo_cfg = to_object(cfg.demonstrator, DemonstratorConfig)
-    demos = collect_demonstrations(
-        env, robot, demo_cfg, cfg.seed, key=("demonstrate",), progress=progress
-    )
+    # reservoir 0's stream: the train stage fed with this dataset trains what the paper
+    # stage trains
+    key = training_key(env, robot, 0)
+    demos = collect_demonstrations(env, robot, demo_cfg, cfg.seed, key=key, progress=progress)
     geometry = MazeGeometry.from_config(env)
     summary = demos.summary(geometry)
     out.mkdir(parents=True, exist_ok=True)
@@ -83,31 +84,43 @@ def write_demo_figures(
     ]
 
 
-def save_controller(controller: Controller, path: Path) -> Path:
-    """Pickle a trained controller (reservoirpy nodes pickle with their weights)."""
-    path.write_bytes(pickle.dumps(controller))
+def save_controllers(controllers: list[Controller], path: Path) -> Path:
+    """Pickle trained controllers (reservoirpy nodes pickle with their weights)."""
+    path.write_bytes(pickle.dumps(list(controllers)))
     return path
 
 
-def load_controller_file(path: Path) -> Controller:
-    """Inverse of :func:`save_controller`; only load files this project wrote."""
-    return pickle.loads(Path(path).read_bytes())
+def load_controllers(path: Path) -> list[Controller]:
+    """Inverse of :func:`save_controllers` (a single pickled Controller is accepted too);
+    only load files this project wrote."""
+    loaded = pickle.loads(Path(path).read_bytes())
+    return loaded if isinstance(loaded, list) else [loaded]
 
 
-def train(cfg: DictConfig, demos: Demonstrations, out: Path) -> tuple[Controller, dict[str, float]]:
-    """Fit one controller (reservoir index 0 of the config's seed) on ``demos``; write
-    ``controller.pkl`` and ``metrics.json``.
+def train(
+    cfg: DictConfig, demos: Demonstrations | None, out: Path, progress: bool = True
+) -> tuple[list[TrainedController], dict[str, float]]:
+    """Train the ``protocol.reservoirs`` controllers of the config's (env, sensors) pair, the
+    first on ``demos`` (if given); write ``controllers.pkl`` and ``metrics.json``.
 
     Returns
     -------
-    controller, metrics
-        ``nrmse_turn``, ``nrmse_speed`` (training NRMSE per output) and ``n_samples``.
+    trained : list of TrainedController
+    metrics : dict
+        Mean over controllers of ``nrmse_turn``, ``nrmse_speed`` (training NRMSE per output).
     """
-    trained = train_one(cfg, reservoir=0, demos=demos)
+    trained = train_controllers(cfg, progress=progress, first_demos=demos)
+    metrics = {
+        key: float(np.mean([t.metrics[key] for t in trained]))
+        for key in ("nrmse_turn", "nrmse_speed")
+    }
     out.mkdir(parents=True, exist_ok=True)
-    save_controller(trained.controller, out / "controller.pkl")
-    (out / "metrics.json").write_text(json.dumps(trained.metrics, indent=2))
-    return trained.controller, trained.metrics
+    save_controllers([t.controller for t in trained], out / "controllers.pkl")
+    per_controller = [t.metrics for t in trained]
+    (out / "metrics.json").write_text(
+        json.dumps({"mean": metrics, "controllers": per_controller}, indent=2)
+    )
+    return trained, metrics
 
 
 def evaluate(
