@@ -7,6 +7,7 @@ maze. Coordinates are in distance units [d.u.]; the main corridor runs along +y.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -86,6 +87,11 @@ class MazeGeometry:
         arms = (x >= e.arm_left_end_x) & (x <= e.arm_right_end_x) & (y >= e.junction_y) & (y <= top)
         return corridor | arms
 
+    @cached_property
+    def columns(self) -> SegmentColumns:
+        """Per-segment constants as ``(S, 1)`` columns, for computations laid out ``(S, B)``."""
+        return SegmentColumns.of(self.starts, self.ends)
+
     def wall_distance(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance from points to the nearest wall, and the nearest wall point.
 
@@ -98,14 +104,25 @@ class MazeGeometry:
         distance : ndarray, shape (B,)  [d.u.]
         nearest : ndarray, shape (B, 2)  [d.u.]
         """
-        a, ab = self.starts, self.ends - self.starts  # (S, 2)
-        ap = xy[:, None, :] - a[None]  # (B, S, 2)
-        s = np.clip((ap * ab).sum(-1) / (ab * ab).sum(-1), 0.0, 1.0)  # (B, S)
-        foot = a[None] + s[..., None] * ab[None]
-        d = np.linalg.norm(xy[:, None, :] - foot, axis=-1)
-        k = d.argmin(axis=1)
-        rows = np.arange(xy.shape[0])
-        return d[rows, k], foot[rows, k]
+        # Laid out (segments, points) so that every ufunc loops over the long points axis.
+        c = self.columns
+        x, y = xy[:, 0], xy[:, 1]
+        apx, apy = x - c.ax, y - c.ay  # (S, B)
+        s = apx * c.ex
+        s += apy * c.ey
+        s /= c.ee
+        np.clip(s, 0.0, 1.0, out=s)
+        fx, fy = s * c.ex, s * c.ey
+        fx += c.ax
+        fy += c.ay  # foot of the perpendicular, clipped to the segment
+        apx = np.subtract(x, fx, out=apx)
+        apy = np.subtract(y, fy, out=apy)
+        apx *= apx
+        apy *= apy
+        apx += apy
+        d = np.sqrt(apx, out=apx)  # (S, B)
+        k, cols = first_argmin(d, c.index), np.arange(xy.shape[0])
+        return d[k, cols], np.column_stack([fx[k, cols], fy[k, cols]])
 
     def is_free(self, xy: np.ndarray, radius: float) -> np.ndarray:
         """Whether a disc of ``radius`` [d.u.] centred at each point fits in the maze, shape (B,)."""
@@ -113,15 +130,25 @@ class MazeGeometry:
 
     def crosses_wall(self, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         """Whether the straight move from ``p`` to ``q`` (each (B, 2)) crosses any wall, (B,)."""
-        a, e = self.starts, self.ends - self.starts
-        d = q - p  # (B, 2)
-        denom = d[:, None, 0] * e[None, :, 1] - d[:, None, 1] * e[None, :, 0]  # (B, S)
-        ap = a[None] - p[:, None]
+        c = self.columns
+        px, py = p[:, 0], p[:, 1]
+        dx, dy = q[:, 0] - px, q[:, 1] - py  # (B,)
+        denom = dx * c.ey
+        denom -= dy * c.ex  # (S, B)
+        apx, apy = c.ax - px, c.ay - py
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (ap[..., 0] * e[None, :, 1] - ap[..., 1] * e[None, :, 0]) / denom
-            s = (ap[..., 0] * d[:, None, 1] - ap[..., 1] * d[:, None, 0]) / denom
-        hit = (denom != 0) & (t >= 0) & (t <= 1) & (s >= 0) & (s <= 1)
-        return hit.any(axis=1)
+            t = apx * c.ey
+            t -= apy * c.ex
+            t /= denom
+            s = apx * dy
+            s -= apy * dx
+            s /= denom
+        # denom == 0 makes t and s infinite or NaN, which fail the range tests below anyway
+        hit = t >= 0
+        hit &= t <= 1
+        hit &= s >= 0
+        hit &= s <= 1
+        return hit.any(axis=0)
 
     def classify(self, xy: np.ndarray) -> np.ndarray:
         """Outcome of final positions: ``LEFT`` (0), ``RIGHT`` (1) or ``NEITHER`` (2).
@@ -151,3 +178,45 @@ class MazeGeometry:
         left_goal = xy[:, 0] <= e.arm_left_end_x + e.goal_depth
         right_goal = xy[:, 0] >= e.arm_right_end_x - e.goal_depth
         return np.where(side == LEFT, (arm == LEFT) & left_goal, (arm == RIGHT) & right_goal)
+
+
+@dataclass(frozen=True)
+class SegmentColumns:
+    """Wall segments as ``(S, 1)`` columns: start ``ax, ay``, direction ``ex, ey`` (end - start),
+    squared length ``ee``; ``index`` is ``arange(S)`` as a column."""
+
+    ax: np.ndarray
+    ay: np.ndarray
+    ex: np.ndarray
+    ey: np.ndarray
+    ee: np.ndarray
+    index: np.ndarray
+
+    @classmethod
+    def of(cls, starts: np.ndarray, ends: np.ndarray) -> SegmentColumns:
+        e = ends - starts
+        col = lambda v: np.ascontiguousarray(v, dtype=np.float64).reshape(-1, 1)  # noqa: E731
+        return cls(
+            ax=col(starts[:, 0]),
+            ay=col(starts[:, 1]),
+            ex=col(e[:, 0]),
+            ey=col(e[:, 1]),
+            ee=col((e * e).sum(-1)),
+            index=np.arange(len(starts)).reshape(-1, 1),
+        )
+
+
+def first_argmin(v: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``v.argmin(axis=0)`` of an (S, N) array, the same indices, faster.
+
+    numpy's argmin along a short axis costs tens of ns per column; a min-reduce over the
+    rows and one comparison are vectorised over N. Ties go to the lowest row, as argmin's.
+    ``index`` is ``arange(S)`` as a column.
+    """
+    n_rows = v.shape[0]
+    # branch-free: rows equal to the column minimum score n_rows - row, the others 0
+    k = n_rows - ((v == np.minimum.reduce(v, axis=0)) * (n_rows - index)).max(axis=0)
+    odd = k == n_rows  # only columns holding a NaN (argmin picks the first NaN)
+    if odd.any():
+        k[odd] = v[:, odd].argmin(axis=0)
+    return k

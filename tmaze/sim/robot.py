@@ -58,23 +58,28 @@ def move(
     """
     heading = poses[:, 2] + executed[:, 0]
     h = np.deg2rad(heading)
-    direction = np.stack([np.cos(h), np.sin(h)], axis=1)
+    direction = np.column_stack([np.cos(h), np.sin(h)])
     xy = poses[:, :2]
     target = xy + executed[:, 1:2] * direction
-    collided = ~geometry.is_free(target, robot.radius) | geometry.crosses_wall(xy, target)
+    # is_free(target) spelled out, to keep the nearest wall points for the turn below
+    distance, nearest = geometry.wall_distance(target)
+    free = geometry.inside(target) & (distance >= robot.radius)
+    collided = ~free | geometry.crosses_wall(xy, target)
+    if not collided.any():
+        heading = (heading + 180.0) % 360.0 - 180.0
+        return np.column_stack([target, heading]), collided
     new_xy = np.where(collided[:, None], xy, target)
-    if collided.any():
-        idx = np.flatnonzero(collided)
-        # back off against the attempted motion (a robot reversing into a wall moves forward)
-        backwards = np.where(executed[idx, 1] >= 0, 1.0, -1.0)[:, None]
-        back = xy[idx] - robot.collision_step_back * backwards * direction[idx]
-        back_ok = geometry.is_free(back, robot.radius) & ~geometry.crosses_wall(xy[idx], back)
-        new_xy[idx] = np.where(back_ok[:, None], back, xy[idx])
-        _, nearest = geometry.wall_distance(target[idx])
-        away = xy[idx] - nearest  # points from the wall into the free space
-        # turn towards the side the wall normal lies on (cross product's sign)
-        cross = direction[idx, 0] * away[:, 1] - direction[idx, 1] * away[:, 0]
-        turn = np.where(cross >= 0, 1.0, -1.0) * robot.collision_turn_deg
-        heading[idx] = heading[idx] + turn
+    idx = np.flatnonzero(collided)
+    xy_c, direction_c = xy[idx], direction[idx]
+    # back off against the attempted motion (a robot reversing into a wall moves forward)
+    backwards = np.where(executed[idx, 1] >= 0, 1.0, -1.0)[:, None]
+    back = xy_c - robot.collision_step_back * backwards * direction_c
+    back_ok = geometry.is_free(back, robot.radius) & ~geometry.crosses_wall(xy_c, back)
+    new_xy[idx] = np.where(back_ok[:, None], back, xy_c)
+    away = xy_c - nearest[idx]  # points from the wall into the free space
+    # turn towards the side the wall normal lies on (cross product's sign)
+    cross = direction_c[:, 0] * away[:, 1] - direction_c[:, 1] * away[:, 0]
+    turn = np.where(cross >= 0, 1.0, -1.0) * robot.collision_turn_deg
+    heading[idx] = heading[idx] + turn
     heading = (heading + 180.0) % 360.0 - 180.0
     return np.column_stack([new_xy, heading]), collided
