@@ -161,10 +161,24 @@ class _Engine:
         self.n_models = len(models)
         self.in_dim = next(b[2] for o in ops for b in o.blocks if b[0] == _X)
         self.delays = sorted({(s, d) for o in ops for s, d, _ in o.blocks if d > 0})
+        reservoirs = [[m.nodes[o.index] for m in models] for o in ops if o.kind == "reservoir"]
+        # Sparse layout when every reservoir has scipy-sparse W and Win (reservoirpy's
+        # default) and an elementwise activation: arrays are (groups, features, robots) and
+        # each reservoir does one sparse product per step over all groups.
+        self.sparse = bool(reservoirs) and all(
+            scipy.sparse.issparse(r.W)
+            and scipy.sparse.issparse(r.Win)
+            and r.activation is not act.softmax
+            for nodes in reservoirs
+            for r in nodes
+        )
         for op in ops:
             nodes = [m.nodes[op.index] for m in models]
             if op.kind == "reservoir":
-                self._stack_reservoir(op, nodes)
+                if self.sparse:
+                    self._stack_sparse_reservoir(op, nodes)
+                else:
+                    self._stack_reservoir(op, nodes)
             elif op.kind == "ridge" and (with_readout or op.index != self.out_index):
                 self._stack_ridge(op, nodes, names)
 
@@ -188,16 +202,35 @@ class _Engine:
         op.params["lr"] = None if np.all(lr == 1) else lr[:, None, :]
         op.params["oml"] = None if np.all(lr == 1) else (1 - lr)[:, None, :]
 
+    def _stack_sparse_reservoir(self, op: _Op, nodes: list[Reservoir]) -> None:
+        dt, n = self.dtype, op.dim
+        # Kept as CSR, in the nodes' own entry order: a row's sum then runs over the same
+        # terms in the same order as reservoirpy's ``W @ x`` (scipy's csr_matvec), so the
+        # states equal the reference path's exactly.
+        op.params["W"] = [scipy.sparse.csr_array(r.W, dtype=dt) for r in nodes]
+        op.params["Win"] = [scipy.sparse.csr_array(r.Win, dtype=dt) for r in nodes]
+        op.params["bias"] = np.stack(
+            [np.broadcast_to(_dense(r.bias, dt).reshape(-1), (n,)) for r in nodes]
+        )[:, :, None]
+        lr = np.stack([np.broadcast_to(_dense(r.lr, dt).reshape(-1), (n,)) for r in nodes])
+        op.params["lr"] = None if np.all(lr == 1) else lr[:, :, None]
+        op.params["oml"] = None if np.all(lr == 1) else (1 - lr)[:, :, None]
+
     def _stack_ridge(self, op: _Op, nodes: list[Ridge], names: Sequence[str]) -> None:
         dt = self.dtype
         for r, name in zip(nodes, names, strict=True):
             if r.Wout is None or r.bias is None or callable(r.Wout) or callable(r.bias):
                 raise ValueError(f"model {name}: readout {op.name} is not trained (no Wout)")
         wout = np.stack([_dense(r.Wout, dt).reshape(-1, op.dim) for r in nodes])
-        op.params["Wout"] = self._split(op, wout)
-        op.params["bias"] = np.stack(
-            [np.broadcast_to(_dense(r.bias, dt).reshape(-1), (op.dim,)) for r in nodes]
-        )[:, None, :]
+        bias = np.stack([np.broadcast_to(_dense(r.bias, dt).reshape(-1), (op.dim,)) for r in nodes])
+        if self.sparse:  # y.T = Wout.T @ x.T in the (features, robots) layout
+            op.params["Wout"] = [
+                np.ascontiguousarray(w.transpose(0, 2, 1)) for w in self._split(op, wout)
+            ]
+            op.params["bias"] = bias[:, :, None]
+        else:
+            op.params["Wout"] = self._split(op, wout)
+            op.params["bias"] = bias[:, None, :]
 
     # --- batched state -------------------------------------------------------------------
 
@@ -213,12 +246,32 @@ class _Engine:
                 return [take(p) for p in v]
             return v[groups]
 
-        return {o.index: {k: take(v) for k, v in o.params.items()} for o in self.ops}
+        def pick(v: object) -> object:
+            return [v[g] for g in groups] if isinstance(v, list) else take(v)
+
+        params = {}
+        for o in self.ops:
+            if o.kind == "reservoir" and self.sparse:
+                p = {k: pick(v) for k, v in o.params.items()}
+                p["W"], p["Win"] = _block_diag(p["W"]), _block_diag(p["Win"])
+                for k in ("bias", "lr", "oml"):  # (G, N, 1) -> (G * N, 1), rows of the stack
+                    p[k] = None if p[k] is None else p[k].reshape(-1, 1)
+                params[o.index] = p
+            else:
+                params[o.index] = {k: take(v) for k, v in o.params.items()}
+        return params
 
     def new_state(self, n_groups: int, n_rows: int) -> dict[object, np.ndarray]:
         """Zero reservoir workspaces (G, R, N + F_in) and delay rings (d, G, R, dim), x(0) = 0."""
         dims = {o.index: o.dim for o in self.ops}
         state: dict[object, np.ndarray] = {}
+        if self.sparse:  # states (G * N, R); delay rings (d, G, dim, R)
+            for o in self.ops:
+                if o.kind == "reservoir":
+                    state[o.index] = np.zeros((n_groups * o.dim, n_rows), self.dtype)
+            for s, d in self.delays:
+                state[(s, d)] = np.zeros((d, n_groups, dims[s], n_rows), self.dtype)
+            return state
         for o in self.ops:
             if o.kind == "reservoir":
                 # Preallocated so a step allocates nothing large: Z = [x(t), inputs], whose
@@ -242,7 +295,10 @@ class _Engine:
 
         ``x`` is (G, R, in_dim); ``t`` counts steps since reset (selects the ring slot).
         With ``upto`` set, stops before computing that op (used to collect readout features).
+        Outputs are (G, R, dim) arrays, or (G, dim, R) ones in the sparse layout.
         """
+        if self.sparse:
+            return self._step_sparse(params, state, t, x, upto)
         outs: dict[int, np.ndarray] = {}
 
         def block(src: int, d: int) -> np.ndarray:
@@ -287,6 +343,84 @@ class _Engine:
             for s, d in self.delays:
                 state[(s, d)][t % d] = outs[s]  # read again at step t + d
         return outs
+
+    def _step_sparse(
+        self,
+        params: dict[int, dict[str, object]],
+        state: dict[object, np.ndarray],
+        t: int,
+        x: np.ndarray,
+        upto: int | None,
+    ) -> dict[int, np.ndarray]:
+        """:meth:`step` in the (groups, features, robots) layout of sparse reservoirs.
+
+        Per reservoir, reservoirpy's own ``f(W @ x + Win @ u + bias)`` then the leak, with
+        ``W`` and ``Win`` block-diagonal over the groups, so each row sums the same terms in
+        the same order as one robot's ``Reservoir._step``.
+        """
+        outs: dict[int, np.ndarray] = {}
+        x = np.ascontiguousarray(x.transpose(0, 2, 1))  # (G, in_dim, R)
+        n_groups, _, n_rows = x.shape
+
+        def block(src: int, d: int) -> np.ndarray:
+            if src == _X:
+                return x
+            if d == 0:
+                return outs[src]
+            return state[(src, d)][t % d]
+
+        for op in self.ops:
+            if op.index == upto:
+                break
+            p = params[op.index]
+            ins = [block(s, d) for s, d, _ in op.blocks]
+            if op.kind == "input":
+                outs[op.index] = ins[0]
+            elif op.kind == "reservoir":
+                u = ins[0] if len(ins) == 1 else np.concatenate(ins, axis=1)  # reservoirpy order
+                prev = state[op.index]  # (G * N, R)
+                pre = p["W"] @ prev
+                pre += p["Win"] @ u.reshape(-1, n_rows)
+                pre += p["bias"]
+                if op.activation is act.tanh:
+                    np.tanh(pre, out=pre)
+                elif op.activation is not act.identity:
+                    pre = np.asarray(op.activation(pre), dtype=self.dtype)
+                if p["lr"] is not None:
+                    # reservoirpy: (1 - lr) * x + lr * f; same products, same (commutative) sum
+                    pre *= p["lr"]
+                    pre += p["oml"] * prev
+                state[op.index] = pre
+                outs[op.index] = pre.reshape(n_groups, op.dim, n_rows)
+            else:  # ridge: y.T = bias + Wout.T @ x.T
+                y = p["bias"] + np.matmul(p["Wout"][0], ins[0])
+                for u, w in zip(ins[1:], p["Wout"][1:], strict=True):
+                    y += np.matmul(w, u)
+                outs[op.index] = y
+        if upto is None:
+            for s, d in self.delays:
+                state[(s, d)][t % d] = outs[s]
+        return outs
+
+    def rows(self, v: np.ndarray) -> np.ndarray:
+        """An op output as (G, R, dim), whatever the layout (a view when possible)."""
+        return v.transpose(0, 2, 1) if self.sparse else v
+
+
+def _block_diag(mats: Sequence[scipy.sparse.csr_array]) -> scipy.sparse.csr_array:
+    """Block-diagonal CSR of ``mats`` keeping each row's entries in their stored order
+    (``scipy.sparse.block_diag`` goes through COO and may reorder them)."""
+    if len(mats) == 1:
+        return mats[0]
+    rows = [m.shape[0] for m in mats]
+    cols = np.cumsum([0] + [m.shape[1] for m in mats])
+    nnz = np.cumsum([0] + [m.nnz for m in mats])
+    indptr = np.concatenate(
+        [mats[0].indptr[:1]] + [m.indptr[1:] + o for m, o in zip(mats, nnz[:-1], strict=True)]
+    )
+    indices = np.concatenate([m.indices + c for m, c in zip(mats, cols[:-1], strict=True)])
+    data = np.concatenate([m.data for m in mats])
+    return scipy.sparse.csr_array((data, indices, indptr), shape=(sum(rows), int(cols[-1])))
 
 
 class BatchedPolicy:
@@ -376,7 +510,8 @@ class BatchedPolicy:
             raise RuntimeError("call reset(assignment) before step()")
         outs = self._engine.step(self._params, self._state, self._t, self._scatter(u))
         self._t += 1
-        y = outs[self._engine.out_index].reshape(-1, outs[self._engine.out_index].shape[-1])
+        y = self._engine.rows(outs[self._engine.out_index])
+        y = y.reshape(-1, y.shape[-1])
         if not self._identity:
             y = y[self._flat]
         return y.astype(np.float64) * self._gscale
@@ -470,9 +605,9 @@ def collect_states(
             if s == _X:
                 v = x_all[:, :, t]
             elif d == 0:
-                v = outs[s]
-            else:
-                v = state[(s, d)][t % d]  # not yet overwritten: the ring is written below
+                v = engine.rows(outs[s])
+            else:  # not yet overwritten: the ring is written below
+                v = engine.rows(state[(s, d)][t % d])
             feats[:, t, col : col + w] = v[0]
             col += w
         for s, d in engine.delays:
