@@ -1,0 +1,378 @@
+"""Closed-loop throughput: the reference path against the batched engine (issue 5).
+
+    python -m benchmarks.closed_loop            # full run, ~2-4 minutes on 2 cores
+    python -m benchmarks.closed_loop --quick    # smoke run, seconds
+
+In one process and on the same seeds it
+
+1. trains one paper cell's controllers once (10 reservoirs x 500 units, env A, 7 sensors, the
+   composed default ``paper`` config) and runs its 300 test episodes through the reference
+   path (per-episode reservoirpy ``Model.step``) and the batched engine (float64, then
+   float32); prints robot-steps per second, their ratio, and whether outcomes and commands
+   agree;
+2. times the full paper protocol (8 cells x 10 reservoirs: training plus 300 test episodes
+   each, both tables) by calling what ``pipelines/paper.py`` calls, with tracking off;
+3. measures batched throughput against batch size (robots) and reservoir size (units).
+
+Everything goes to ``benchmarks/results.json`` (with the machine: CPU count, numpy, BLAS) and
+``benchmarks/scaling.png``. BLAS runs on one thread, as the stages do: the work is spread
+over robots, not over BLAS threads.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy is imported anywhere
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_info, threadpool_limits  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent
+
+#: The paper cell benchmarked side by side (the stages' defaults: env A, 7 sensors, esn 500).
+CELL = ["env=A", "robot=sensors7", "tracking=off"]
+QUICK_CELL = [
+    *CELL,
+    "protocol.reservoirs=2",
+    "protocol.runs_per_reservoir=6",
+    "demonstrator.n_demos=8",
+    "model.nodes.reservoir.units=100",
+]
+QUICK_PROTOCOL = [
+    "tracking=off",
+    "protocol.reservoirs=2",
+    "protocol.runs_per_reservoir=4",
+    "demonstrator.n_demos=6",
+    "model.nodes.reservoir.units=60",
+]
+
+
+def machine_info() -> dict:
+    """What the figures were measured on."""
+    import reservoirpy
+    import scipy
+
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        load = list(os.getloadavg())
+    except OSError:
+        load = None
+    return {
+        "cpu_count": os.cpu_count(),
+        "cpu": cpu,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "reservoirpy": reservoirpy.__version__,
+        "blas": [
+            {k: v for k, v in lib.items() if k in ("internal_api", "version", "num_threads")}
+            | {"architecture": lib.get("architecture")}
+            for lib in threadpool_info()
+        ],
+        "load_average_at_start": load,
+    }
+
+
+def timed(fn: Callable[[], object], repeats: int) -> tuple[object, list[float]]:
+    """Run ``fn`` ``repeats`` times; its last result and every wall time [s]."""
+    times, result = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t0)
+    return result, times
+
+
+def robot_steps(results) -> int:
+    """Controller steps of an :class:`~tmaze.evaluate.EpisodeResults` (episodes x T)."""
+    return int(results.outputs.shape[0] * results.outputs.shape[1])
+
+
+def compare(a, b) -> dict:
+    """Outcome agreement and largest command / pose difference of two runs of the same
+    episodes (non-finite commands compare equal when both are the same non-finite)."""
+    both_nan = np.isnan(a.outputs) & np.isnan(b.outputs)
+    same = (a.outputs == b.outputs) | both_nan
+    diff = np.where(same, 0.0, np.abs(a.outputs - b.outputs))
+    return {
+        "outcomes_identical": bool(np.array_equal(a.outcome, b.outcome)),
+        "outcomes_differing": int((a.outcome != b.outcome).sum()),
+        "episodes": len(a.outcome),
+        "max_abs_command_diff": float(np.nanmax(diff)) if diff.size else 0.0,
+        "max_abs_pose_diff": float(np.abs(a.trajectory - b.trajectory).max()),
+        "success_a": float(a.success.mean()),
+        "success_b": float(b.success.mean()),
+    }
+
+
+def bench_cell(compose, repeats: int, quick: bool) -> dict:
+    """Section 1: one cell through both paths, float64 and float32."""
+    from tmaze.protocol import evaluate_controllers, train_controllers
+
+    cfg = compose(QUICK_CELL if quick else CELL)
+    t0 = time.perf_counter()
+    controllers = [t.controller for t in train_controllers(cfg, progress=False)]
+    train_s = time.perf_counter() - t0
+
+    def run(engine: str, dtype: str = "float64"):
+        cfg.evaluator.engine, cfg.evaluator.dtype = engine, dtype
+        return lambda: evaluate_controllers(cfg, controllers, progress=False)
+
+    ref, ref_t = timed(run("reference"), 1)
+    fast, fast_t = timed(run("batched"), repeats)
+    f32, f32_t = timed(run("batched", "float32"), repeats)
+    steps = robot_steps(fast)
+    rate = lambda ts: steps / min(ts)  # noqa: E731  best of the repeats: least disturbed
+    out = {
+        "config": {
+            "env": cfg.env.name,
+            "sensors": int(cfg.robot.n_sensors),
+            "units": int(cfg.model.nodes.reservoir.units),
+            "reservoirs": int(cfg.protocol.reservoirs),
+            "runs_per_reservoir": int(cfg.protocol.runs_per_reservoir),
+            "episodes": len(fast.outcome),
+            "steps_per_episode": int(fast.outputs.shape[1]),
+            "robot_steps": steps,
+        },
+        "train_s": train_s,
+        "reference": {"seconds": ref_t, "robot_steps_per_s": rate(ref_t)},
+        "batched_float64": {
+            "seconds": fast_t,
+            "robot_steps_per_s": rate(fast_t),
+            "median_robot_steps_per_s": steps / statistics.median(fast_t),
+        },
+        "batched_float32": {"seconds": f32_t, "robot_steps_per_s": rate(f32_t)},
+        "ratio_batched_over_reference": rate(fast_t) / rate(ref_t),
+        "ratio_float32_over_reference": rate(f32_t) / rate(ref_t),
+        "agreement_float64_vs_reference": compare(fast, ref),
+        "agreement_float32_vs_reference": compare(f32, ref),
+    }
+    return out, controllers, cfg
+
+
+def bench_protocol(overrides: list[str]) -> dict:
+    """Section 2: the full paper protocol, what ``pipelines/paper.py`` computes, timed."""
+    from hydra import compose
+
+    from tmaze.protocol import cell_summary, evaluate_controllers, train_controllers
+    from tmaze.stages import cell_configs
+
+    t0 = time.perf_counter()
+    cfg = compose(config_name="paper", overrides=overrides)
+    cfgs = cell_configs(cfg, overrides)
+    compose_s = time.perf_counter() - t0
+    trained, cells, train_s, eval_s, steps = {}, [], 0.0, 0.0, 0
+    for cell_cfg in cfgs:
+        pair = (cell_cfg.env.name, cell_cfg.robot.n_sensors)
+        t1 = time.perf_counter()
+        if pair not in trained:  # both noise levels test the same controllers
+            trained[pair] = train_controllers(cell_cfg, progress=False)
+        t2 = time.perf_counter()
+        res = evaluate_controllers(cell_cfg, [t.controller for t in trained[pair]], progress=False)
+        cells.append(cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res))
+        t3 = time.perf_counter()
+        train_s, eval_s, steps = train_s + t2 - t1, eval_s + t3 - t2, steps + robot_steps(res)
+    wall = time.perf_counter() - t0
+    return {
+        "overrides": overrides,
+        "cells": len(cells),
+        "reservoirs_per_pair": int(cfg.protocol.reservoirs),
+        "episodes_per_cell": int(cfg.protocol.reservoirs * cfg.protocol.runs_per_reservoir),
+        "wall_s": wall,
+        "compose_s": compose_s,
+        "train_s": train_s,
+        "evaluate_s": eval_s,
+        "evaluate_robot_steps": steps,
+        "evaluate_robot_steps_per_s": steps / eval_s,
+        "tables": [
+            {k: c[k] for k in ("env", "sensors", "noise", "left", "right", "paper_left")}
+            | {"paper_right": c["paper_right"]}
+            for c in cells
+        ],
+    }
+
+
+def bench_batch_sizes(controllers: list, cfg, sizes: list[int], repeats: int) -> list[dict]:
+    """Section 3: batched throughput against the number of robots stepped together (the
+    cell's controllers, ``robots / controllers`` runs each)."""
+    from tmaze.config import EnvConfig, RobotConfig, to_object
+    from tmaze.evaluate import evaluate_closed_loop
+
+    env, robot = to_object(cfg.env, EnvConfig), to_object(cfg.robot, RobotConfig)
+    rows = []
+    for b in sizes:
+        n_c = min(len(controllers), b)
+        runs = max(1, b // n_c)
+
+        def run(n_c: int = n_c, runs: int = runs):
+            return evaluate_closed_loop(
+                controllers[:n_c], env, robot, 0.01, runs, cfg.seed, progress=False
+            )
+
+        res, ts = timed(run, repeats)
+        steps = robot_steps(res)
+        rows.append(
+            {
+                "robots": n_c * runs,
+                "controllers": n_c,
+                "seconds": ts,
+                "robot_steps_per_s": steps / min(ts),
+                "us_per_robot_step": 1e6 * min(ts) / steps,
+            }
+        )
+        print(f"  batch {n_c * runs:5d} robots: {rows[-1]['robot_steps_per_s']:10.0f} steps/s")
+    return rows
+
+
+def bench_units(compose, units: list[int], repeats: int, quick: bool) -> list[dict]:
+    """Section 4: batched throughput of a cell (controllers x runs) against reservoir size."""
+    from tmaze.protocol import evaluate_controllers, train_controllers
+
+    rows = []
+    for n in units:
+        cfg = compose([*(QUICK_CELL if quick else CELL), f"model.nodes.reservoir.units={n}"])
+        controllers = [t.controller for t in train_controllers(cfg, progress=False)]
+        row = {"units": n}
+        for dtype in ("float64", "float32"):
+            cfg.evaluator.dtype = dtype
+            res, ts = timed(
+                lambda cfg=cfg, controllers=controllers: evaluate_controllers(
+                    cfg, controllers, progress=False
+                ),
+                repeats,
+            )
+            row[f"{dtype}_robot_steps_per_s"] = robot_steps(res) / min(ts)
+            row[f"{dtype}_seconds"] = ts
+        rows.append(row)
+        print(
+            f"  {n:5d} units: float64 {row['float64_robot_steps_per_s']:10.0f} steps/s, "
+            f"float32 {row['float32_robot_steps_per_s']:10.0f} steps/s"
+        )
+    return rows
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    sizes = results["batch_size_scaling"]
+    a.loglog(
+        [r["robots"] for r in sizes],
+        [r["robot_steps_per_s"] for r in sizes],
+        "o-",
+        label="batched float64",
+    )
+    ref = results["cell"]["reference"]["robot_steps_per_s"]
+    a.axhline(ref, color="grey", ls="--", label="reference (per episode)")
+    a.set(xlabel="robots stepped together", ylabel="robot-steps / s", title="batch size")
+    a.legend()
+    units = results["reservoir_size_scaling"]
+    for dtype in ("float64", "float32"):
+        b.loglog(
+            [r["units"] for r in units],
+            [r[f"{dtype}_robot_steps_per_s"] for r in units],
+            "o-",
+            label=f"batched {dtype}",
+        )
+    cell = results["cell"]["config"]
+    b.set(
+        xlabel="reservoir units",
+        ylabel="robot-steps / s",
+        title=f"reservoir size ({cell['reservoirs']} x {cell['runs_per_reservoir']} robots)",
+    )
+    b.legend()
+    fig.suptitle(f"closed loop, env {cell['env']}, {cell['sensors']} sensors, 1 BLAS thread")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="tiny smoke run (seconds)")
+    parser.add_argument("--repeats", type=int, default=None, help="timed runs of each batched case")
+    parser.add_argument("--output", type=Path, default=HERE / "results.json")
+    parser.add_argument("--plot", type=Path, default=HERE / "scaling.png")
+    parser.add_argument("--skip-protocol", action="store_true", help="leave out the full protocol")
+    args = parser.parse_args(argv)
+    repeats = args.repeats or (1 if args.quick else 3)
+    sizes = [1, 10, 30] if args.quick else [1, 10, 30, 100, 300, 1000]
+    units = [50, 100] if args.quick else [100, 200, 500, 1000, 2000]
+
+    threadpool_limits(1)
+    from hydra import compose, initialize_config_dir
+
+    from tmaze.config import register_configs
+
+    register_configs()
+    results: dict = {
+        "command": "python -m benchmarks.closed_loop" + (" --quick" if args.quick else "")
+    }
+    results["machine"] = machine_info()
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cell_compose = lambda o: compose(config_name="paper", overrides=o)  # noqa: E731
+        print("cell: reference vs batched, same seeds")
+        cell, controllers, cell_cfg = bench_cell(cell_compose, repeats, args.quick)
+        results["cell"] = cell
+        c = cell["config"]
+        print(
+            f"  {c['reservoirs']} reservoirs x {c['runs_per_reservoir']} runs, {c['units']} units,"
+            f" env {c['env']}, {c['sensors']} sensors: {c['robot_steps']} robot-steps"
+        )
+        for key, name in (
+            ("reference", "reference (Model.step)"),
+            ("batched_float64", "batched float64"),
+            ("batched_float32", "batched float32"),
+        ):
+            print(f"  {name:24s} {cell[key]['robot_steps_per_s']:10.0f} robot-steps/s")
+        print(f"  ratio batched/reference  {cell['ratio_batched_over_reference']:10.1f} x")
+        for key, name in (("float64", "float64"), ("float32", "float32")):
+            ag = cell[f"agreement_{key}_vs_reference"]
+            print(
+                f"  {name} vs reference: outcomes identical {ag['outcomes_identical']}"
+                f" ({ag['outcomes_differing']} of {ag['episodes']} differ),"
+                f" max |d command| {ag['max_abs_command_diff']:.3g}"
+            )
+        if not args.skip_protocol:
+            print("full paper protocol (8 cells, tracking off)")
+            proto = results["protocol"] = bench_protocol(
+                QUICK_PROTOCOL if args.quick else ["tracking=off"]
+            )
+            print(
+                f"  wall {proto['wall_s']:.1f} s after imports (train {proto['train_s']:.1f} s,"
+                f" evaluate {proto['evaluate_s']:.1f} s, compose {proto['compose_s']:.1f} s)"
+            )
+        print("batch size scaling (batched float64)")
+        results["batch_size_scaling"] = bench_batch_sizes(controllers, cell_cfg, sizes, repeats)
+        print("reservoir size scaling")
+        results["reservoir_size_scaling"] = bench_units(cell_compose, units, repeats, args.quick)
+    args.output.write_text(json.dumps(results, indent=2) + "\n")
+    plot(results, args.plot)
+    print(f"wrote {args.output} and {args.plot}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

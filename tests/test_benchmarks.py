@@ -1,0 +1,62 @@
+"""The benchmark runs end to end and writes its figures (no timing assertions: the numbers
+depend on the machine and its load)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_quick_benchmark_writes_results_and_plot(tmp_path: Path) -> None:
+    out, png = tmp_path / "results.json", tmp_path / "scaling.png"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "benchmarks.closed_loop",
+            "--quick",
+            "--output",
+            str(out),
+            "--plot",
+            str(png),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "ratio batched/reference" in proc.stdout
+    results = json.loads(out.read_text())
+    assert {
+        "command",
+        "machine",
+        "cell",
+        "protocol",
+        "batch_size_scaling",
+        "reservoir_size_scaling",
+    } <= results.keys()
+    assert {"cpu_count", "numpy", "blas"} <= results["machine"].keys()
+    cell = results["cell"]
+    for key in ("reference", "batched_float64", "batched_float32"):
+        assert cell[key]["robot_steps_per_s"] > 0
+    assert cell["ratio_batched_over_reference"] > 0
+    agreement = cell["agreement_float64_vs_reference"]
+    assert agreement["outcomes_identical"] and agreement["max_abs_command_diff"] < 1e-9
+    assert {"outcomes_identical", "max_abs_command_diff"} <= cell[
+        "agreement_float32_vs_reference"
+    ].keys()
+    proto = results["protocol"]
+    assert proto["cells"] == 8 and proto["wall_s"] > 0 and len(proto["tables"]) == 8
+    assert [r["robots"] for r in results["batch_size_scaling"]] == [1, 10, 30]
+    assert all(r["robot_steps_per_s"] > 0 for r in results["batch_size_scaling"])
+    assert [r["units"] for r in results["reservoir_size_scaling"]] == [50, 100]
+    assert png.stat().st_size > 0
