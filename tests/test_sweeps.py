@@ -146,7 +146,7 @@ def test_failing_job_is_failed_others_finished_with_models(tmp_path: Path) -> No
 
     # The finished job's controller is a loadable pyfunc model driving (T, 2) commands.
     mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
-    model = mlflow.pyfunc.load_model(good.data.tags["tmaze.model_uri.controller"])
+    model = mlflow.pyfunc.load_model(good.data.tags["tmaze.model_uri.controller_0"])
     u = np.random.default_rng(0).random((30, 14))  # 7 sensors: 14 inputs
     out = model.predict(u)
     assert out.shape == (30, 2)
