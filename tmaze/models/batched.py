@@ -223,11 +223,11 @@ class _Engine:
                 raise ValueError(f"model {name}: readout {op.name} is not trained (no Wout)")
         wout = np.stack([_dense(r.Wout, dt).reshape(-1, op.dim) for r in nodes])
         bias = np.stack([np.broadcast_to(_dense(r.bias, dt).reshape(-1), (op.dim,)) for r in nodes])
-        if self.sparse:  # y.T = Wout.T @ x.T in the (features, robots) layout
-            op.params["Wout"] = [
-                np.ascontiguousarray(w.transpose(0, 2, 1)) for w in self._split(op, wout)
-            ]
-            op.params["bias"] = bias[:, :, None]
+        if self.sparse:
+            # whole (F, out) matrices, applied to each robot's concatenated features by a
+            # stacked vector-matrix matmul: the same BLAS call as reservoirpy's x @ Wout
+            op.params["Wout"] = np.ascontiguousarray(wout)[:, None]  # (C, 1, F, out)
+            op.params["bias"] = bias[:, None, :]
         else:
             op.params["Wout"] = self._split(op, wout)
             op.params["bias"] = bias[:, None, :]
@@ -392,11 +392,14 @@ class _Engine:
                     pre += p["oml"] * prev
                 state[op.index] = pre
                 outs[op.index] = pre.reshape(n_groups, op.dim, n_rows)
-            else:  # ridge: y.T = bias + Wout.T @ x.T
-                y = p["bias"] + np.matmul(p["Wout"][0], ins[0])
-                for u, w in zip(ins[1:], p["Wout"][1:], strict=True):
-                    y += np.matmul(w, u)
-                outs[op.index] = y
+            else:  # ridge: reservoirpy's concatenate(inputs) @ Wout + bias, robot by robot
+                # (G, R, F), C-ordered: BLAS sums a strided vector in another order
+                feats = np.ascontiguousarray(
+                    np.concatenate([u.transpose(0, 2, 1) for u in ins], axis=2)
+                )
+                y = np.matmul(feats[:, :, None, :], p["Wout"])[:, :, 0]
+                y += p["bias"]
+                outs[op.index] = y.transpose(0, 2, 1)  # (G, out, R)
         if upto is None:
             for s, d in self.delays:
                 state[(s, d)][t % d] = outs[s]
