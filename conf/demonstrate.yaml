@@ -14,6 +14,7 @@ defaults:
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
+  - override hydra/callbacks: mlflow
   - _self_
 
 stage: demonstrate

@@ -16,7 +16,7 @@ import pytest
 
 pytestmark = pytest.mark.slow
 
-QUICK = ("debug=quick", "hydra/callbacks=mlflow")
+QUICK = ("debug=quick",)
 
 
 def run_stage(
