@@ -15,8 +15,13 @@ Anything else makes :func:`compile_batched` return ``None`` so callers use the r
 path (``Controller.step`` per robot).
 
 The update is the same arithmetic as reservoirpy's ``Model._step`` (same input concatenation
-order: model input, then undelayed parents, then delayed edges), so results agree to
-rounding (~1e-12 over an episode) in float64.  A dense matmul propagates a NaN/inf state
+order: model input, then undelayed parents, then delayed edges).  When every reservoir has
+scipy-sparse ``W`` and ``Win`` (reservoirpy's default) the engine works in a (groups,
+features, robots) layout: one block-diagonal CSR product per reservoir and step sums each
+row's terms in reservoirpy's order, and the readout is the same per-robot ``x @ Wout`` BLAS
+call, so float64 results equal the reference path bit for bit.  Otherwise (dense weights)
+the update is one stacked GEMM per reservoir and results agree to rounding (~1e-12 over an
+episode).  A dense matmul propagates a NaN/inf state
 entry through zero weights where a sparse one does not; non-finite runs are failures either
 way.
 """
