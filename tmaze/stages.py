@@ -211,24 +211,35 @@ def plot_episode_of(
 
 
 def cell_configs(cfg: DictConfig, overrides: list[str]) -> list[DictConfig]:
-    """One composed config per (env, sensors, noise) of ``cfg.protocol``.
+    """One composed config per (env, sensors, noise) cell.
 
-    Each is the stage's primary config composed with the user's ``overrides`` (so e.g. a
-    model or demonstrator change applies to every cell) and the cell's env, robot and
-    ``evaluator.sensor_noise``. Needs an initialised Hydra (inside a stage, or a test's
-    ``initialize_config_dir``).
+    The cells are ``protocol.envs × protocol.sensors × protocol.noises``, except that an
+    explicit ``env=…``, ``robot=…`` / ``robot.n_sensors=…`` or ``evaluator.sensor_noise=…``
+    override pins that axis to the chosen value — so ``-m env=A,B robot=sensors3,sensors7``
+    sweeps run one cell per job. Each cell is the stage's primary config composed with the
+    user's other overrides (a model, demonstrator or ``env.*`` change applies to every cell).
+    Needs an initialised Hydra (inside a stage, or a test's ``initialize_config_dir``).
     """
     from hydra import compose
 
-    cell_keys = ("env", "robot", "evaluator.sensor_noise", "hydra")
-    kept = [o for o in overrides if not o.lstrip("+~").split("=")[0].startswith(cell_keys)]
+    def key(override: str) -> str:
+        return override.lstrip("+~").split("=")[0]
+
+    chosen = {key(o) for o in overrides}
+    envs = [cfg.env.name] if "env" in chosen else list(cfg.protocol.envs)
+    pinned_robot = chosen & {"robot", "robot.n_sensors"}
+    sensors = [cfg.robot.n_sensors] if pinned_robot else list(cfg.protocol.sensors)
+    pinned_noise = "evaluator.sensor_noise" in chosen
+    noises = [cfg.evaluator.sensor_noise] if pinned_noise else list(cfg.protocol.noises)
+    cell_axes = {"env", "robot", "evaluator.sensor_noise"}
+    kept = [o for o in overrides if key(o) not in cell_axes and not key(o).startswith("hydra")]
     configs = []
-    for env_name in cfg.protocol.envs:
-        for n in cfg.protocol.sensors:
+    for env_name in envs:
+        for n in sensors:
             robot = [f"robot=sensors{n}"]
             if not (CONF_DIR / "robot" / f"sensors{n}.yaml").exists():
                 robot = ["robot=sensors7", f"robot.n_sensors={n}"]
-            for noise in cfg.protocol.noises:
+            for noise in noises:
                 cell = [*kept, f"env={env_name}", *robot, f"evaluator.sensor_noise={noise}"]
                 composed = compose(config_name=str(cfg.stage), overrides=cell)
                 validate(composed)

@@ -1,0 +1,38 @@
+"""Stage plumbing: which cells a paper run covers for a given command line."""
+
+from __future__ import annotations
+
+import pytest
+from hydra import initialize_config_dir
+
+from tests.conftest import CONF_DIR, compose_config
+from tmaze.stages import cell_configs
+
+
+def cells_for(overrides: list[str]) -> list[tuple]:
+    cfg = compose_config("paper", overrides)
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        configs = cell_configs(cfg, overrides)
+    return [(c.env.name, c.robot.n_sensors, c.evaluator.sensor_noise, c) for c in configs]
+
+
+def test_defaults_cover_the_papers_eight_cells():
+    cells = cells_for([])
+    assert [c[:3] for c in cells] == [
+        (e, n, s) for e in ("A", "B") for n in (3, 7) for s in (0.01, 0.05)
+    ]
+    assert cells[-1][3].env.horizon == 46  # env B's own horizon, not A's
+
+
+def test_explicit_axes_pin_the_cells_and_other_overrides_apply_to_all():
+    cells = cells_for(["env=B", "robot=sensors3", "env.corridor_scale=3.0", "model=leaky_esn"])
+    assert [c[:3] for c in cells] == [("B", 3, 0.01), ("B", 3, 0.05)]
+    assert all(c[3].env.corridor_scale == 3.0 for c in cells)
+    assert all(c[3].model.name == "leaky_esn" for c in cells)
+
+
+@pytest.mark.parametrize("n", [5])
+def test_a_sensor_count_without_its_own_file(n):
+    cells = cells_for(["protocol.sensors=[5]", "protocol.envs=[A]", "protocol.noises=[0.01]"])
+    assert [c[:3] for c in cells] == [("A", n, 0.01)]
+    assert cells[0][3].robot.n_sensors == n
