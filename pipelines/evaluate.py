@@ -9,41 +9,37 @@ demonstrator, model and trainer, or trains the ``protocol.reservoirs`` controlle
 """
 
 import logging
+from pathlib import Path
 
 from omegaconf import DictConfig
 
-from tmaze import tracking
-from tmaze.app import output_dir, stage_main
+from tmaze.app import stage_main
 from tmaze.protocol import cell_metrics, train_controllers
 from tmaze.stages import evaluate, load_controllers, upstream_artifact
+from tmaze.tracking import StageRun
 
 log = logging.getLogger(__name__)
 
 
-@stage_main("evaluate")
-def main(cfg: DictConfig) -> float:
-    out = output_dir()
-    tracking.configure(cfg.tracking)
-    with tracking.stage_run(cfg, "evaluate", out) as run:
-        if run.reused:
-            return run.metrics()["overall"]
-        path = upstream_artifact(cfg, cfg.inputs.controllers, "train", "controllers.pkl")
-        if path is not None:
-            controllers = load_controllers(path)
-            run.set_tags({"tmaze.controllers": str(path)})
-        else:
-            log.info("no matching train run: training the controllers here")
-            trained = train_controllers(cfg)
-            controllers = [t.controller for t in trained]
-            for r, t in enumerate(trained):
-                run.log_metrics({f"train_{k}": v for k, v in t.metrics.items()}, step=r)
-                run.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
-        cell, _ = evaluate(cfg, controllers, out)
-        run.log_metrics(cell_metrics(cell))
-        run.log_table([cell], "tables/success.json")
-        for name in ("tables.json", "episodes.npz", "episode.png", "final_positions.png"):
-            run.log_artifacts(out / name)
-        return cell["overall"]
+@stage_main("evaluate", objective="overall")
+def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
+    path = upstream_artifact(cfg, cfg.inputs.controllers, "train", "controllers.pkl")
+    if path is not None:
+        controllers = load_controllers(path)
+        run.set_tags({"tmaze.controllers": str(path)})
+    else:
+        log.info("no matching train run: training the controllers here")
+        trained = train_controllers(cfg)
+        controllers = [t.controller for t in trained]
+        for r, t in enumerate(trained):
+            run.log_metrics({f"train_{k}": v for k, v in t.metrics.items()}, step=r)
+            run.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
+    cell, _ = evaluate(cfg, controllers, out)
+    run.log_metrics(cell_metrics(cell))
+    run.log_table([cell], "tables/success.json")
+    for name in ("tables.json", "episodes.npz", "episode.png", "final_positions.png"):
+        run.log_artifacts(out / name)
+    return cell["overall"]
 
 
 if __name__ == "__main__":

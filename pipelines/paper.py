@@ -5,44 +5,40 @@ python -m pipelines.paper experiment=best     # our improved training, same test
 python -m pipelines.paper protocol.reservoirs=3 protocol.runs_per_reservoir=10  # quick
 """
 
+from pathlib import Path
+
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from tmaze import tracking
-from tmaze.app import output_dir, stage_main
+from tmaze.app import stage_main
 from tmaze.protocol import cell_metrics
 from tmaze.stages import cell_name, mean_success, run_protocol
+from tmaze.tracking import StageRun
 
 
-@stage_main("paper")
-def main(cfg: DictConfig) -> float:
-    out = output_dir()
-    tracking.configure(cfg.tracking)
-    with tracking.stage_run(cfg, "paper", out) as run:
-        if run.reused:
-            return run.metrics()["mean_success"]
+@stage_main("paper", objective="mean_success")
+def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
+    def log_cell(cell: dict, trained: list, fresh: bool) -> None:
+        params = {"env": cell["env"], "sensors": cell["sensors"], "noise": cell["noise"]}
+        with run.nested(cell_name(cell), params) as child:
+            child.log_metrics(cell_metrics(cell))
+            for r, t in enumerate(trained):
+                child.log_metrics({f"train_{k}": v for k, v in t.metrics.items()}, step=r)
+                if fresh:  # each controller is logged once, with the cell that trained it
+                    child.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
 
-        def log_cell(cell: dict, trained: list, fresh: bool) -> None:
-            params = {"env": cell["env"], "sensors": cell["sensors"], "noise": cell["noise"]}
-            with run.nested(cell_name(cell), params) as child:
-                child.log_metrics(cell_metrics(cell))
-                for r, t in enumerate(trained):
-                    child.log_metrics({f"train_{k}": v for k, v in t.metrics.items()}, step=r)
-                    if fresh:  # each controller is logged once, with the cell that trained it
-                        child.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
-
-        cells = run_protocol(cfg, list(HydraConfig.get().overrides.task), out, log_cell)
-        run.log_artifacts(out, artifact_path="outputs")
-        run.log_metrics({"mean_success": mean_success(cells)})
-        run.log_metrics(
-            {
-                f"{cell_name(c)}.{k}".replace(" ", "_"): v
-                for c in cells
-                for k, v in cell_metrics(c).items()
-            }
-        )
-        run.log_table(cells, "tables/success.json")
-        return mean_success(cells)
+    cells = run_protocol(cfg, list(HydraConfig.get().overrides.task), out, log_cell)
+    run.log_artifacts(out, artifact_path="outputs")
+    run.log_metrics({"mean_success": mean_success(cells)})
+    run.log_metrics(
+        {
+            f"{cell_name(c)}.{k}".replace(" ", "_"): v
+            for c in cells
+            for k, v in cell_metrics(c).items()
+        }
+    )
+    run.log_table(cells, "tables/success.json")
+    return mean_success(cells)
 
 
 if __name__ == "__main__":

@@ -9,38 +9,32 @@ the paper stage uses, so the controllers equal the paper stage's.
 """
 
 import logging
+from pathlib import Path
 
 from omegaconf import DictConfig
 
-from tmaze import tracking
-from tmaze.app import output_dir, stage_main
+from tmaze.app import stage_main
 from tmaze.demonstrator import Demonstrations
 from tmaze.stages import product_tags, train, upstream_artifact
+from tmaze.tracking import StageRun
 
 log = logging.getLogger(__name__)
 
 
-@stage_main("train")
-def main(cfg: DictConfig) -> float:
-    out = output_dir()
-    tracking.configure(cfg.tracking)
-    with tracking.stage_run(cfg, "train", out) as run:
-        if run.reused:
-            return run.metrics()["nrmse_turn"]
-        path = upstream_artifact(cfg, cfg.inputs.demos, "demonstrate", "demos.npz")
-        if path is None:
-            log.info(
-                "no matching demonstrate run: every controller collects its own demonstrations"
-            )
-        trained, metrics = train(cfg, None if path is None else Demonstrations.load(path), out)
-        run.set_tags({"tmaze.demos": str(path), **product_tags(cfg, "train")})
-        run.log_metrics(metrics)
-        for r, t in enumerate(trained):
-            run.log_metrics({f"controller_{k}": v for k, v in t.metrics.items()}, step=r)
-            run.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
-        run.log_artifacts(out / "controllers.pkl")
-        run.log_artifacts(out / "metrics.json")
-        return metrics["nrmse_turn"]
+@stage_main("train", objective="nrmse_turn")
+def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
+    path = upstream_artifact(cfg, cfg.inputs.demos, "demonstrate", "demos.npz")
+    if path is None:
+        log.info("no matching demonstrate run: every controller collects its own demonstrations")
+    trained, metrics = train(cfg, None if path is None else Demonstrations.load(path), out)
+    run.set_tags({"tmaze.demos": str(path), **product_tags(cfg, "train")})
+    run.log_metrics(metrics)
+    for r, t in enumerate(trained):
+        run.log_metrics({f"controller_{k}": v for k, v in t.metrics.items()}, step=r)
+        run.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
+    run.log_artifacts(out / "controllers.pkl")
+    run.log_artifacts(out / "metrics.json")
+    return metrics["nrmse_turn"]
 
 
 if __name__ == "__main__":

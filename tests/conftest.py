@@ -19,27 +19,10 @@ CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 
 def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) -> DictConfig:
-    """Compose ``conf/<stage>.yaml`` with Hydra overrides, as the stage's ``main`` would.
+    """Compose ``conf/<stage>.yaml`` with Hydra overrides (:func:`tmaze.app.compose_config`)."""
+    from tmaze.app import compose_config as compose
 
-    Parameters
-    ----------
-    stage : str
-        Primary config name (``demonstrate``, ``train``, ``evaluate``, ``paper``).
-    overrides : sequence of str
-        e.g. ``["env=B", "robot=sensors3"]``.
-
-    Returns
-    -------
-    DictConfig
-        Without the ``hydra`` node.
-    """
-    from hydra import compose, initialize_config_dir
-
-    from tmaze.config import register_configs
-
-    register_configs()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        return compose(stage, overrides=list(overrides))
+    return compose(stage, overrides)
 
 
 def load_env(name: str) -> EnvConfig:

@@ -9,7 +9,6 @@ import time).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import gymnasium
@@ -21,9 +20,6 @@ from tmaze.sim.batch import BatchSim
 from tmaze.sim.geometry import OUTCOME_NAMES
 
 ENV_ID = "tmaze/TMaze-v0"
-
-# conf/ sits beside the package: tmaze/sim/gym_env.py -> <project>/conf
-_CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
 
 def load_configs(
@@ -47,20 +43,10 @@ def load_configs(
     EnvConfig, RobotConfig
         Validated.
     """
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
+    from tmaze.app import compose_config
+    from tmaze.config import to_object
 
-    from tmaze.config import register_configs, to_object
-
-    register_configs()
-    args = [f"env={env_name}", f"robot={robot_name}", *overrides]
-    if GlobalHydra.instance().is_initialized():
-        # inside a running Hydra app (or an outer initialize): its config search path is
-        # already set up and a second initialize would raise
-        cfg = compose("demonstrate", overrides=args)
-    else:
-        with initialize_config_dir(config_dir=str(_CONF_DIR), version_base="1.3"):
-            cfg = compose("demonstrate", overrides=args)
+    cfg = compose_config("demonstrate", [f"env={env_name}", f"robot={robot_name}", *overrides])
     env = to_object(cfg.env, EnvConfig)
     robot = to_object(cfg.robot, RobotConfig)
     env.validate("env")
