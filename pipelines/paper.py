@@ -24,8 +24,10 @@ def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
             child.log_metrics(cell_metrics(cell))
             for r, t in enumerate(trained):
                 child.log_metrics({f"train_{k}": v for k, v in t.metrics.items()}, step=r)
-                if fresh:  # each controller is logged once, with the cell that trained it
-                    child.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
+        if fresh:  # each controller once, on the stage run, by the cell pair that trained it
+            for r, t in enumerate(trained):
+                name = f"controller_{cell['env']}{cell['sensors']}_{r}"
+                run.log_controller(t.controller, name, t.demos.inputs[0])
 
     cells = run_protocol(cfg, list(HydraConfig.get().overrides.task), out, log_cell)
     run.log_artifacts(out, artifact_path="outputs")
