@@ -8,13 +8,23 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: paper best test test-slow lint benchmark clean
+RAY_VENV ?= .venv-ray
+RAY_STAMP := $(RAY_VENV)/.installed
+
+.PHONY: paper best test test-slow test-ray lint benchmark clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
+
+# Ray's launcher pins cloudpickle<3 and ray itself is ~250 MB: a venv of its own
+$(RAY_STAMP): pyproject.toml
+	$(PYTHON) -m venv $(RAY_VENV)
+	$(RAY_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(RAY_VENV)/bin/python -m pip install --quiet -e ".[test,ray]"
+	touch $(RAY_STAMP)
 
 paper: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m pipelines.paper $(ARGS)
@@ -28,6 +38,10 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m pytest -m slow $(ARGS)
 
+test-ray: $(STAMP) $(RAY_STAMP)
+	TMAZE_RAY_PYTHON=$(abspath $(RAY_VENV))/bin/python OMP_NUM_THREADS=1 \
+		$(PY) -m pytest -m slow tests/test_sweeps.py -k ray $(ARGS)
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
 
@@ -35,4 +49,4 @@ benchmark: $(STAMP)
 	$(PY) -m benchmarks.closed_loop $(ARGS)
 
 clean:
-	rm -rf $(VENV) outputs multirun
+	rm -rf $(VENV) $(RAY_VENV) outputs multirun

@@ -971,21 +971,29 @@ def _log_controller_model(run_id: str, controller: Any, name: str, input_example
     u = np.asarray(input_example, dtype=np.float64)
     y = np.asarray(controller.run(u), dtype=np.float64)
     signature = infer_signature(u, y)
-    with tempfile.TemporaryDirectory(prefix="tmaze-controller-") as tmp:
-        pkl = Path(tmp) / "controller.pkl"
-        with open(pkl, "wb") as handle:
-            cloudpickle.dump(controller, handle)
-        info = Model.log(
-            artifact_path=None,
-            name=name,
-            flavor=mlflow.pyfunc,
-            run_id=run_id,
-            python_model=sys.modules[__name__].ControllerPyfunc(),
-            artifacts={"controller": str(pkl)},
-            signature=signature,
-            input_example=u,
-            pip_requirements=_pip_requirements(),
-        )
+    # MLflow warns about cloudpickled python_model objects and announces the example check at
+    # every call; forty controllers a paper run would bury the progress bars
+    quiet = logging.getLogger("mlflow.pyfunc")
+    previous = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        with tempfile.TemporaryDirectory(prefix="tmaze-controller-") as tmp:
+            pkl = Path(tmp) / "controller.pkl"
+            with open(pkl, "wb") as handle:
+                cloudpickle.dump(controller, handle)
+            info = Model.log(
+                artifact_path=None,
+                name=name,
+                flavor=mlflow.pyfunc,
+                run_id=run_id,
+                python_model=sys.modules[__name__].ControllerPyfunc(),
+                artifacts={"controller": str(pkl)},
+                signature=signature,
+                input_example=u,
+                pip_requirements=_pip_requirements(),
+            )
+    finally:
+        quiet.setLevel(previous)
     return info.model_uri
 
 
