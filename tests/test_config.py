@@ -101,3 +101,28 @@ def test_bad_override_exits_nonzero_and_writes_nothing(tmp_path: Path, override,
     assert expect in proc.stderr
     assert not run_dir.exists()
     assert not (tmp_path / "mlruns").exists()
+
+
+@pytest.mark.slow
+def test_a_bad_job_in_a_multirun_fails_alone(tmp_path: Path):
+    sweep_dir = tmp_path / "sweep"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipelines.demonstrate",
+            "-m",
+            "robot.n_sensors=0,3",
+            "debug=quick",
+            "tracking=off",
+            f"hydra.sweep.dir={sweep_dir}",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+    )
+    assert proc.returncode != 0
+    assert "robot.n_sensors: got 0; allowed: an int >= 1" in proc.stderr
+    assert not (sweep_dir / "0").exists()  # the bad job left nothing
+    assert (sweep_dir / "1" / "summary.json").exists()  # the good one still ran

@@ -37,6 +37,13 @@ def output_dir() -> Path:
     return Path(HydraConfig.get().runtime.output_dir)
 
 
+def _in_multirun() -> bool:
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+
+
 def _discard_output_dir() -> None:
     try:
         path = output_dir()
@@ -103,6 +110,8 @@ def stage_main(config_name: str, objective: str) -> Callable[[StageTask], Callab
             except ConfigError as err:
                 _discard_output_dir()
                 print(f"config error: {err}", file=sys.stderr)
+                if _in_multirun():
+                    raise  # a failed job: Hydra runs the rest of the sweep, then reports it
                 sys.exit(2)
             from tmaze import tracking
 
