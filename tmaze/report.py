@@ -114,8 +114,9 @@ def plot_episode(
         Named driving steps (e.g. ``{"cue lost": 9, "turn starts": 14}``) circled on the path
         and drawn as vertical lines on the traces (the paper's Fig. 5).
     """
-    fig = Figure(figsize=(13, 6), layout="constrained")
-    grid = fig.add_gridspec(2 * n_sensors, 3, width_ratios=[1.3, 1, 1])
+    fig = Figure(figsize=(15, 6.5), layout="constrained")
+    rows = 2 * n_sensors  # even, so the two actuator panels split the height
+    grid = fig.add_gridspec(rows, 4, width_ratios=[1.4, 0.8, 0.8, 1])
     ax = fig.add_subplot(grid[:, 0])
     draw_maze(ax, geometry, sign_side)
     drive = trajectory[warmup:]
@@ -132,25 +133,34 @@ def plot_episode(
     ax.legend(loc="lower right", fontsize=8)
     ax.set_title(title)
     steps = np.arange(inputs.shape[0] - warmup)
+    # one panel per reading, distances in the left column and colours in the right, each
+    # panel two grid rows high and scaled to its own trace so small changes stay visible
     for i in range(2 * n_sensors):
-        a = fig.add_subplot(grid[i, 1])
-        a.plot(steps, inputs[warmup:, i], lw=1, color="tab:blue" if i < n_sensors else "tab:red")
-        a.set_ylim(-0.05, 1.05)
-        a.set_yticks([])
-        kind = "d" if i < n_sensors else "c"
-        a.set_ylabel(f"{kind}{i % n_sensors}", rotation=0, fontsize=7, labelpad=10)
-        if i < 2 * n_sensors - 1:
+        col, k = divmod(i, n_sensors)
+        a = fig.add_subplot(grid[2 * k : 2 * k + 2, 1 + col])
+        trace = inputs[warmup:, i]
+        a.plot(steps, trace, lw=1, color="tab:blue" if col == 0 else "tab:red")
+        lo, hi = float(np.min(trace)), float(np.max(trace))
+        pad = max(0.05, 0.15 * (hi - lo))
+        a.set_ylim(max(-0.02, lo - pad), min(1.02, hi + pad))
+        a.tick_params(labelsize=6)
+        a.set_ylabel(f"{'d' if col == 0 else 'c'}{k}", rotation=0, fontsize=7, labelpad=8)
+        if k == 0:
+            a.set_title("distance" if col == 0 else "colour (hue)", fontsize=8)
+        if k < n_sensors - 1:
             a.set_xticks([])
+        else:
+            a.set_xlabel("step")
         for step in (marks or {}).values():
             a.axvline(step, color="tab:red", lw=0.5)
-    a.set_xlabel("step")
-    for j, (label, unit) in enumerate((("turn", "deg"), ("speed", "d.u."))):
-        a = fig.add_subplot(grid[j * n_sensors : (j + 1) * n_sensors, 2])
+    half = rows // 2
+    for j, (quantity, unit) in enumerate((("turn", "deg"), ("speed", "d.u."))):
+        a = fig.add_subplot(grid[j * half : (j + 1) * half, 3])
         a.plot(steps, commands[warmup:, j], lw=1.2, color="k", label=label)
         if reference_commands is not None:
             ref = reference_commands[warmup:, j]
             a.plot(np.arange(len(ref)), ref, "--", color="tab:purple", label="demonstrator")
-        a.set_ylabel(f"{label} [{unit}]")
+        a.set_ylabel(f"{quantity} [{unit}]")
         a.legend(fontsize=7)
     a.set_xlabel("step")
     fig.savefig(path, dpi=110)
