@@ -77,26 +77,24 @@ def test_a_mistyped_value_fails_at_composition():
         compose_config("paper", ["robot.n_sensors=seven"])
 
 
+def demonstrate(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    """Run the demonstrate stage as a user would, from ``cwd``."""
+    return subprocess.run(
+        [sys.executable, "-m", "pipelines.demonstrate", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=300,
+    )
+
+
 @pytest.mark.parametrize(
     ("override", "expect"),
     [("robot.n_sensors=0", "robot.n_sensors: got 0; allowed: an int >= 1"), ("env=C", "env/C")],
 )
 def test_bad_override_exits_nonzero_and_writes_nothing(tmp_path: Path, override, expect):
     run_dir = tmp_path / "run"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipelines.demonstrate",
-            override,
-            "tracking=off",
-            f"hydra.run.dir={run_dir}",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        timeout=120,
-    )
+    proc = demonstrate(tmp_path, override, "tracking=off", f"hydra.run.dir={run_dir}")
     assert proc.returncode != 0
     assert expect in proc.stderr
     assert not run_dir.exists()
@@ -106,21 +104,13 @@ def test_bad_override_exits_nonzero_and_writes_nothing(tmp_path: Path, override,
 @pytest.mark.slow
 def test_a_bad_job_in_a_multirun_fails_alone(tmp_path: Path):
     sweep_dir = tmp_path / "sweep"
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipelines.demonstrate",
-            "-m",
-            "robot.n_sensors=0,3",
-            "debug=quick",
-            "tracking=off",
-            f"hydra.sweep.dir={sweep_dir}",
-        ],
-        capture_output=True,
-        text=True,
-        cwd=tmp_path,
-        timeout=300,
+    proc = demonstrate(
+        tmp_path,
+        "-m",
+        "robot.n_sensors=0,3",
+        "debug=quick",
+        "tracking=off",
+        f"hydra.sweep.dir={sweep_dir}",
     )
     assert proc.returncode != 0
     assert "robot.n_sensors: got 0; allowed: an int >= 1" in proc.stderr
