@@ -28,5 +28,5 @@ hydra:
     dir: multirun/${stage}/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
 inputs:
-  demos: null              # demos.npz path or demonstrate run id; null = latest matching run
-  controllers: null        # controllers.pkl path or train run id; null = latest matching run
+  demos: null              # demos/ folder (or the demos.npz in it) or demonstrate run id; null = latest matching run
+  controllers: null        # controllers/ folder or train run id; null = latest matching run

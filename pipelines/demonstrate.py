@@ -8,16 +8,19 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from tmaze.app import stage_main
-from tmaze.stages import demonstrate, product_tags
+from tmaze.products import manifest_sha256
+from tmaze.stages import DATASET_DIR, PRODUCT_SHA_TAG, demonstrate, product_tags
 from tmaze.tracking import StageRun
 
 
 @stage_main("demonstrate", objective="steps_mean")
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
     summary = demonstrate(cfg, out)
-    run.set_tags(product_tags(cfg, "demonstrate"))
+    sha = manifest_sha256(out / DATASET_DIR)
+    run.set_tags({**product_tags(cfg, "demonstrate"), PRODUCT_SHA_TAG + DATASET_DIR: sha})
     run.log_metrics(summary)
-    for name in ("demos.npz", "summary.json", "demos_trajectories.png", "demo_episode.png"):
+    run.log_artifacts(out / DATASET_DIR, artifact_path=DATASET_DIR)
+    for name in ("summary.json", "demos_trajectories.png", "demo_episode.png"):
         run.log_artifacts(out / name)
     return summary["steps_mean"]
 

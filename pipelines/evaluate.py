@@ -1,7 +1,7 @@
 """Stage `evaluate`: one table cell — closed-loop test of a train run's controllers.
 
     python -m pipelines.evaluate env=B robot=sensors7 evaluator.sensor_noise=0.05 \
-        [inputs.controllers=<train run id | controllers.pkl path>]
+        [inputs.controllers=<train run id | controllers folder>]
 
 By default it tests the latest finished train run with the same seed, env, robot,
 demonstrator, model and trainer, or trains the ``protocol.reservoirs`` controllers itself
@@ -14,8 +14,9 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from tmaze.app import stage_main
+from tmaze.models.store import load_controllers
 from tmaze.protocol import cell_metrics, train_controllers
-from tmaze.stages import evaluate, load_controllers, upstream_artifact
+from tmaze.stages import CONTROLLERS_DIR, check_controllers_fit, evaluate, upstream_product
 from tmaze.tracking import StageRun
 
 log = logging.getLogger(__name__)
@@ -23,10 +24,11 @@ log = logging.getLogger(__name__)
 
 @stage_main("evaluate", objective="overall")
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
-    path = upstream_artifact(cfg, cfg.inputs.controllers, "train", "controllers.pkl")
-    if path is not None:
-        controllers = load_controllers(path)
-        run.set_tags({"tmaze.controllers": str(path)})
+    found = upstream_product(cfg, cfg.inputs.controllers, "train", CONTROLLERS_DIR)
+    if found is not None:
+        controllers = load_controllers(found.path, found.expected_sha256)
+        check_controllers_fit(controllers, cfg, found.source)
+        run.set_tags({"tmaze.controllers": found.source})
     else:
         log.info("no matching train run: training the controllers here")
         trained = train_controllers(cfg)

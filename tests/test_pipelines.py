@@ -34,7 +34,7 @@ def test_demonstrate_writes_the_dataset_summary_and_figures(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert {"steps_mean", "steps_sd", "success_rate", "n_demos"} <= summary.keys()
     assert summary["n_demos"] == 50 and summary["success_rate"] == 1.0
-    with np.load(out / "demos.npz") as demos:
+    with np.load(out / "demos" / "demos.npz") as demos:
         assert demos["inputs"].shape == (50, 66, 6)
         assert demos["targets"].shape == (50, 66, 2)
         assert demos["poses"].shape == (50, 66, 3)
@@ -87,7 +87,8 @@ def test_stages_chained_through_mlflow_equal_the_paper_cell(tmp_path):
     assert sorted(runs["tags.tmaze.stage"].dropna()) == ["demonstrate", "evaluate", "train"]
     assert (runs["status"] == "FINISHED").all()
     train_run = runs[runs["tags.tmaze.stage"] == "train"].iloc[0]
-    assert train_run["tags.tmaze.demos"].endswith("demos.npz")  # found the demonstrate run
+    demo_run = runs[runs["tags.tmaze.stage"] == "demonstrate"].iloc[0]
+    assert train_run["tags.tmaze.demos"] == demo_run["run_id"]  # found the demonstrate run
     model = mlflow.pyfunc.load_model(train_run["tags.tmaze.model_uri.controller_1"])
     commands = model.predict(np.random.default_rng(0).random((25, 14)))
     assert np.asarray(commands).shape == (25, 2) and np.isfinite(commands).all()

@@ -83,7 +83,7 @@ def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
         assert "steps_mean" in run.data.metrics
         assert "env=" in run.data.params["hydra.overrides"]
         names = {a.path for a in client.list_artifacts(run.info.run_id)}
-        assert {"config.yaml", ".hydra", "demos.npz"} <= names
+        assert {"config.yaml", ".hydra", "demos"} <= names
     assert parent.info.status == "FINISHED"
     table = client.load_table(parent.info.experiment_id, "sweep_summary.json", [parent.info.run_id])
     assert sorted(zip(table["env"], table["robot"], strict=True)) == [

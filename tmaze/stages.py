@@ -7,8 +7,8 @@ them directly. Each writes its outputs into ``out`` and returns the metrics it m
 from __future__ import annotations
 
 import json
-import pickle
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +20,8 @@ from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object, 
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
+from tmaze.models.store import save_controllers
+from tmaze.products import ProductError, read_manifest, write_manifest
 from tmaze.protocol import (
     TrainedController,
     cell_summary,
@@ -32,8 +34,9 @@ from tmaze.sim.geometry import MazeGeometry
 
 
 def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, float]:
-    """Collect ``demonstrator.n_demos`` expert episodes; write ``demos.npz``, ``summary.json``
-    and two figures (all trajectories; one episode's traces in the paper's Fig. 4 layout).
+    """Collect ``demonstrator.n_demos`` expert episodes; write the dataset product ``demos/``
+    (``demos.npz`` + checksummed manifest), ``summary.json`` and two figures (all
+    trajectories; one episode's traces in the paper's Fig. 4 layout).
 
     Returns
     -------
@@ -50,10 +53,56 @@ def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, 
     geometry = MazeGeometry.from_config(env)
     summary = demos.summary(geometry)
     out.mkdir(parents=True, exist_ok=True)
-    demos.save(out / "demos.npz", config=np.array(OmegaConf.to_yaml(cfg, resolve=True)))
+    save_dataset(demos, cfg, out / DATASET_DIR)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_demo_figures(geometry, robot, env, demos, out)
     return summary
+
+
+DATASET_DIR = "demos"
+"""Folder of the demonstrate stage's product (and its MLflow artifact path)."""
+DATASET_FILE = "demos.npz"
+DATASET_KIND, DATASET_FORMAT = "demonstrations", "tmaze.demonstrations/1"
+CONTROLLERS_DIR = "controllers"
+"""Folder of the train stage's product (and its MLflow artifact path)."""
+
+
+def save_dataset(demos: Demonstrations, cfg: DictConfig, directory: Path) -> str:
+    """Write ``demos`` as a dataset product: ``demos.npz`` (with the composed config inside)
+    and a checksummed ``manifest.json``; return the manifest's sha256."""
+    directory.mkdir(parents=True, exist_ok=True)
+    demos.save(directory / DATASET_FILE, config=np.array(OmegaConf.to_yaml(cfg, resolve=True)))
+    meta = {
+        "n_demos": int(demos.sign_side.shape[0]),
+        "n_inputs": int(demos.inputs.shape[2]),
+        "steps": int(demos.inputs.shape[1]),
+        "env": str(cfg.env.name),
+        "sensors": int(cfg.robot.n_sensors),
+        "seed": int(cfg.seed),
+    }
+    return write_manifest(directory, DATASET_KIND, DATASET_FORMAT, [DATASET_FILE], meta)
+
+
+def load_dataset(path: Path, expected_sha256: str | None = None) -> Demonstrations:
+    """Read a dataset product (its folder, or the ``demos.npz`` inside it) after verifying
+    its checksums; :class:`~tmaze.products.ProductError` if anything does not match."""
+    path = Path(path)
+    directory = path if path.is_dir() else path.parent
+    read_manifest(directory, DATASET_KIND, (DATASET_FORMAT,), expected_sha256)
+    return Demonstrations.load(directory / DATASET_FILE)
+
+
+def check_dataset_fits(demos: Demonstrations, cfg: DictConfig, source: str) -> None:
+    """Refuse a dataset recorded with another sensor count or episode length than ``cfg``."""
+    robot = to_object(cfg.robot, RobotConfig)
+    env = to_object(cfg.env, EnvConfig)
+    steps = env.warmup_steps + env.horizon
+    _, got_steps, got_inputs = demos.inputs.shape
+    if got_inputs != robot.n_inputs or got_steps != steps:
+        raise ProductError(
+            f"{source}: dataset has {got_inputs} inputs x {got_steps} steps; this config needs "
+            f"{robot.n_inputs} inputs ({robot.n_sensors} sensors) x {steps} steps"
+        )
 
 
 def write_demo_figures(
@@ -84,24 +133,29 @@ def write_demo_figures(
     ]
 
 
-def save_controllers(controllers: list[Controller], path: Path) -> Path:
-    """Pickle trained controllers (reservoirpy nodes pickle with their weights)."""
-    path.write_bytes(pickle.dumps(list(controllers)))
-    return path
-
-
-def load_controllers(path: Path) -> list[Controller]:
-    """Inverse of :func:`save_controllers` (a single pickled Controller is accepted too);
-    only load files this project wrote."""
-    loaded = pickle.loads(Path(path).read_bytes())
-    return loaded if isinstance(loaded, list) else [loaded]
+def check_controllers_fit(controllers: list[Controller], cfg: DictConfig, source: str) -> None:
+    """Refuse controllers that read another sensor count than ``cfg``'s robot, or that are
+    fewer than ``protocol.reservoirs`` (a cell tests exactly that many)."""
+    robot = to_object(cfg.robot, RobotConfig)
+    wrong = {c.n_inputs for c in controllers} - {robot.n_inputs}
+    if wrong:
+        raise ProductError(
+            f"{source}: controllers read {sorted(wrong)} inputs; this config's robot gives "
+            f"{robot.n_inputs} ({robot.n_sensors} sensors)"
+        )
+    if len(controllers) != int(cfg.protocol.reservoirs):
+        raise ProductError(
+            f"{source}: {len(controllers)} controllers; protocol.reservoirs is "
+            f"{cfg.protocol.reservoirs}"
+        )
 
 
 def train(
     cfg: DictConfig, demos: Demonstrations | None, out: Path, progress: bool = True
 ) -> tuple[list[TrainedController], dict[str, float]]:
     """Train the ``protocol.reservoirs`` controllers of the config's (env, sensors) pair, the
-    first on ``demos`` (if given); write ``controllers.pkl`` and ``metrics.json``.
+    first on ``demos`` (if given); write the controllers product ``controllers/`` (weights as
+    arrays + the graph config, checksummed; :mod:`tmaze.models.store`) and ``metrics.json``.
 
     Returns
     -------
@@ -115,8 +169,18 @@ def train(
         for key in ("nrmse_turn", "nrmse_speed")
     }
     out.mkdir(parents=True, exist_ok=True)
-    save_controllers([t.controller for t in trained], out / "controllers.pkl")
     per_controller = [t.metrics for t in trained]
+    save_controllers(
+        [t.controller for t in trained],
+        cfg.model,
+        out / CONTROLLERS_DIR,
+        {
+            "env": str(cfg.env.name),
+            "sensors": int(cfg.robot.n_sensors),
+            "seed": int(cfg.seed),
+            "training": per_controller,
+        },
+    )
     (out / "metrics.json").write_text(
         json.dumps({"mean": metrics, "controllers": per_controller}, indent=2)
     )
@@ -329,30 +393,55 @@ def product_tags(cfg: DictConfig, stage: str) -> dict[str, str]:
     return {tag: tracking.config_hash(cfg, keys=keys)}
 
 
-def upstream_artifact(cfg: DictConfig, spec: str | None, stage: str, rel_path: str) -> Path | None:
-    """Locate the artifact ``rel_path`` a previous ``stage`` produced for this config.
+PRODUCT_SHA_TAG = "tmaze.sha256."
+"""Tag prefix under which a run records the manifest digest of each product it wrote."""
+
+
+@dataclass(frozen=True)
+class Upstream:
+    """A product an earlier stage wrote: its local folder, the manifest digest recorded on
+    the producing run (None for a local path, verified against its own manifest only) and
+    where it came from (the run id, or the path as given)."""
+
+    path: Path
+    expected_sha256: str | None
+    source: str
+
+
+def upstream_product(
+    cfg: DictConfig, spec: str | None, stage: str, product: str
+) -> Upstream | None:
+    """Locate the product folder ``product`` a previous ``stage`` wrote for this config.
 
     Parameters
     ----------
     spec : str or None
-        A local file path, an MLflow run id, or None for the latest finished ``stage`` run
-        whose product hash matches ``cfg``.
+        A local path (the product folder or a file in it), an MLflow run id, or None for the
+        latest finished ``stage`` run whose product hash matches ``cfg``.
 
     Returns
     -------
-    Path or None
+    Upstream or None
         None when ``spec`` is None and no matching run exists (or tracking is off).
     """
     from tmaze import tracking
 
     if spec is not None and Path(str(spec)).exists():
-        return Path(str(spec))
-    if spec is not None:
-        return tracking.download_artifact(str(spec), rel_path)
-    if not cfg.tracking.enabled:
-        return None
-    run_id = tracking.find_latest_finished(stage, tags=product_tags(cfg, stage))
-    return None if run_id is None else tracking.download_artifact(run_id, rel_path)
+        return Upstream(Path(str(spec)), None, str(spec))
+    if spec is None:
+        if not cfg.tracking.enabled:
+            return None
+        run_id = tracking.find_latest_finished(stage, tags=product_tags(cfg, stage))
+        if run_id is None:
+            return None
+    else:
+        run_id = str(spec)
+    expected = tracking.run_tags(run_id).get(PRODUCT_SHA_TAG + product)
+    if expected is None:
+        raise ProductError(
+            f"run {run_id} records no checksum for its {product!r} product; refusing to use it"
+        )
+    return Upstream(tracking.download_artifact(run_id, product), expected, run_id)
 
 
 def run_protocol(

@@ -877,6 +877,13 @@ def find_latest_finished(
     return runs[0].info.run_id if runs else None
 
 
+def run_tags(run_id: str) -> dict[str, str]:
+    """The tags of run ``run_id``."""
+    from mlflow.tracking import MlflowClient
+
+    return dict(MlflowClient().get_run(run_id).data.tags)
+
+
 def download_artifact(run_id: str, rel_path: str, dst: Path | str | None = None) -> Path:
     """Local path of artifact ``rel_path`` of ``run_id`` (copied into ``dst`` or a temp dir).
 

@@ -1,0 +1,144 @@
+"""Controllers and datasets as checksummed data products: exact round trips, refusals."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from tests.conftest import compose_config
+from tmaze.models.batched import compile_batched
+from tmaze.models.controller import Controller
+from tmaze.models.graph import build_model
+from tmaze.models.store import load_controllers, save_controllers
+from tmaze.products import ProductError, manifest_sha256, read_manifest
+from tmaze.protocol import train_one
+from tmaze.stages import check_dataset_fits, load_dataset, save_dataset
+
+
+def trained(model: str = "esn", n: int = 2, extra: tuple[str, ...] = ()):
+    overrides = [f"model={model}", "demonstrator.n_demos=4", *extra]
+    if model in ("esn", "esn_skip", "leaky_esn"):
+        overrides.append("model.nodes.reservoir.units=40")
+    cfg = compose_config("paper", overrides)
+    return cfg, [train_one(cfg, r) for r in range(n)]
+
+
+@pytest.mark.parametrize("model", ["esn", "esn_skip", "deep_esn", "no_memory"])
+def test_saved_controllers_step_bit_for_bit_like_the_originals(tmp_path, model):
+    cfg, result = trained(model)
+    originals = [t.controller for t in result]
+    sha = save_controllers(originals, cfg.model, tmp_path / "c", {"seed": 0})
+    loaded = load_controllers(tmp_path / "c", sha)
+    u = np.random.default_rng(1).random((30, originals[0].n_inputs))
+    for a, b in zip(originals, loaded, strict=True):
+        assert np.array_equal(a.run(u), b.run(u))
+        assert b.name == a.name and np.array_equal(b.output_scale, a.output_scale)
+    if model != "no_memory":  # the batched engine reads the same weights
+        pa, pb = compile_batched(originals), compile_batched(loaded)
+        assignment = np.array([0, 1, 1, 0])
+        pa.reset(assignment)
+        pb.reset(assignment)
+        for t in range(30):
+            x = np.repeat(u[t : t + 1], 4, axis=0)
+            assert np.array_equal(pa.step(x), pb.step(x))
+
+
+def test_delayed_edges_and_a_custom_node_survive_the_round_trip(tmp_path):
+    from tests.test_models import initialised, model_config
+
+    cfg = model_config("esn", units=20)
+    cfg.nodes["double"] = {"_target_": "tests.test_batched.Doubler"}
+    cfg.edges = [["input", "double"], ["double", "reservoir"], ["reservoir", "readout"]]
+    cfg.edges.append(["readout", "reservoir", 1])  # output feedback, one step late
+    model = initialised(build_model(cfg, seed=3))
+    readout = model.named_nodes["readout"]
+    rng = np.random.default_rng(4)
+    readout.Wout, readout.bias = rng.normal(size=(readout.input_dim, 2)), rng.normal(size=2)
+    original = Controller(model, np.array([15.0, 17.0]))
+    save_controllers([original], cfg, tmp_path / "c")
+    loaded = load_controllers(tmp_path / "c")[0]
+    u = rng.random((25, original.n_inputs))
+    assert np.array_equal(original.run(u), loaded.run(u))
+
+
+def test_the_product_holds_only_arrays_yaml_and_json(tmp_path):
+    cfg, result = trained()
+    save_controllers([t.controller for t in result], cfg.model, tmp_path / "c")
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == [
+        "manifest.json",
+        "model.yaml",
+        "weights.npz",
+    ]
+    with np.load(tmp_path / "c" / "weights.npz", allow_pickle=False) as data:
+        assert all(data[k].dtype != object for k in data.files)
+    manifest = read_manifest(tmp_path / "c", "controllers", ("tmaze.controllers/1",))
+    assert manifest["metadata"]["n_controllers"] == 2
+
+
+def _corrupt(path, how: str) -> None:
+    data = path.read_bytes()
+    if how == "truncate":
+        path.write_bytes(data[: len(data) // 2])
+    elif how == "flip":
+        path.write_bytes(data[:100] + bytes([data[100] ^ 1]) + data[101:])
+
+
+@pytest.mark.parametrize("how", ["truncate", "flip"])
+@pytest.mark.parametrize("file", ["weights.npz", "model.yaml"])
+def test_a_damaged_file_is_refused(tmp_path, how, file):
+    cfg, result = trained(n=1)
+    save_controllers([result[0].controller], cfg.model, tmp_path / "c")
+    _corrupt(tmp_path / "c" / file, how)
+    with pytest.raises(ProductError, match="sha256 does not match"):
+        load_controllers(tmp_path / "c")
+
+
+def test_a_planted_pickle_never_loads_even_with_a_matching_manifest(tmp_path):
+    cfg, result = trained(n=1)
+    d = tmp_path / "c"
+    save_controllers([result[0].controller], cfg.model, d)
+
+    class Boom:
+        def __reduce__(self):
+            return (print, ("pwned",))
+
+    (d / "weights.npz").write_bytes(pickle.dumps(Boom()))
+    manifest = json.loads((d / "manifest.json").read_text())
+    from tmaze.products import sha256_file
+
+    manifest["files"]["weights.npz"] = sha256_file(d / "weights.npz")  # an attacker's rewrite
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ProductError, match="not readable as arrays"):
+        load_controllers(d)
+
+
+def test_a_rewritten_manifest_is_refused_when_the_run_recorded_another(tmp_path):
+    cfg, result = trained(n=1)
+    d = tmp_path / "c"
+    sha = save_controllers([result[0].controller], cfg.model, d)
+    manifest = json.loads((d / "manifest.json").read_text())
+    manifest["metadata"]["names"] = ["other"]
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ProductError, match="recorded when it was written"):
+        load_controllers(d, sha)
+    assert manifest_sha256(d) != sha
+
+
+def test_datasets_are_verified_and_must_fit_the_config(tmp_path):
+    cfg, result = trained(n=1)
+    demos = result[0].demos
+    sha = save_dataset(demos, cfg, tmp_path / "demos")
+    loaded = load_dataset(tmp_path / "demos" / "demos.npz", sha)
+    assert np.array_equal(loaded.inputs, demos.inputs)
+    check_dataset_fits(loaded, cfg, "here")
+    three = compose_config("paper", ["robot=sensors3"])
+    with pytest.raises(ProductError, match="14 inputs"):
+        check_dataset_fits(loaded, three, "here")
+    _corrupt(tmp_path / "demos" / "demos.npz", "truncate")
+    with pytest.raises(ProductError):
+        load_dataset(tmp_path / "demos", sha)
+    with pytest.raises(ProductError, match=r"no manifest\.json"):
+        load_dataset(tmp_path)
