@@ -2,10 +2,13 @@
 
     python -m pipelines.evaluate env=B robot=sensors7 evaluator.sensor_noise=0.05 \
         [inputs.controllers=<train run id | controllers folder>]
+    python -m pipelines.evaluate evaluator.engine=remote evaluator.endpoint=tcp://127.0.0.1:5757
 
 By default it tests the latest finished train run with the same seed, env, robot,
 demonstrator, model and trainer, or trains the ``protocol.reservoirs`` controllers itself
 (logging them as MLflow models) if there is none. Its numbers equal the paper stage's cell.
+With ``evaluator.engine=remote`` the controllers are a running ``pipelines.serve``'s and
+only the simulator runs here, step by step over the socket; the tables are the same.
 """
 
 import logging
@@ -16,6 +19,7 @@ from omegaconf import DictConfig
 from tmaze.app import stage_main
 from tmaze.models.store import load_controllers
 from tmaze.protocol import cell_metrics, train_controllers
+from tmaze.serve.client import connect, remote_tags
 from tmaze.stages import CONTROLLERS_DIR, check_controllers_fit, evaluate, upstream_product
 from tmaze.tracking import StageRun
 
@@ -24,8 +28,14 @@ log = logging.getLogger(__name__)
 
 @stage_main("evaluate", objective="overall")
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
-    found = upstream_product(cfg, cfg.inputs.controllers, "train", CONTROLLERS_DIR)
-    if found is not None:
+    remote = cfg.evaluator.engine == "remote"
+    found = None if remote else upstream_product(cfg, cfg.inputs.controllers, "train", CONTROLLERS_DIR)
+    if remote:  # the controllers stay on the server; only the simulator runs here
+        server = connect(cfg.evaluator.endpoint)
+        controllers = server.controllers()
+        check_controllers_fit(controllers, cfg, f"{server.endpoint} ({server.source})")
+        run.set_tags(remote_tags(server))
+    elif found is not None:
         controllers = load_controllers(found.path, found.expected_sha256)
         check_controllers_fit(controllers, cfg, found.source)
         run.set_tags({"tmaze.controllers": found.source})
@@ -37,6 +47,8 @@ def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
             run.log_metrics({f"train_{k}": v for k, v in t.metrics.items()}, step=r)
             run.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
     cell, _ = evaluate(cfg, controllers, out)
+    if remote:
+        server.close()
     run.log_metrics(cell_metrics(cell))
     run.log_table([cell], "tables/success.json")
     for name in ("tables.json", "episodes.npz", "episode.png", "final_positions.png"):

@@ -251,19 +251,89 @@ class EvaluatorConfig:
     """Closed-loop test (``conf/evaluator/*.yaml``)."""
 
     sensor_noise: float = MISSING  # [1] σ of sensor noise during the test
-    engine: str = MISSING  # batched | reference
+    engine: str = MISSING  # batched | reference | remote (controllers behind a tmaze server)
     dtype: str = MISSING  # float64 | float32 (batched engine only)
+    endpoint: str | None = MISSING  # tcp://host:port of `pipelines.serve` (remote engine)
 
     def validate(self, prefix: str = "evaluator") -> None:
         _require(self.sensor_noise >= 0, f"{prefix}.sensor_noise", self.sensor_noise, ">= 0")
         _require(
-            self.engine in ("batched", "reference"),
+            self.engine in ("batched", "reference", "remote"),
             f"{prefix}.engine",
             self.engine,
-            "batched, reference",
+            "batched, reference, remote",
         )
+        if self.engine == "remote":
+            _require(
+                _is_endpoint(self.endpoint),
+                f"{prefix}.endpoint",
+                self.endpoint,
+                "tcp://host:port of a running `python -m pipelines.serve` (engine=remote)",
+            )
         _require(
             self.dtype in ("float64", "float32"), f"{prefix}.dtype", self.dtype, "float64, float32"
+        )
+
+
+def _is_endpoint(value: Any) -> bool:
+    from tmaze.serve.wire import parse_endpoint
+
+    try:
+        parse_endpoint(value)
+    except (ValueError, TypeError):
+        return False
+    return True
+
+
+@dataclass
+class ServeConfig:
+    """The controller server of ``pipelines.serve`` (the ``serve`` keys of ``conf/serve.yaml``).
+
+    The token itself is never part of the config (configs are logged): ``token_env`` names
+    the environment variable that holds it.
+    """
+
+    host: str = MISSING  # interface to listen on; 127.0.0.1 = this machine only
+    port: int = MISSING  # TCP port; 0 = any free port (written to <output dir>/endpoint)
+    engine: str = MISSING  # session engine: reference (per-session reservoirpy Model.step)
+    max_sessions: int = MISSING  # [1] open sessions across all connections
+    max_connections: int = MISSING  # [1] open client connections
+    idle_timeout_s: float = MISSING  # [s] a session unused this long is closed
+    max_message_bytes: int = MISSING  # [bytes] longest message accepted (longer: error reply)
+    token_env: str = MISSING  # environment variable holding the token clients must send
+    require_token: bool = MISSING  # refuse to start when that variable is unset or empty
+    report_interval_s: float = MISSING  # [s] log the counters to MLflow this often; 0 = at stop
+
+    def validate(self, prefix: str = "serve") -> None:
+        import os
+
+        from tmaze.serve.engine import ENGINES
+
+        _require(bool(self.host), f"{prefix}.host", self.host, "a host name or IP address")
+        _require(0 <= self.port <= 65535, f"{prefix}.port", self.port, "0..65535 (0 = any free)")
+        _require(self.engine in ENGINES, f"{prefix}.engine", self.engine, ", ".join(ENGINES))
+        _require(self.max_sessions >= 1, f"{prefix}.max_sessions", self.max_sessions, ">= 1")
+        _require(
+            self.max_connections >= 1, f"{prefix}.max_connections", self.max_connections, ">= 1"
+        )
+        _require(self.idle_timeout_s > 0, f"{prefix}.idle_timeout_s", self.idle_timeout_s, "> 0")
+        _require(
+            1024 <= self.max_message_bytes < 2**32,
+            f"{prefix}.max_message_bytes",
+            self.max_message_bytes,
+            "1024 .. 2**32 - 1",
+        )
+        _require(
+            self.report_interval_s >= 0,
+            f"{prefix}.report_interval_s",
+            self.report_interval_s,
+            ">= 0 (0 = only at stop)",
+        )
+        _require(
+            not self.require_token or bool(os.environ.get(self.token_env)),
+            f"{prefix}.require_token",
+            self.require_token,
+            f"false, or set the environment variable {self.token_env}",
         )
 
 
@@ -310,6 +380,7 @@ class Config:
     protocol: ProtocolConfig = MISSING
     tracking: TrackingConfig = MISSING
     inputs: Any = None  # upstream run ids / paths for stages that chain (train, evaluate)
+    serve: ServeConfig | None = None  # the controller server (stage serve only)
     experiment: Any = None
     sweep: Any = None
     debug: Any = None
@@ -350,6 +421,7 @@ _VALIDATED_GROUPS: dict[str, type] = {
     "trainer": TrainerConfig,
     "evaluator": EvaluatorConfig,
     "protocol": ProtocolConfig,
+    "serve": ServeConfig,
 }
 
 

@@ -9,7 +9,8 @@ episode is scored as it ends.
 Two engines run the same episodes: ``batched`` advances every episode of every controller
 together (:mod:`tmaze.models.batched`); ``reference`` steps each episode's reservoirpy
 ``Model`` one timestep at a time. Graphs the batched engine cannot vectorise fall back to the
-reference engine automatically.
+reference engine automatically. A third, ``remote``, keeps the simulator here and the
+controllers on a server (:mod:`tmaze.serve`), as the paper's real-time test did.
 """
 
 from __future__ import annotations
@@ -127,7 +128,8 @@ def evaluate_closed_loop(
     Parameters
     ----------
     controllers : sequence of Controller
-        Trained controllers; all take the same ``2 * robot.n_sensors`` inputs.
+        Trained controllers; all take the same ``2 * robot.n_sensors`` inputs. For the
+        ``remote`` engine, a server's :meth:`tmaze.serve.Client.controllers`.
     env, robot : EnvConfig, RobotConfig
     sensor_noise : float
         σ of the test sensor noise (the paper: 0.01 or 0.05).
@@ -138,7 +140,9 @@ def evaluate_closed_loop(
         so both engines — and any batch composition — see the same noise.
     key : tuple
         Names this test among others of the same run (e.g. its table cell).
-    engine : {"batched", "reference"}
+    engine : {"batched", "reference", "remote"}
+        ``remote``: the controllers run on a tmaze server (``pipelines.serve``), all
+        episodes stepped with one message per step; the simulator stays here.
     dtype : {"float64", "float32"}
         Precision of the batched engine's network arithmetic.
     progress : bool
@@ -155,8 +159,12 @@ def evaluate_closed_loop(
     policy = None
     if engine == "batched":
         policy = compile_batched(controllers, dtype=np.dtype(dtype))
+    elif engine == "remote":
+        from tmaze.serve.client import RemotePolicy
+
+        policy = RemotePolicy.of(controllers)
     elif engine != "reference":
-        raise ValueError(f"evaluator.engine: got {engine!r}; allowed: batched, reference")
+        raise ValueError(f"evaluator.engine: got {engine!r}; allowed: batched, reference, remote")
     if policy is None:
         return _run_reference(controllers, env, robot, sensor_noise, index, sides, rngs, progress)
     sim = BatchSim(env, robot, sensor_noise)

@@ -904,6 +904,81 @@ def download_artifact(run_id: str, rel_path: str, dst: Path | str | None = None)
     return Path(local)
 
 
+def download_model_product(uri: str, product: str) -> tuple[Path, str | None]:
+    """Download an MLflow model's files (never loading it: no code runs) and find the data
+    product ``product`` among them, e.g. the ``controllers`` folder of a logged controller.
+
+    Parameters
+    ----------
+    uri : str
+        ``models:/<model id>``, ``models:/<name>/<version>``, ``models:/<name>@<alias>`` or
+        ``runs:/<run id>/<path>``.
+    product : str
+        The product's kind: the folder returned is the one whose ``manifest.json`` names it.
+
+    Returns
+    -------
+    path : Path
+        The local product folder (verify it with its reader, e.g.
+        :func:`tmaze.models.store.load_controllers`).
+    recorded_sha256 : str or None
+        The manifest digest MLflow recorded for it: the logged model's tag
+        ``tmaze.sha256.<product>``, else the source run's tag when it names this very manifest;
+        None when nothing recorded one (the product is then checked against its own manifest).
+
+    Raises
+    ------
+    tmaze.products.ProductError
+        No such product in the model (e.g. a model that holds a pickle), or several.
+    """
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    from tmaze.products import MANIFEST, ProductError, manifest_sha256
+    from tmaze.stages import PRODUCT_SHA_TAG
+
+    local = Path(
+        mlflow.artifacts.download_artifacts(
+            artifact_uri=uri, dst_path=tempfile.mkdtemp(prefix="tmaze-model-")
+        )
+    )
+
+    def kind(manifest: Path) -> Any:
+        try:
+            return json.loads(manifest.read_text()).get("kind")
+        except (ValueError, AttributeError):
+            return None
+
+    found = [m.parent for m in sorted(local.rglob(MANIFEST)) if kind(m) == product]
+    if len(found) != 1:
+        raise ProductError(
+            f"{uri}: holds {len(found)} {product!r} products (a {MANIFEST} of that kind); "
+            "only models whose files are such a product can be used (no pickles are loaded)"
+        )
+    client = MlflowClient()
+    tags: dict[str, str] = {}
+    run_id = None
+    if uri.startswith("models:/"):
+        ref = uri[len("models:/") :]
+        name, _, version = ref.partition("/")
+        if version:
+            model_id = client.get_model_version(name, version).model_id
+        elif "@" in ref:
+            model_id = client.get_model_version_by_alias(*ref.split("@", 1)).model_id
+        else:
+            model_id = ref
+        if model_id:
+            model = mlflow.get_logged_model(model_id)
+            tags, run_id = dict(model.tags), model.source_run_id
+    elif uri.startswith("runs:/"):
+        run_id = uri[len("runs:/") :].split("/", 1)[0]
+    key = PRODUCT_SHA_TAG + product
+    recorded = tags.get(key)
+    if recorded is None and run_id and run_tags(run_id).get(key) == manifest_sha256(found[0]):
+        recorded = run_tags(run_id)[key]
+    return found[0], recorded
+
+
 # --------------------------------------------------------------------------------------------
 # Controllers as pyfunc models
 

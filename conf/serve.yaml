@@ -1,0 +1,45 @@
+# Stage `serve`: a controller server — robots (or other simulators) connect over TCP and
+# step trained controllers in real time, one session per robot (docs/serve.md).
+defaults:
+  - config_schema
+  - env: A
+  - robot: sensors7
+  - demonstrator: default
+  - trainer: default
+  - evaluator: default
+  - protocol: paper
+  - model: esn
+  - tracking: sqlite
+  - experiment: null
+  - sweep: null
+  - debug: null
+  - override hydra/job_logging: tmaze
+  - override hydra/callbacks: mlflow
+  - _self_
+
+stage: serve
+seed: 0                    # the one seed every random stream is derived from
+study: tmaze               # MLflow experiment name
+force: true                # a server always serves: never "reuse" an earlier serve run
+
+hydra:
+  run:
+    dir: outputs/${stage}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${stage}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+inputs:
+  demos: null              # unused by serve
+  controllers: null        # train run id, models:/… or runs:/… URI, or controllers/ folder; null = latest train run matching seed/env/robot/demonstrator/model/trainer
+
+serve:
+  host: 127.0.0.1          # this machine only; 0.0.0.0 listens on every interface (set a token)
+  port: 5757               # 0 = any free port; the address is written to <output dir>/endpoint
+  engine: reference        # reference (per-session reservoirpy Model.step)
+  max_sessions: 10000      # [1] open sessions across all connections
+  max_connections: 64      # [1] open client connections
+  idle_timeout_s: 600      # [s] a session unused this long is closed (and a silent connection without sessions)
+  max_message_bytes: 4194304  # [bytes] longest message taken; longer ones get a TOO_LARGE error reply
+  token_env: TMAZE_SERVE_TOKEN  # environment variable whose value clients must send (unset/empty: no token)
+  require_token: false     # true: refuse to start unless that variable is set
+  report_interval_s: 60    # [s] log the counters to MLflow this often while serving (0 = only at stop)
