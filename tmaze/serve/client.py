@@ -92,13 +92,15 @@ class Client:
     def __init__(
         self, endpoint: str, token: str | None = None, timeout: float = DEFAULT_TIMEOUT_S
     ) -> None:
+        self._sock: socket.socket | None = None
+        self._policy: RemotePolicy | None = None
         host, port = wire.parse_endpoint(endpoint)
         self.endpoint = wire.format_endpoint(host, port)
         self.timeout = float(timeout)
         self._ids = itertools.count(1)
         self._header = bytearray(wire.LENGTH.size)
         try:
-            self._sock: socket.socket | None = socket.create_connection(
+            self._sock = socket.create_connection(
                 (host, port), timeout=self.timeout
             )
         except OSError as err:
@@ -244,9 +246,16 @@ class Client:
         return RemoteSession(self, int(self.open_sessions([controller])[0]), controller)
 
     def policy(self) -> RemotePolicy:
-        """Many robots stepped together, with :class:`~tmaze.models.batched.BatchedPolicy`'s
-        ``reset(assignment)`` / ``step(u)``."""
-        return RemotePolicy(self)
+        """This connection's robots stepped together, with
+        :class:`~tmaze.models.batched.BatchedPolicy`'s ``reset(assignment)`` / ``step(u)``.
+
+        The same object on every call, so repeated closed-loop tests on one connection
+        reuse (reset) its sessions instead of opening new ones; build ``RemotePolicy(client)``
+        for a second, independent set of robots.
+        """
+        if self._policy is None:
+            self._policy = RemotePolicy(self)
+        return self._policy
 
 
 @dataclass
@@ -287,8 +296,8 @@ class RemotePolicy:
 
     @classmethod
     def of(cls, controllers: Sequence[Any]) -> RemotePolicy:
-        """The policy of controllers from :meth:`Client.controllers` (all of one server,
-        in index order)."""
+        """The :meth:`Client.policy` of the connection that controllers from
+        :meth:`Client.controllers` belong to (all of one server, in index order)."""
         if not controllers or not all(isinstance(c, RemoteController) for c in controllers):
             raise TypeError(
                 "evaluator.engine=remote needs the controllers of a tmaze server "
@@ -299,7 +308,7 @@ class RemotePolicy:
             c.index for c in controllers
         ] != list(range(len(controllers))):
             raise ValueError("remote controllers must be one server's, in index order")
-        return cls(client)
+        return client.policy()
 
     @property
     def n_inputs(self) -> int:

@@ -270,7 +270,9 @@ class ControllerServer:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             if len(self._conns) >= self.settings.max_connections:
                 self.stats.error(ErrorCode.CONNECTION_LIMIT)
-                text = f"the server holds its maximum of {self.settings.max_connections} connections"
+                text = (
+                    f"the server holds its maximum of {self.settings.max_connections} connections"
+                )
                 try:
                     sock.send(wire.error_frame(0, ErrorCode.CONNECTION_LIMIT, text))
                 except OSError:
@@ -431,7 +433,9 @@ class ControllerServer:
                 self._send(conn, wire.frame(msg.type | wire.REPLY_BIT, msg.request_id, msg.count))
             elif msg.type == MessageType.CLOSE:
                 ids = wire.read_ids(msg)
-                for sid, session in zip(ids.tolist(), self._sessions_of(conn, msg, ids)):
+                for sid, session in zip(
+                    ids.tolist(), self._sessions_of(conn, msg, ids), strict=True
+                ):
                     self.engine.close(session.handle)
                     del conn.sessions[sid]
                     self._n_sessions -= 1

@@ -1,0 +1,652 @@
+"""The controller server and its clients over real TCP sockets on localhost.
+
+The fast tests run :class:`~tmaze.serve.server.ControllerServer` in a thread of the test
+process (the same code ``pipelines.serve`` runs); the slow ones start the stages as
+subprocesses, as a user would.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import compose_config
+from tmaze.config import ConfigError, EnvConfig, RobotConfig, ServeConfig, to_object, validate
+from tmaze.evaluate import evaluate_closed_loop
+from tmaze.models.controller import Controller
+from tmaze.products import ProductError
+from tmaze.serve import RemoteError, ServerGone, connect, wire
+from tmaze.serve.engine import ReferenceSessions
+from tmaze.serve.server import ControllerServer
+from tmaze.serve.stats import LatencyHistogram
+from tmaze.serve.wire import ErrorCode, MessageType
+
+SMALL = ["tracking=off", "demonstrator.n_demos=6", "model.nodes.reservoir.units=60"]
+
+
+@pytest.fixture(scope="module")
+def trained() -> tuple[list[Controller], np.ndarray]:
+    """Two trained controllers of the shipped ``esn`` graph (60 units) and sensor sequences
+    (6 episodes, 58 steps, 14 inputs) to feed them."""
+    from tmaze.protocol import train_one
+
+    cfg = compose_config("train", SMALL)
+    first = train_one(cfg, 0)
+    return [first.controller, train_one(cfg, 1).controller], first.demos.inputs
+
+
+@pytest.fixture(scope="module")
+def controllers(trained) -> list[Controller]:
+    return trained[0]
+
+
+@pytest.fixture(scope="module")
+def sensors(trained) -> np.ndarray:
+    return trained[1]
+
+
+def settings(*overrides: str) -> ServeConfig:
+    return to_object(compose_config("serve", ["serve.port=0", *overrides]).serve, ServeConfig)
+
+
+class Served:
+    """A server in a background thread; stopped at teardown."""
+
+    def __init__(self, controllers, *overrides: str, token: str | None = None) -> None:
+        details = {"controllers": {"source": "test", "sha256": "0" * 64, "names": ["a", "b"]}}
+        self.server = ControllerServer(
+            ReferenceSessions(controllers), settings(*overrides), token, details
+        )
+        self.endpoint = self.server.bind()
+        self.thread = threading.Thread(target=self.server.serve, daemon=True)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self.server.stop()
+        self.thread.join(10)
+        assert not self.thread.is_alive()
+
+
+@pytest.fixture
+def serve(controllers) -> Iterator:
+    started: list[Served] = []
+
+    def start(*overrides: str, token: str | None = None) -> Served:
+        started.append(Served(controllers, *overrides, token=token))
+        return started[-1]
+
+    yield start
+    for s in started:
+        if s.thread.is_alive():
+            s.stop()
+
+
+def wait_for(condition, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return condition()
+
+
+def reference_commands(controller: Controller, u: np.ndarray) -> np.ndarray:
+    """reservoirpy's own Model.step on one robot's sequence (T, n_inputs) from x = 0."""
+    controller.reset()
+    return np.array([controller.step(x) for x in u])
+
+
+class Raw:
+    """A bare socket speaking the wire format, to send what a good client never would."""
+
+    def __init__(self, endpoint: str, hello: bool = True) -> None:
+        self.sock = socket.create_connection(wire.parse_endpoint(endpoint), timeout=5)
+        if hello:
+            assert self.request(MessageType.HELLO, 0).type == MessageType.HELLO | wire.REPLY_BIT
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendall(data)
+
+    def recv(self) -> wire.Message:
+        (size,) = wire.LENGTH.unpack(self._exactly(4))
+        return wire.decode(self._exactly(size))
+
+    def _exactly(self, n: int) -> bytes:
+        out = b""
+        while len(out) < n:
+            chunk = self.sock.recv(n - len(out))
+            assert chunk, "server closed the connection"
+            out += chunk
+        return out
+
+    def request(self, msg_type: int, count: int, *body: bytes, rid: int = 7) -> wire.Message:
+        self.send(wire.frame(msg_type, rid, count, *body))
+        return self.recv()
+
+    def error(self) -> tuple[ErrorCode, int, str]:
+        msg = self.recv()
+        assert msg.type == MessageType.ERROR
+        code, index, text = wire.read_error(msg)
+        return ErrorCode(code), index, text
+
+
+# --- wire format ------------------------------------------------------------------------
+
+
+def test_step_message_round_trips_bit_for_bit() -> None:
+    u = np.random.default_rng(0).random((3, 14))
+    data = wire.frame(MessageType.STEP, 9, 3, wire.step_body([5, 6, 7], u))
+    (size,) = wire.LENGTH.unpack_from(data)
+    assert size == len(data) - 4 == 12 + 4 + 3 * 4 + 3 * 14 * 8
+    msg = wire.decode(data[4:])
+    assert (msg.type, msg.request_id, msg.count) == (MessageType.STEP, 9, 3)
+    ids, got = wire.read_step(msg)
+    assert ids.tolist() == [5, 6, 7] and np.array_equal(got, u)
+
+
+@pytest.mark.parametrize(
+    ("data", "code"),
+    [
+        (b"TZ\x01", ErrorCode.MALFORMED),  # shorter than a header
+        (b"XX" + bytes(10), ErrorCode.MALFORMED),  # wrong magic
+        (b"TZ\x02\x04" + bytes(8), ErrorCode.VERSION),
+    ],
+)
+def test_decode_refuses_what_is_not_a_v1_message(data: bytes, code: ErrorCode) -> None:
+    with pytest.raises(wire.WireError) as err:
+        wire.decode(data)
+    assert err.value.code == code
+
+
+def test_a_step_body_that_does_not_match_its_count_is_malformed() -> None:
+    body = wire.step_body([1, 2], np.zeros((2, 14)))
+    msg = wire.decode(wire.frame(MessageType.STEP, 1, 3, body)[4:])  # says 3, holds 2
+    with pytest.raises(wire.WireError, match="expected"):
+        wire.read_step(msg)
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("tcp://127.0.0.1:5757", ("127.0.0.1", 5757)),
+        ("localhost:80", ("localhost", 80)),
+        ("tcp://[::1]:9000", ("::1", 9000)),
+    ],
+)
+def test_endpoints_parse(text: str, expected: tuple) -> None:
+    assert wire.parse_endpoint(text) == expected
+    assert wire.parse_endpoint(wire.format_endpoint(*expected)) == expected
+
+
+@pytest.mark.parametrize("text", ["127.0.0.1", "tcp://host:0", "tcp://host:99999", "udp://h:1"])
+def test_bad_endpoints_are_refused(text: str) -> None:
+    with pytest.raises(ValueError, match="endpoint"):
+        wire.parse_endpoint(text)
+
+
+def test_latency_percentiles_never_understate_and_stay_within_a_bin() -> None:
+    hist = LatencyHistogram()
+    values = np.random.default_rng(1).lognormal(np.log(3e-4), 0.5, 5000)
+    for v in values:
+        hist.add(float(v))
+    for q in (50, 90, 99):
+        true = np.percentile(values, q, method="inverted_cdf")
+        assert true <= hist.percentile(q) <= true * 10 ** (1 / 50) * 1.0001
+    assert hist.n == 5000 and hist.max == values.max()
+    assert np.isclose(hist.mean(), values.mean())
+
+
+# --- sessions ---------------------------------------------------------------------------
+
+
+def test_interleaved_sessions_step_exactly_like_model_step(controllers, sensors) -> None:
+    """Each session's commands equal reservoirpy's Model.step on that robot alone, whatever
+    subset of sessions is stepped with it."""
+    engine = ReferenceSessions(controllers)
+    plan = [0, 1, 0, 1]  # controller of each session; sessions 0 and 2 share a model
+    handles = np.array([engine.open(c) for c in plan])
+    T = 30
+    t_of = np.zeros(len(plan), dtype=int)
+    got: list[list[np.ndarray]] = [[] for _ in plan]
+    rng = np.random.default_rng(4)
+    while t_of.min() < T:
+        chosen = np.flatnonzero((rng.random(len(plan)) < 0.6) & (t_of < T))
+        if chosen.size == 0:
+            continue
+        u = sensors[chosen, t_of[chosen]]
+        for j, y in zip(chosen, engine.step(handles[chosen], u), strict=True):
+            got[j].append(y)
+        t_of[chosen] += 1
+    for j, c in enumerate(plan):
+        assert np.array_equal(np.array(got[j]), reference_commands(controllers[c], sensors[j, :T]))
+    engine.reset(handles[2])
+    again = np.stack([engine.step(handles[[2]], sensors[2, t : t + 1])[0] for t in range(T)])
+    assert np.array_equal(again, np.array(got[2]))
+    engine.close(handles[0])
+    assert len(engine) == 3
+
+
+# --- remote closed loop == in process ---------------------------------------------------
+
+
+def test_remote_closed_loop_equals_both_in_process_engines(serve, controllers) -> None:
+    cfg = compose_config("evaluate", SMALL)
+    env, robot = to_object(cfg.env, EnvConfig), to_object(cfg.robot, RobotConfig)
+    served = serve()
+    args = (env, robot, 0.05, 6, 3)
+    with connect(served.endpoint) as server:
+        remote = evaluate_closed_loop(server.controllers(), *args, engine="remote", progress=False)
+        again = evaluate_closed_loop(server.controllers(), *args, engine="remote", progress=False)
+    reference = evaluate_closed_loop(controllers, *args, engine="reference", progress=False)
+    batched = evaluate_closed_loop(controllers, *args, engine="batched", progress=False)
+    for key, value in vars(remote).items():
+        assert np.array_equal(value, getattr(reference, key)), key
+        assert np.array_equal(value, getattr(batched, key)), key
+        assert np.array_equal(value, getattr(again, key)), key
+    assert served.server.stats.step_requests == 2 * remote.inputs.shape[1]  # 1 message/step
+    assert served.server.stats.sessions_opened == 12  # reset re-used the sessions
+
+
+def test_one_robot_session_matches_its_controller(serve, controllers, sensors) -> None:
+    served = serve()
+    with connect(served.endpoint) as server:
+        assert (server.n_controllers, server.n_inputs) == (2, 14)
+        robot = server.open(controller=1)
+        first = np.array([robot.step(u) for u in sensors[0, :20]])
+        robot.reset()
+        second = np.array([robot.step(u) for u in sensors[0, :20]])
+        robot.close()
+        with pytest.raises(RemoteError) as err:
+            robot.step(sensors[0, 0])
+    assert err.value.code == ErrorCode.UNKNOWN_SESSION
+    expected = reference_commands(controllers[1], sensors[0, :20])
+    assert np.array_equal(first, expected) and np.array_equal(second, expected)
+
+
+def test_remote_engine_refuses_local_controllers(controllers) -> None:
+    cfg = compose_config("evaluate", SMALL)
+    env, robot = to_object(cfg.env, EnvConfig), to_object(cfg.robot, RobotConfig)
+    with pytest.raises(TypeError, match=r"evaluator\.engine=remote"):
+        evaluate_closed_loop(controllers, env, robot, 0.01, 2, 0, engine="remote")
+
+
+# --- bad requests: an error reply, the session and the server go on ---------------------
+
+
+def stepped_after_fault(served: Served, sensors: np.ndarray, fault) -> tuple:
+    """Step a session of controller 0 through ``sensors`` (T, n) with
+    ``fault(client, session)`` (which must raise RemoteError) between steps 5 and 6; return
+    its commands (T, 2) and the error."""
+    with connect(served.endpoint) as server:
+        robot = server.open(0)
+        out = []
+        for t, u in enumerate(sensors):
+            if t == 5:
+                with pytest.raises(RemoteError) as err:
+                    fault(server, robot)
+                assert not server.closed
+            out.append(robot.step(u))
+    return np.array(out), err.value
+
+
+@pytest.mark.parametrize(
+    ("fault", "code", "index"),
+    [
+        (lambda c, r: c.step([r.id], np.full((1, 14), np.nan)), ErrorCode.NOT_FINITE, 0),
+        (lambda c, r: c.step([r.id], np.zeros((1, 13))), ErrorCode.BAD_WIDTH, None),
+        (lambda c, r: c.step([r.id, r.id], np.zeros((2, 14))), ErrorCode.DUPLICATE_SESSION, 1),
+        (lambda c, r: c.step([r.id, 999], np.zeros((2, 14))), ErrorCode.UNKNOWN_SESSION, 1),
+        (lambda c, r: c.open_sessions([0, 7]), ErrorCode.BAD_CONTROLLER, 1),
+    ],
+    ids=["nan", "wrong-width", "duplicate", "unknown-session", "bad-controller"],
+)
+def test_a_refused_request_changes_no_state(serve, controllers, sensors, fault, code, index):
+    """The error names the item; the session's state is as if the request never came."""
+    served = serve()
+    got, err = stepped_after_fault(served, sensors[0, :12], fault)
+    assert err.code == code and err.index == index
+    assert np.array_equal(got, reference_commands(controllers[0], sensors[0, :12]))
+    assert served.server.stats.errors[code.name.lower()] == 1
+
+
+def test_a_nan_in_one_robot_steps_no_robot_of_the_request(serve, controllers, sensors) -> None:
+    served = serve()
+    with connect(served.endpoint) as server:
+        ids = server.open_sessions([0, 1])
+        bad = sensors[:2, 0].copy()
+        bad[1, 3] = np.inf
+        with pytest.raises(RemoteError, match="item 1") as err:
+            server.step(ids, bad)
+        assert err.value.index == 1
+        got = np.stack([server.step(ids, sensors[:2, t]) for t in range(10)], axis=1)
+    for j in range(2):
+        assert np.array_equal(got[j], reference_commands(controllers[j], sensors[j, :10]))
+
+
+def test_malformed_and_oversized_messages_get_errors_and_the_stream_goes_on(serve) -> None:
+    served = serve("serve.max_message_bytes=4096")
+    raw = Raw(served.endpoint)
+    raw.send(wire.LENGTH.pack(12) + b"XX" + bytes(10))  # bad magic
+    assert raw.error()[0] == ErrorCode.MALFORMED
+    raw.send(wire.LENGTH.pack(5) + b"hello")  # shorter than a header
+    assert raw.error()[0] == ErrorCode.MALFORMED
+    raw.send(wire.frame(MessageType.STEP, 3, 2, wire.step_body([1], np.zeros((1, 14)))))
+    assert raw.error()[0] == ErrorCode.MALFORMED  # count says 2, body holds 1
+    big = wire.frame(MessageType.OPEN, 11, 2000, wire.ids_body(np.zeros(2000)))  # 8 012 bytes
+    raw.send(big[:3000])
+    raw.send(big[3000:])  # the oversized frame arrives in pieces and is skipped whole
+    msg = raw.recv()
+    assert msg.type == MessageType.ERROR and msg.request_id == 11
+    assert wire.read_error(msg)[0] == ErrorCode.TOO_LARGE
+    raw.send(wire.frame(0x42, 12, 0))
+    assert raw.error()[0] == ErrorCode.UNKNOWN_TYPE
+    opened = raw.request(MessageType.OPEN, 1, wire.ids_body([0]), rid=13)
+    assert opened.type == MessageType.OPEN | wire.REPLY_BIT and opened.request_id == 13
+    (sid,) = wire.read_ids(opened)
+    reply = raw.request(MessageType.STEP, 1, wire.step_body([sid], np.zeros((1, 14))))
+    assert wire.read_commands(reply).shape == (1, 2)
+    assert served.server.stats.errors["malformed"] == 3
+
+
+def test_pipelined_requests_are_answered_in_order(serve) -> None:
+    served = serve()
+    raw = Raw(served.endpoint)
+    (sid,) = wire.read_ids(raw.request(MessageType.OPEN, 1, wire.ids_body([1])))
+    step = wire.step_body([sid], np.full((1, 14), 0.5))
+    raw.send(
+        wire.frame(MessageType.STEP, 100, 1, step)
+        + wire.frame(MessageType.RESET, 101, 1, wire.ids_body([sid]))
+        + wire.frame(MessageType.STEP, 102, 1, step)
+        + wire.frame(MessageType.STEP, 103, 1, wire.step_body([sid], np.full((1, 14), np.nan)))
+        + wire.frame(MessageType.CLOSE, 104, 1, wire.ids_body([sid]))
+    )
+    replies = [raw.recv() for _ in range(5)]
+    assert [r.request_id for r in replies] == [100, 101, 102, 103, 104]
+    assert [r.type for r in replies] == [0x84, 0x83, 0x84, 0xFF, 0x85]
+    assert np.array_equal(wire.read_commands(replies[0]), wire.read_commands(replies[2]))
+
+
+def test_requests_before_hello_are_refused(serve) -> None:
+    served = serve()
+    raw = Raw(served.endpoint, hello=False)
+    raw.send(wire.frame(MessageType.OPEN, 1, 1, wire.ids_body([0])))
+    assert raw.error()[0] == ErrorCode.UNAUTHORIZED
+    assert raw.request(MessageType.HELLO, 0).type == MessageType.HELLO | wire.REPLY_BIT
+
+
+# --- limits, token, disconnects ---------------------------------------------------------
+
+
+def test_a_disconnecting_client_frees_its_sessions(serve) -> None:
+    served = serve()
+    server = connect(served.endpoint)
+    server.open_sessions([0, 1, 0, 1, 0])
+    keeper = connect(served.endpoint)
+    keeper.open_sessions([1])
+    assert served.server.n_sessions == 6
+    server.close()
+    assert wait_for(lambda: served.server.n_sessions == 1)
+    assert served.server.stats.sessions_dropped == 5
+    keeper.close()
+
+
+def test_the_session_limit_refuses_opens_beyond_it(serve) -> None:
+    served = serve("serve.max_sessions=3")
+    with connect(served.endpoint) as server:
+        first = server.open_sessions([0, 1])
+        with pytest.raises(RemoteError) as err:
+            server.open_sessions([0, 0])
+        assert err.value.code == ErrorCode.SESSION_LIMIT
+        server.open_sessions([1])  # the third still fits
+        server.close_sessions(first)
+        server.open_sessions([0, 0])  # closing made room
+    assert served.server.stats.sessions_peak == 3
+
+
+def test_idle_sessions_expire(serve, sensors) -> None:
+    served = serve("serve.idle_timeout_s=0.4")
+    with connect(served.endpoint) as server:
+        busy, idle = server.open(0), server.open(1)
+        end = time.monotonic() + 1.2
+        while time.monotonic() < end:  # one robot keeps driving, the other stops
+            busy.step(sensors[0, 0])
+            time.sleep(0.05)
+        with pytest.raises(RemoteError) as err:
+            idle.step(sensors[0, 0])
+        assert err.value.code == ErrorCode.UNKNOWN_SESSION
+        busy.step(sensors[0, 0])
+    assert served.server.stats.sessions_expired == 1
+
+
+def test_a_silent_connection_without_sessions_is_closed(serve) -> None:
+    served = serve("serve.idle_timeout_s=0.3")
+    raw = Raw(served.endpoint, hello=False)
+    assert wait_for(lambda: served.server.n_connections == 0, timeout=3)
+    assert raw.sock.recv(1) == b""  # the server closed it
+
+
+def test_the_connection_limit_refuses_one_more(serve) -> None:
+    served = serve("serve.max_connections=1")
+    with connect(served.endpoint):
+        with pytest.raises(RemoteError) as err:
+            connect(served.endpoint)
+        assert err.value.code == ErrorCode.CONNECTION_LIMIT
+
+
+def test_a_token_is_required_when_set(serve, monkeypatch) -> None:
+    served = serve(token="s3cret")
+    monkeypatch.delenv("TMAZE_SERVE_TOKEN", raising=False)
+    for token in (None, "wrong"):
+        with pytest.raises(RemoteError) as err:
+            connect(served.endpoint, token=token)
+        assert err.value.code == ErrorCode.UNAUTHORIZED
+    with connect(served.endpoint, token="s3cret") as server:
+        server.open(0)
+    monkeypatch.setenv("TMAZE_SERVE_TOKEN", "s3cret")
+    with connect(served.endpoint) as server:  # taken from the environment
+        server.open(0)
+    assert wait_for(lambda: served.server.n_connections == 0)
+
+
+# --- the server goes away: one clear error, not a hang ----------------------------------
+
+
+def test_a_client_whose_server_stopped_gets_server_gone(serve, sensors) -> None:
+    served = serve()
+    server = connect(served.endpoint)
+    robot = server.open(0)
+    robot.step(sensors[0, 0])
+    served.stop()
+    start = time.monotonic()
+    with pytest.raises(ServerGone, match=r"closed the connection|dropped"):
+        robot.step(sensors[0, 1])
+    assert time.monotonic() - start < 2
+    with pytest.raises(ServerGone, match="is closed"):
+        robot.step(sensors[0, 1])
+
+
+def test_a_silent_server_times_out_and_a_missing_one_is_refused() -> None:
+    listener = socket.create_server(("127.0.0.1", 0))  # accepts, never answers
+    endpoint = wire.format_endpoint("127.0.0.1", listener.getsockname()[1])
+    start = time.monotonic()
+    with pytest.raises(ServerGone, match=r"no reply within 0.3 s"):
+        connect(endpoint, timeout=0.3)
+    assert time.monotonic() - start < 2
+    listener.close()
+    with pytest.raises(ServerGone, match="cannot connect"):
+        connect(endpoint, timeout=0.3)
+
+
+# --- configuration ----------------------------------------------------------------------
+
+
+def test_serve_config_composes_and_its_bad_values_name_the_key(monkeypatch) -> None:
+    cfg = compose_config("serve")
+    validate(cfg)
+    assert cfg.serve.host == "127.0.0.1" and cfg.force is True
+    assert compose_config("evaluate").serve is None
+    monkeypatch.delenv("TMAZE_SERVE_TOKEN", raising=False)
+    for override, key in [
+        ("serve.port=70000", "serve.port"),
+        ("serve.max_sessions=0", "serve.max_sessions"),
+        ("serve.engine=gpu", "serve.engine"),
+        ("serve.require_token=true", "serve.require_token"),
+        ("evaluator.engine=remote", "evaluator.endpoint"),
+        ("evaluator.engine=remote evaluator.endpoint=nohost", "evaluator.endpoint"),
+    ]:
+        with pytest.raises(ConfigError) as err:
+            validate(compose_config("serve", override.split()))
+        assert str(err.value).startswith(f"{key}: got ") and "allowed" in str(err.value)
+    monkeypatch.setenv("TMAZE_SERVE_TOKEN", "x")
+    validate(compose_config("serve", ["serve.require_token=true"]))
+
+
+# --- MLflow model URIs ------------------------------------------------------------------
+
+
+def test_a_runs_uri_resolves_to_its_verified_controllers(tmp_path, monkeypatch, controllers):
+    from tmaze import tracking
+    from tmaze.models.store import load_controllers, save_controllers
+    from tmaze.serve.stage import controllers_source
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv(tracking.PARENT_RUN_ENV, raising=False)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    cfg = compose_config("serve", ["tracking=sqlite"])
+    tracking.configure(cfg.tracking)
+    import mlflow
+
+    sha = save_controllers(controllers, compose_config("train", SMALL).model, tmp_path / "c")
+    with mlflow.start_run() as run:
+        mlflow.log_artifacts(str(tmp_path / "c"), "controllers")
+        mlflow.set_tag("tmaze.sha256.controllers", sha)
+    uri = f"runs:/{run.info.run_id}/controllers"
+    found = controllers_source(
+        compose_config("serve", ["tracking=sqlite", f"inputs.controllers={uri}"])
+    )
+    assert found.expected_sha256 == sha and found.source == uri
+    loaded = load_controllers(found.path, found.expected_sha256)
+    assert [c.name for c in loaded] == [c.name for c in controllers]
+
+    # a model that holds a pickle (what log_controller writes today) is refused, not loaded
+    model_uri = tracking.StageRun(run.info.run_id, _live=True).log_controller(
+        controllers[0], "controller_0", np.zeros((3, 14))
+    )
+    with pytest.raises(ProductError, match="no pickles are loaded"):
+        tracking.download_model_product(model_uri, "controllers")
+
+
+# --- the stages, as a user runs them ----------------------------------------------------
+
+REPO = Path(__file__).resolve().parents[1]
+STAGE_QUICK = [
+    "protocol.reservoirs=2",
+    "protocol.runs_per_reservoir=4",
+    "demonstrator.n_demos=6",
+    "model.nodes.reservoir.units=60",
+]
+
+
+TOKEN = "tok-7f3a9c"
+STAGE_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "TMAZE_SERVE_TOKEN": TOKEN}
+
+
+def run_stage(tmp_path: Path, stage: str, *overrides: str, name: str) -> Path:
+    out = tmp_path / name
+    proc = subprocess.run(
+        [sys.executable, "-m", f"pipelines.{stage}", *overrides, f"hydra.run.dir={out}"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=STAGE_ENV,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out
+
+
+@pytest.mark.slow
+def test_serve_and_remote_evaluate_stages_equal_in_process_and_stop_on_sigterm(tmp_path):
+    """train → serve (by train run id, token required) → evaluate engine=remote gives the
+    in-process evaluate's table; SIGTERM ends the serve run FINISHED with its counters, and
+    the token is recorded nowhere."""
+    import mlflow
+
+    run_stage(tmp_path, "train", *STAGE_QUICK, name="train")
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
+    train_run = mlflow.search_runs(search_all_experiments=True).iloc[0]["run_id"]
+    serve_out = tmp_path / "serve"
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pipelines.serve",
+            f"inputs.controllers={train_run}",
+            "serve.port=0",
+            "serve.require_token=true",
+            f"hydra.run.dir={serve_out}",
+        ],
+        cwd=tmp_path,
+        env=STAGE_ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert wait_for(lambda: (serve_out / "endpoint").exists(), timeout=120), "no endpoint"
+        endpoint = (serve_out / "endpoint").read_text().strip()
+        remote = run_stage(
+            tmp_path,
+            "evaluate",
+            *STAGE_QUICK,
+            "evaluator.engine=remote",
+            f"evaluator.endpoint={endpoint}",
+            name="remote",
+        )
+        local = run_stage(tmp_path, "evaluate", *STAGE_QUICK, "force=true", name="local")
+        client = connect(endpoint, token=TOKEN)
+        client.open(0)
+        server.send_signal(signal.SIGTERM)
+        _, stderr = server.communicate(timeout=60)
+    finally:
+        if server.poll() is None:
+            server.kill()
+    assert server.returncode == 0, stderr[-3000:]
+    with pytest.raises(ServerGone):
+        client.open(0)
+    mine = json.loads((remote / "tables.json").read_text())
+    theirs = json.loads((local / "tables.json").read_text())
+    assert mine == theirs
+    with np.load(remote / "episodes.npz") as a, np.load(local / "episodes.npz") as b:
+        for key in a.files:
+            equal_nan = a[key].dtype.kind == "f"  # cue_lost / turn_start hold NaN
+            assert np.array_equal(a[key], b[key], equal_nan=equal_nan), key
+
+    runs = mlflow.search_runs(search_all_experiments=True)
+    serve_run = runs[runs["tags.tmaze.stage"] == "serve"].iloc[0]
+    assert serve_run["status"] == "FINISHED"
+    assert serve_run["tags.tmaze.controllers"] == train_run
+    assert serve_run["tags.tmaze.serve.stopped_by"] == "SIGTERM"
+    assert serve_run["metrics.sessions_opened"] == 2 * 4 + 1
+    steps = 2 * 4 * (20 + 38)
+    assert serve_run["metrics.robot_steps"] == steps
+    assert serve_run["metrics.latency_p99_ms"] > 0
+    remote_run = runs[
+        runs["tags.tmaze.serve.endpoint"].eq(endpoint) & runs["tags.tmaze.stage"].eq("evaluate")
+    ]
+    assert remote_run.iloc[0]["tags.tmaze.controllers"] == train_run
+    assert not (serve_out / "endpoint").exists()
+    recorded = json.dumps(serve_run.dropna().to_dict(), default=str)
+    config = mlflow.artifacts.load_text(f"runs:/{serve_run['run_id']}/config.yaml")
+    assert TOKEN not in recorded and TOKEN not in config and "token_env" in config
