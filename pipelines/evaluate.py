@@ -29,13 +29,14 @@ log = logging.getLogger(__name__)
 @stage_main("evaluate", objective="overall")
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
     remote = cfg.evaluator.engine == "remote"
-    found = None if remote else upstream_product(cfg, cfg.inputs.controllers, "train", CONTROLLERS_DIR)
     if remote:  # the controllers stay on the server; only the simulator runs here
         server = connect(cfg.evaluator.endpoint)
         controllers = server.controllers()
         check_controllers_fit(controllers, cfg, f"{server.endpoint} ({server.source})")
         run.set_tags(remote_tags(server))
-    elif found is not None:
+    elif (
+        found := upstream_product(cfg, cfg.inputs.controllers, "train", CONTROLLERS_DIR)
+    ) is not None:
         controllers = load_controllers(found.path, found.expected_sha256)
         check_controllers_fit(controllers, cfg, found.source)
         run.set_tags({"tmaze.controllers": found.source})

@@ -100,9 +100,7 @@ class Client:
         self._ids = itertools.count(1)
         self._header = bytearray(wire.LENGTH.size)
         try:
-            self._sock = socket.create_connection(
-                (host, port), timeout=self.timeout
-            )
+            self._sock = socket.create_connection((host, port), timeout=self.timeout)
         except OSError as err:
             raise ServerGone(f"cannot connect to {self.endpoint}: {_reason(err)}") from None
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
