@@ -281,6 +281,18 @@ def test_remote_engine_refuses_local_controllers(controllers) -> None:
         evaluate_closed_loop(controllers, env, robot, 0.01, 2, 0, engine="remote")
 
 
+def test_the_standard_library_client_in_the_docs_drives_a_robot(serve, controllers, sensors):
+    """docs/serve.md's ~30-line client (struct + socket only) agrees with the spec."""
+    text = (Path(__file__).resolve().parents[1] / "docs" / "serve.md").read_text()
+    block = next(b for b in text.split("```python")[1:] if "def drive(" in b).split("```")[0]
+    namespace: dict = {}
+    exec(compile(block, "docs/serve.md", "exec"), namespace)
+    served = serve()
+    host, port = wire.parse_endpoint(served.endpoint)
+    commands = namespace["drive"](host, port, sensors[0, :10], controller=1)
+    assert np.array_equal(np.array(commands), reference_commands(controllers[1], sensors[0, :10]))
+
+
 # --- bad requests: an error reply, the session and the server go on ---------------------
 
 

@@ -1,0 +1,336 @@
+"""Real-time control across processes: the controller server against the in-process engines.
+
+    python -m benchmarks.realtime            # ~2-3 minutes on 2 cores
+    python -m benchmarks.realtime --quick    # smoke run
+
+It trains one paper cell's controllers in process (env A, 7 sensors, the paper's 500-unit
+ESN, 10 reservoirs), writes them as a controllers product, and starts the real stage
+``python -m pipelines.serve`` on them (a separate process, localhost, tracking off) — once
+per section, so each section's server counters are its own. Then:
+
+1. **One robot**: a simulated robot in this process drives closed-loop episodes through a
+   session, one round trip per control step; the round-trip time of every step (after one
+   warm-up episode) gives p50 / p90 / p99 / max, beside what the controller costs in process
+   (reservoirpy ``Model.step`` and the batched engine on one robot, same inputs).
+2. **300 robots, one client**: the cell's 300 test episodes with ``evaluator.engine=remote``
+   (all robots in one STEP message per step) against the in-process batched engine, timed;
+   the outcomes, commands and trajectories must be identical. The same 300 sessions then
+   replay the recorded sensor vectors without the simulator (the server's throughput alone),
+   and the server's own cost per step (its counters, read at SIGTERM) is set beside the
+   in-process batched engine's ``step`` on the same vectors.
+
+Results go to ``benchmarks/realtime.json`` with the machine. Every process runs BLAS on one
+thread. Timings are the median of ``--repeats`` runs; the machine is shared, so compare the
+figures measured in one run with each other.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy is imported anywhere, and for the server process
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import json  # noqa: E402
+import signal  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+from benchmarks.closed_loop import compare, machine_info, robot_steps  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent
+
+CELL = ["env=A", "robot=sensors7", "tracking=off"]
+QUICK_CELL = [*CELL, "protocol.reservoirs=2", "protocol.runs_per_reservoir=6"]
+QUICK_CELL += ["demonstrator.n_demos=8", "model.nodes.reservoir.units=100"]
+
+TARGETS = {
+    "one_robot_round_trip_p50_ms": 0.5,
+    "one_robot_round_trip_p99_ms": 2.0,
+    "many_robots_steps_per_s": 20_000,
+}
+
+
+@contextlib.contextmanager
+def served(controllers_dir: Path, out: Path, engine: str) -> Iterator[tuple[str, dict]]:
+    """``python -m pipelines.serve`` on ``controllers_dir`` (port 0, tracking off); yields its
+    endpoint and, after SIGTERM on exit, a dict filled with its final counters."""
+    stats: dict = {}
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipelines.serve",
+        f"inputs.controllers={controllers_dir}",
+        "tracking=off",
+        "serve.port=0",
+        f"serve.engine={engine}",
+        f"hydra.run.dir={out}",
+    ]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        endpoint_file = out / "endpoint"
+        deadline = time.monotonic() + 180
+        while not endpoint_file.exists():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the server did not start: {proc.stderr.read().decode()}")
+            time.sleep(0.05)
+        yield endpoint_file.read_text().strip(), stats
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        if proc.returncode != 0:
+            raise RuntimeError(f"server exited {proc.returncode}: {err.decode()[-2000:]}")
+        stats.update(json.loads((out / "serve_stats.json").read_text()))
+
+
+def percentiles(seconds: list[float] | np.ndarray) -> dict:
+    """p50 / p90 / p99 / max / mean [ms] of durations [s]."""
+    t = 1e3 * np.asarray(seconds)
+    out = {f"p{q}_ms": float(np.percentile(t, q)) for q in (50, 90, 99)}
+    return out | {"max_ms": float(t.max()), "mean_ms": float(t.mean()), "n": int(t.size)}
+
+
+def median_of(runs: list[dict], key: str) -> float:
+    return float(statistics.median(r[key] for r in runs))
+
+
+def one_robot_episodes(session, cfg, episodes: int, seed: int) -> tuple[list[float], np.ndarray]:
+    """Closed-loop episodes of one simulated robot driven through ``session``; the round-trip
+    time [s] of every step after the first episode, and every sensor vector it sent."""
+    from tmaze.config import EnvConfig, RobotConfig, to_object
+    from tmaze.rng import generator
+    from tmaze.sim.batch import BatchSim
+
+    env, robot = to_object(cfg.env, EnvConfig), to_object(cfg.robot, RobotConfig)
+    sim = BatchSim(env, robot, float(cfg.evaluator.sensor_noise))
+    times, sent = [], []
+    for j in range(episodes + 1):
+        session.reset()
+        obs = sim.reset(np.array([j % 2]), [generator(seed, "realtime", "one robot", j)])
+        for _ in range(sim.n_steps):
+            t0 = time.perf_counter()
+            command = session.step(obs[0])
+            dt = time.perf_counter() - t0
+            if j > 0:
+                times.append(dt)
+                sent.append(obs[0])
+            obs, _ = sim.step(command[None])
+    return times, np.array(sent)
+
+
+def in_process_step_times(controller, inputs: np.ndarray) -> dict:
+    """What one robot's step costs in process on the same sensor vectors: reservoirpy's
+    ``Model.step`` and the batched engine with a batch of one."""
+    from tmaze.models.batched import compile_batched
+
+    policy = compile_batched([controller])
+    policy.reset(np.array([0]))
+    controller.reset()
+    ref, fast = [], []
+    for u in inputs:
+        t0 = time.perf_counter()
+        controller.step(u)
+        t1 = time.perf_counter()
+        policy.step(u[None])
+        t2 = time.perf_counter()
+        ref.append(t1 - t0)
+        fast.append(t2 - t1)
+    return {"reference_model_step": percentiles(ref), "batched_one_robot": percentiles(fast)}
+
+
+def bench_one_robot(endpoint: str, controllers, cfg, episodes: int, repeats: int) -> dict:
+    from tmaze.serve import connect
+
+    runs, sent = [], None
+    with connect(endpoint) as server:
+        session = server.open(0)
+        for r in range(repeats):
+            times, sent = one_robot_episodes(session, cfg, episodes, seed=r)
+            runs.append(percentiles(times))
+    local = in_process_step_times(controllers[0], sent)
+    summary = {k: median_of(runs, k) for k in ("p50_ms", "p90_ms", "p99_ms", "max_ms", "mean_ms")}
+    return {
+        "episodes_per_repeat": episodes,
+        "steps_per_repeat": runs[0]["n"],
+        "round_trip": summary,
+        "round_trip_repeats": runs,
+        "in_process": local,
+        "transport_overhead_p50_ms": summary["p50_ms"] - local["reference_model_step"]["p50_ms"],
+    }
+
+
+def bench_many_robots(endpoint: str, controllers, cfg, repeats: int) -> dict:
+    """The cell's episodes, remote against in-process batched; then a replay without the
+    simulator, remote against the in-process batched engine's step alone."""
+    from tmaze.models.batched import compile_batched
+    from tmaze.protocol import evaluate_controllers
+    from tmaze.serve import connect
+
+    def run(engine: str, those):
+        cfg.evaluator.engine = engine
+        t0 = time.perf_counter()
+        res = evaluate_controllers(cfg, those, progress=False)
+        return res, time.perf_counter() - t0
+
+    out: dict = {}
+    with connect(endpoint) as server:
+        remote_runs = [run("remote", server.controllers()) for _ in range(repeats)]
+        local_runs = [run("batched", controllers) for _ in range(repeats)]
+        remote, local = remote_runs[-1][0], local_runs[-1][0]
+        steps = robot_steps(remote)
+        rate = lambda runs: steps / statistics.median(t for _, t in runs)  # noqa: E731
+        out["closed_loop"] = {
+            "episodes": len(remote.outcome),
+            "robot_steps": steps,
+            "remote_robot_steps_per_s": rate(remote_runs),
+            "batched_in_process_robot_steps_per_s": rate(local_runs),
+            "remote_seconds": [t for _, t in remote_runs],
+            "batched_seconds": [t for _, t in local_runs],
+            "agreement_remote_vs_batched": compare(remote, local),
+            "identical_arrays": all(
+                np.array_equal(v, getattr(local, k), equal_nan=v.dtype.kind == "f")
+                for k, v in vars(remote).items()
+                if isinstance(v, np.ndarray)
+            ),
+        }
+        # replay: the same sensor vectors, no simulator in the loop
+        inputs, index = remote.inputs, remote.controller
+        policy = server.policy()
+        trips = []
+        for _ in range(repeats):
+            policy.reset(index)
+            for t in range(inputs.shape[1]):
+                t0 = time.perf_counter()
+                policy.step(inputs[:, t])
+                trips.append(time.perf_counter() - t0)
+    fast = compile_batched(controllers)
+    local_steps = []
+    for _ in range(repeats):
+        fast.reset(index)
+        for t in range(inputs.shape[1]):
+            t0 = time.perf_counter()
+            fast.step(inputs[:, t])
+            local_steps.append(time.perf_counter() - t0)
+    n = inputs.shape[0]
+    out["replay"] = {
+        "robots": int(n),
+        "remote_round_trip": percentiles(trips),
+        "remote_robot_steps_per_s": n / float(np.median(trips)),
+        "batched_in_process_step": percentiles(local_steps),
+        "batched_in_process_robot_steps_per_s": n / float(np.median(local_steps)),
+    }
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="small smoke run")
+    parser.add_argument("--repeats", type=int, default=None)
+    parser.add_argument("--engine", default="reference", help="the server's serve.engine")
+    parser.add_argument("--output", type=Path, default=HERE / "realtime.json")
+    args = parser.parse_args(argv)
+    repeats = args.repeats or (1 if args.quick else 3)
+    episodes = 4 if args.quick else 30
+
+    threadpool_limits(1)
+    from tmaze.app import compose_config
+    from tmaze.models.store import save_controllers
+    from tmaze.protocol import train_controllers
+
+    cfg = compose_config("paper", QUICK_CELL if args.quick else CELL)
+    results: dict = {
+        "command": "python -m benchmarks.realtime" + (" --quick" if args.quick else ""),
+        "machine": machine_info(),
+        "config": {
+            "env": cfg.env.name,
+            "sensors": int(cfg.robot.n_sensors),
+            "units": int(cfg.model.nodes.reservoir.units),
+            "reservoirs": int(cfg.protocol.reservoirs),
+            "runs_per_reservoir": int(cfg.protocol.runs_per_reservoir),
+            "server_engine": args.engine,
+            "transport": "TCP, localhost, wire protocol v1",
+            "repeats": repeats,
+        },
+    }
+    print("training the cell's controllers in process")
+    controllers = [t.controller for t in train_controllers(cfg, progress=False)]
+    with tempfile.TemporaryDirectory(prefix="tmaze-realtime-") as tmp:
+        product = Path(tmp) / "controllers"
+        save_controllers(controllers, cfg.model, product)
+        print("one robot, round trip per control step")
+        with served(product, Path(tmp) / "serve-one", args.engine) as (endpoint, stats):
+            one = bench_one_robot(endpoint, controllers, cfg, episodes, repeats)
+        one["server"] = stats
+        results["one_robot"] = one
+        rt = one["round_trip"]
+        print(
+            f"  round trip p50 {rt['p50_ms']:.3f} ms, p99 {rt['p99_ms']:.3f} ms"
+            f" (in process: Model.step p50"
+            f" {one['in_process']['reference_model_step']['p50_ms']:.3f} ms)"
+        )
+        print(f"{len(controllers)} controllers x {cfg.protocol.runs_per_reservoir} robots")
+        with served(product, Path(tmp) / "serve-many", args.engine) as (endpoint, stats):
+            many = bench_many_robots(endpoint, controllers, cfg, repeats)
+        many["server"] = stats
+        results["many_robots"] = many
+    cl, rp = many["closed_loop"], many["replay"]
+    server = many["server"]
+    many["server_cost_per_step"] = {
+        "robots_per_step": rp["robots"],
+        "server_latency_p50_ms": server.get("latency_p50_ms"),
+        "server_engine_mean_ms": server.get("engine_mean_ms"),
+        "server_engine_per_robot_step_us": server.get("engine_per_robot_step_us"),
+        "batched_in_process_step_p50_ms": rp["batched_in_process_step"]["p50_ms"],
+        "batched_in_process_per_robot_step_us": 1e6 / rp["batched_in_process_robot_steps_per_s"],
+        "client_round_trip_p50_ms": rp["remote_round_trip"]["p50_ms"],
+    }
+    print(
+        f"  closed loop: remote {cl['remote_robot_steps_per_s']:.0f} robot-steps/s, in process"
+        f" batched {cl['batched_in_process_robot_steps_per_s']:.0f}; identical arrays"
+        f" {cl['identical_arrays']}"
+    )
+    sc = many["server_cost_per_step"]
+    print(
+        f"  per step of {rp['robots']} robots: server engine {sc['server_engine_mean_ms']:.2f} ms"
+        f" (request p50 {sc['server_latency_p50_ms']:.2f} ms), in-process batched"
+        f" {sc['batched_in_process_step_p50_ms']:.2f} ms, client round trip"
+        f" {sc['client_round_trip_p50_ms']:.2f} ms"
+    )
+    results["targets"] = {
+        "one_robot_round_trip_p50_ms": {
+            "target": TARGETS["one_robot_round_trip_p50_ms"],
+            "measured": rt["p50_ms"],
+            "met": rt["p50_ms"] <= TARGETS["one_robot_round_trip_p50_ms"],
+        },
+        "one_robot_round_trip_p99_ms": {
+            "target": TARGETS["one_robot_round_trip_p99_ms"],
+            "measured": rt["p99_ms"],
+            "met": rt["p99_ms"] <= TARGETS["one_robot_round_trip_p99_ms"],
+        },
+        "many_robots_steps_per_s": {
+            "target": TARGETS["many_robots_steps_per_s"],
+            "measured": cl["remote_robot_steps_per_s"],
+            "met": cl["remote_robot_steps_per_s"] >= TARGETS["many_robots_steps_per_s"],
+        },
+        "many_robots_same_outcomes": {"met": bool(cl["identical_arrays"])},
+    }
+    for name, t in results["targets"].items():
+        print(f"  target {name}: {'met' if t['met'] else 'NOT met'}")
+    args.output.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {args.output}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
