@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hmac
 import logging
+import selectors
 import socket
 import time
 from collections import deque
@@ -187,7 +188,8 @@ class ControllerServer:
         return self._token is not None
 
     def serve(self, report: Callable[[dict[str, float]], None] | None = None) -> ServerStats:
-        """Run the event loop until :meth:`stop`; return the final counters.
+        """Run the event loop until :meth:`stop`; return the final counters. A server
+        serves once: stopping closes its sockets.
 
         Parameters
         ----------
@@ -195,8 +197,6 @@ class ControllerServer:
             Called with :meth:`ServerStats.metrics` every ``settings.report_interval_s``
             seconds (if > 0), from the loop's thread.
         """
-        import selectors
-
         self.bind()
         assert self._listener is not None
         self._selector = sel = selectors.DefaultSelector()
@@ -228,7 +228,10 @@ class ControllerServer:
                     self._expire(now, idle)
                     next_tick = now + tick
                 if report is not None and interval > 0 and now >= next_report:
-                    report(self.stats.metrics())
+                    try:
+                        report(self.stats.metrics())
+                    except Exception:  # a tracking hiccup must not stop the robots
+                        log.exception("reporting the counters failed; serving on")
                     next_report = now + interval
         finally:
             for conn in list(self._conns.values()):
@@ -255,8 +258,6 @@ class ControllerServer:
             pass
 
     def _accept(self) -> None:
-        import selectors
-
         assert self._listener is not None
         while True:
             try:
@@ -349,8 +350,6 @@ class ControllerServer:
     def _watch(self, conn: _Connection) -> None:
         """Select writability while output is queued; stop reading from a client that does
         not read its replies (its queued output is then bounded by a few messages)."""
-        import selectors
-
         reading = len(conn.outbuf) < 4 * self.settings.max_message_bytes
         events = (selectors.EVENT_READ if reading else 0) | (
             selectors.EVENT_WRITE if conn.outbuf else 0
