@@ -522,6 +522,10 @@ def test_serve_config_composes_and_its_bad_values_name_the_key(monkeypatch) -> N
         assert str(err.value).startswith(f"{key}: got ") and "allowed" in str(err.value)
     monkeypatch.setenv("TMAZE_SERVE_TOKEN", "x")
     validate(compose_config("serve", ["serve.require_token=true"]))
+    remote = ["evaluator.engine=remote", "evaluator.endpoint=tcp://127.0.0.1:5757"]
+    validate(compose_config("evaluate", remote))
+    with pytest.raises(ConfigError, match="paper stage"):  # it trains its own controllers
+        validate(compose_config("paper", remote))
 
 
 # --- MLflow model URIs ------------------------------------------------------------------
@@ -662,3 +666,25 @@ def test_serve_and_remote_evaluate_stages_equal_in_process_and_stop_on_sigterm(t
     recorded = json.dumps(serve_run.dropna().to_dict(), default=str)
     config = mlflow.artifacts.load_text(f"runs:/{serve_run['run_id']}/config.yaml")
     assert TOKEN not in recorded and TOKEN not in config and "token_env" in config
+
+
+@pytest.mark.slow
+def test_the_realtime_benchmark_runs_and_writes_its_figures(tmp_path):
+    """No timing assertions (they depend on the machine): the run completes, the remote
+    closed loop equals the in-process one, and every figure the README quotes is there."""
+    out = tmp_path / "realtime.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "benchmarks.realtime", "--quick", "--output", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        env=STAGE_ENV,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads(out.read_text())
+    assert {"command", "machine", "config", "one_robot", "many_robots", "targets"} <= set(results)
+    assert results["many_robots"]["closed_loop"]["identical_arrays"] is True
+    assert results["one_robot"]["round_trip"]["p50_ms"] > 0
+    assert results["many_robots"]["server"]["robot_steps"] > 0
+    assert results["many_robots"]["server_cost_per_step"]["server_engine_mean_ms"] > 0

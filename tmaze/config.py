@@ -431,3 +431,15 @@ def validate(cfg: DictConfig) -> None:
         node = cfg.get(key)
         if node is not None:
             to_object(node, schema).validate(key)
+    evaluator = cfg.get("evaluator")
+    if (
+        evaluator is not None
+        and evaluator.get("engine") == "remote"
+        and cfg.get("stage") == "paper"
+    ):
+        # the paper stage trains its own controllers; a server holds someone else's
+        raise ConfigError(
+            "evaluator.engine",
+            "got 'remote' in the paper stage",
+            "batched, reference (remote tests a server's controllers: pipelines.evaluate)",
+        )
