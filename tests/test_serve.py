@@ -546,6 +546,7 @@ def test_a_runs_uri_resolves_to_its_verified_controllers(tmp_path, monkeypatch, 
     sha = save_controllers(controllers, compose_config("train", SMALL).model, tmp_path / "c")
     with mlflow.start_run() as run:
         mlflow.log_artifacts(str(tmp_path / "c"), "controllers")
+        mlflow.log_artifacts(str(tmp_path / "c"), "copy")  # no digest recorded for this one
         mlflow.set_tag("tmaze.sha256.controllers", sha)
     uri = f"runs:/{run.info.run_id}/controllers"
     found = controllers_source(
@@ -554,6 +555,8 @@ def test_a_runs_uri_resolves_to_its_verified_controllers(tmp_path, monkeypatch, 
     assert found.expected_sha256 == sha and found.source == uri
     loaded = load_controllers(found.path, found.expected_sha256)
     assert [c.name for c in loaded] == [c.name for c in controllers]
+    with pytest.raises(ProductError, match="records no sha256"):
+        tracking.download_model_product(f"runs:/{run.info.run_id}/copy", "controllers")
 
     # a model that holds a pickle (what log_controller writes today) is refused, not loaded
     model_uri = tracking.StageRun(run.info.run_id, _live=True).log_controller(

@@ -904,7 +904,7 @@ def download_artifact(run_id: str, rel_path: str, dst: Path | str | None = None)
     return Path(local)
 
 
-def download_model_product(uri: str, product: str) -> tuple[Path, str | None]:
+def download_model_product(uri: str, product: str) -> tuple[Path, str]:
     """Download an MLflow model's files (never loading it: no code runs) and find the data
     product ``product`` among them, e.g. the ``controllers`` folder of a logged controller.
 
@@ -912,29 +912,30 @@ def download_model_product(uri: str, product: str) -> tuple[Path, str | None]:
     ----------
     uri : str
         ``models:/<model id>``, ``models:/<name>/<version>``, ``models:/<name>@<alias>`` or
-        ``runs:/<run id>/<path>``.
+        ``runs:/<run id>/<product>``.
     product : str
         The product's kind: the folder returned is the one whose ``manifest.json`` names it.
 
     Returns
     -------
     path : Path
-        The local product folder (verify it with its reader, e.g.
-        :func:`tmaze.models.store.load_controllers`).
-    recorded_sha256 : str or None
-        The manifest digest MLflow recorded for it: the logged model's tag
-        ``tmaze.sha256.<product>``, else the source run's tag when it names this very manifest;
-        None when nothing recorded one (the product is then checked against its own manifest).
+        The local product folder; verify it with its reader against ``recorded_sha256``
+        (e.g. :func:`tmaze.models.store.load_controllers`).
+    recorded_sha256 : str
+        The manifest digest MLflow recorded when it was written: the logged model's tag
+        ``tmaze.sha256.<product>`` (or ``tmaze.sha256.controller``, one controller's
+        product), or for ``runs:/`` the run's tag ``tmaze.sha256.<product>``.
 
     Raises
     ------
     tmaze.products.ProductError
-        No such product in the model (e.g. a model that holds a pickle), or several.
+        No such product in the model (e.g. a model that holds a pickle), several, or no
+        recorded digest.
     """
     import mlflow
     from mlflow.tracking import MlflowClient
 
-    from tmaze.products import MANIFEST, ProductError, manifest_sha256
+    from tmaze.products import MANIFEST, ProductError
     from tmaze.stages import PRODUCT_SHA_TAG
 
     local = Path(
@@ -955,11 +956,10 @@ def download_model_product(uri: str, product: str) -> tuple[Path, str | None]:
             f"{uri}: holds {len(found)} {product!r} products (a {MANIFEST} of that kind); "
             "only models whose files are such a product can be used (no pickles are loaded)"
         )
-    client = MlflowClient()
-    tags: dict[str, str] = {}
-    run_id = None
+    keys = (PRODUCT_SHA_TAG + product, PRODUCT_SHA_TAG + "controller")
+    recorded = None
     if uri.startswith("models:/"):
-        ref = uri[len("models:/") :]
+        client, ref = MlflowClient(), uri[len("models:/") :]
         name, _, version = ref.partition("/")
         if version:
             model_id = client.get_model_version(name, version).model_id
@@ -967,15 +967,14 @@ def download_model_product(uri: str, product: str) -> tuple[Path, str | None]:
             model_id = client.get_model_version_by_alias(*ref.split("@", 1)).model_id
         else:
             model_id = ref
-        if model_id:
-            model = mlflow.get_logged_model(model_id)
-            tags, run_id = dict(model.tags), model.source_run_id
+        tags = mlflow.get_logged_model(model_id).tags if model_id else {}
+        recorded = next((tags[k] for k in keys if k in tags), None)
     elif uri.startswith("runs:/"):
-        run_id = uri[len("runs:/") :].split("/", 1)[0]
-    key = PRODUCT_SHA_TAG + product
-    recorded = tags.get(key)
-    if recorded is None and run_id and run_tags(run_id).get(key) == manifest_sha256(found[0]):
-        recorded = run_tags(run_id)[key]
+        run_id, _, path = uri[len("runs:/") :].partition("/")
+        if path.strip("/") == product:
+            recorded = run_tags(run_id).get(keys[0])
+    if recorded is None:
+        raise ProductError(f"{uri}: records no sha256 of its {product}; refusing to use it")
     return found[0], recorded
 
 

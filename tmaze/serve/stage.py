@@ -65,7 +65,7 @@ def open_server(cfg: DictConfig, source: Upstream) -> ControllerServer:
     The token is the value of the environment variable ``serve.token_env`` (none if unset).
     """
     settings = to_object(cfg.serve, ServeConfig)
-    if source.expected_sha256 is None:
+    if source.expected_sha256 is None:  # a local folder: no record to hold it against
         log.warning("%s: no recorded sha256; checked against its own manifest only", source.source)
     controllers = load_controllers(source.path, source.expected_sha256)
     token = os.environ.get(settings.token_env) or None
