@@ -98,7 +98,8 @@ def percentiles(seconds: list[float] | np.ndarray) -> dict:
     """p50 / p90 / p99 / max / mean [ms] of durations [s]."""
     t = 1e3 * np.asarray(seconds)
     out = {f"p{q}_ms": float(np.percentile(t, q)) for q in (50, 90, 99)}
-    return out | {"max_ms": float(t.max()), "mean_ms": float(t.mean()), "n": int(t.size)}
+    out |= {"max_ms": float(t.max()), "mean_ms": float(t.mean()), "n": int(t.size)}
+    return out | {"share_over_2ms": float((t > 2.0).mean())}
 
 
 def median_of(runs: list[dict], key: str) -> float:
@@ -159,7 +160,8 @@ def bench_one_robot(endpoint: str, controllers, cfg, episodes: int, repeats: int
             times, sent = one_robot_episodes(session, cfg, episodes, seed=r)
             runs.append(percentiles(times))
     local = in_process_step_times(controllers[0], sent)
-    summary = {k: median_of(runs, k) for k in ("p50_ms", "p90_ms", "p99_ms", "max_ms", "mean_ms")}
+    keys = ("p50_ms", "p90_ms", "p99_ms", "max_ms", "mean_ms", "share_over_2ms")
+    summary = {k: median_of(runs, k) for k in keys}
     return {
         "episodes_per_repeat": episodes,
         "steps_per_repeat": runs[0]["n"],
@@ -274,10 +276,11 @@ def main(argv: list[str] | None = None) -> dict:
         one["server"] = stats
         results["one_robot"] = one
         rt = one["round_trip"]
+        ref = one["in_process"]["reference_model_step"]
         print(
             f"  round trip p50 {rt['p50_ms']:.3f} ms, p99 {rt['p99_ms']:.3f} ms"
-            f" (in process: Model.step p50"
-            f" {one['in_process']['reference_model_step']['p50_ms']:.3f} ms)"
+            f" (in process, same inputs: Model.step p50 {ref['p50_ms']:.3f} ms,"
+            f" p99 {ref['p99_ms']:.3f} ms)"
         )
         print(f"{len(controllers)} controllers x {cfg.protocol.runs_per_reservoir} robots")
         with served(product, Path(tmp) / "serve-many", args.engine) as (endpoint, stats):
@@ -327,6 +330,8 @@ def main(argv: list[str] | None = None) -> dict:
     }
     for name, t in results["targets"].items():
         print(f"  target {name}: {'met' if t['met'] else 'NOT met'}")
+    with contextlib.suppress(OSError):
+        results["machine"]["load_average_at_end"] = list(os.getloadavg())
     args.output.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {args.output}")
     return results
