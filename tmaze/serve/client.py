@@ -40,6 +40,7 @@ TOKEN_ENV = "TMAZE_SERVE_TOKEN"
 default ``serve.token_env``)."""
 
 DEFAULT_TIMEOUT_S = 30.0
+RECV_BYTES = 1 << 16  # [bytes] read per recv call
 
 
 class ServerGone(ConnectionError):
@@ -98,7 +99,7 @@ class Client:
         self.endpoint = wire.format_endpoint(host, port)
         self.timeout = float(timeout)
         self._ids = itertools.count(1)
-        self._header = bytearray(wire.LENGTH.size)
+        self._inbox = bytearray()
         try:
             self._sock = socket.create_connection((host, port), timeout=self.timeout)
         except OSError as err:
@@ -116,21 +117,26 @@ class Client:
         self.close()
         return ServerGone(f"controller server {self.endpoint} {why}")
 
-    def _recv_exactly(self, n: int, into: bytearray | memoryview | None = None) -> memoryview:
+    def _recv_frame(self) -> bytes:
+        """The next reply message (without its length prefix); usually one ``recv``."""
         assert self._sock is not None
-        view = memoryview(into if into is not None else bytearray(n))[:n]
-        got = 0
-        while got < n:
+        buf = self._inbox
+        while True:
+            if len(buf) >= wire.LENGTH.size:
+                end = wire.LENGTH.size + wire.LENGTH.unpack_from(buf)[0]
+                if len(buf) >= end:
+                    data = bytes(buf[wire.LENGTH.size : end])
+                    del buf[:end]
+                    return data
             try:
-                k = self._sock.recv_into(view[got:], n - got)
+                chunk = self._sock.recv(RECV_BYTES)
             except TimeoutError:
                 raise self._gone(f"sent no reply within {self.timeout:g} s") from None
             except OSError as err:
                 raise self._gone(f"dropped the connection ({_reason(err)})") from None
-            if k == 0:
+            if not chunk:
                 raise self._gone("closed the connection")
-            got += k
-        return view
+            buf += chunk
 
     def _call(self, msg_type: int, count: int, *body: bytes) -> Message:
         """Send one request and return its reply; :class:`RemoteError` on an ERROR reply."""
@@ -143,8 +149,7 @@ class Client:
             raise self._gone(f"accepted no data within {self.timeout:g} s") from None
         except OSError as err:
             raise self._gone(f"dropped the connection ({_reason(err)})") from None
-        (size,) = wire.LENGTH.unpack(self._recv_exactly(wire.LENGTH.size, self._header))
-        data = bytes(self._recv_exactly(size))
+        data = self._recv_frame()
         try:
             reply = wire.decode(data)
         except WireError as err:
