@@ -9,6 +9,7 @@ defaults:
   - protocol: paper
   - model: esn
   - tracking: sqlite
+  - limits: default
   - experiment: null
   - sweep: null
   - debug: null
@@ -21,11 +22,15 @@ seed: 0                    # the one seed every random stream is derived from
 study: tmaze               # MLflow experiment name
 force: false               # recompute even if a finished run with the same config exists
 
+# One folder per launching process: the second plus the launcher's id (TMAZE_LAUNCH_ID, set
+# by tmaze.app before Hydra composes and inherited by sweep workers), so two launches in the
+# same second never share a folder. The stage's name comes from the primary config, never
+# from a value the user can override.
 hydra:
   run:
-    dir: outputs/${stage}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S}_${oc.env:TMAZE_LAUNCH_ID}
   sweep:
-    dir: multirun/${stage}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: multirun/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S}_${oc.env:TMAZE_LAUNCH_ID}
     subdir: ${hydra.job.num}
 inputs:
   demos: null              # demos.npz path or demonstrate run id; null = latest matching run

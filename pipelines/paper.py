@@ -10,13 +10,13 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from tmaze.app import stage_main
+from tmaze.app import check_paper_cells, stage_main
 from tmaze.protocol import cell_metrics
 from tmaze.stages import cell_name, mean_success, run_protocol
 from tmaze.tracking import StageRun
 
 
-@stage_main("paper", objective="mean_success")
+@stage_main("paper", objective="mean_success", precheck=check_paper_cells)
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
     def log_cell(cell: dict, trained: list, fresh: bool) -> None:
         params = {"env": cell["env"], "sensors": cell["sensors"], "noise": cell["noise"]}

@@ -18,6 +18,17 @@ from tmaze.sim.geometry import MazeGeometry
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def launch_id() -> None:
+    """The launch id the stages' output folders end in (``tmaze.app.LAUNCH_ENV``): a stage
+    exports it before Hydra composes; tests that compose the Hydra node themselves need it."""
+    import os
+
+    from tmaze.app import LAUNCH_ENV, launch_id
+
+    os.environ.setdefault(LAUNCH_ENV, launch_id())
+
+
 def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) -> DictConfig:
     """Compose ``conf/<stage>.yaml`` with Hydra overrides (:func:`tmaze.app.compose_config`)."""
     from tmaze.app import compose_config as compose

@@ -113,6 +113,7 @@ def test_delayed_edges_replay_reservoirpy_feedback_buffers() -> None:
 def test_a_custom_node_falls_back_with_one_log_line(caplog: pytest.LogCaptureFixture) -> None:
     cfg = model_config("esn", units=10)
     cfg.nodes["double"] = {"_target_": "tests.test_batched.Doubler"}
+    cfg.allowed_modules = ["tests.test_batched"]
     cfg.edges = [["input", "double"], ["double", "reservoir"], ["reservoir", "readout"]]
     x, y = demos(0)
     with caplog.at_level(logging.INFO):

@@ -178,7 +178,7 @@ def test_delays_map_to_reservoirpy_edges() -> None:
         ),
         (  # a constructor argument the node does not take
             lambda c: c.nodes.readout.update({"units": 5}),
-            "model.nodes.readout",
+            "model.nodes.readout.units",
         ),
         (
             lambda c: c.nodes.update({"input": {"_target_": "reservoirpy.nodes.Ridge"}}),

@@ -1,10 +1,15 @@
 """Entry-point plumbing shared by the stage scripts in ``pipelines/``.
 
 :func:`stage_main` wraps ``hydra.main``: it registers the config schemas, checks every value
-before the stage does any work (a :class:`~tmaze.config.ConfigError` becomes one line on
-stderr, exit status 2 and no output directory left behind), opens the stage's MLflow run and
-short-cuts a stage whose finished run can be reused. :func:`compose_config` composes the same
-configs outside a running stage (tests, notebooks, the gymnasium view).
+before the stage does any work (a :class:`~tmaze.config.ConfigError`, and any error Hydra
+raises while composing, becomes one line on stderr, exit status 2 and no output directory
+left behind; in a multirun only that job fails), opens the stage's MLflow run and short-cuts a
+stage whose finished run can be reused. :func:`compose_config` composes the same configs
+outside a running stage (tests, notebooks, the gymnasium view).
+
+Each launching process gets its own output folder: ``hydra.run.dir`` / ``hydra.sweep.dir``
+end in the launch id :data:`LAUNCH_ENV` that :func:`stage_main` exports before Hydra composes
+(sweep workers inherit it), so two stages started in the same second never share a folder.
 """
 
 from __future__ import annotations
@@ -13,15 +18,19 @@ import functools
 import os
 import shutil
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig
 
-from tmaze.config import ConfigError, register_configs, validate
+from tmaze.config import ConfigError, register_configs, validate, validate_choices
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+#: Environment variable holding the launching process's id, the last part of its output
+#: folder (``conf/<stage>.yaml``: ``hydra.run.dir``, ``hydra.sweep.dir``).
+LAUNCH_ENV = "TMAZE_LAUNCH_ID"
 
 
 def _pin_blas_threads() -> None:
@@ -42,6 +51,82 @@ def _in_multirun() -> bool:
     from hydra.types import RunMode
 
     return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+
+
+def launch_id() -> str:
+    """A name unique to this process among the stages running on this host: its pid.
+
+    Together with the second in the folder name it never repeats: a pid is reused only after
+    its process has exited.
+    """
+    return str(os.getpid())
+
+
+def _group_options(group: str) -> list[str]:
+    """Options of a config group on the running Hydra's search path (schemas left out)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    if not GlobalHydra.instance().is_initialized():
+        return []
+    options = GlobalHydra.instance().config_loader().get_group_options(group)
+    return [o for o in options if not o.endswith("_schema")]
+
+
+def _schema_allowed(err: Any) -> str:
+    """What the schema allows where an OmegaConf error occurred: the field's type, or the
+    schema's keys when the key does not exist."""
+    import dataclasses
+    import typing
+
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+    schema = getattr(err, "object_type", None)
+    if not dataclasses.is_dataclass(schema):
+        return "a value of the schema's type"
+    hints = typing.get_type_hints(schema)
+    if isinstance(err, (ConfigAttributeError, ConfigKeyError)) or err.key not in hints:
+        return f"one of {', '.join(f.name for f in dataclasses.fields(schema))}"
+    kind = hints[err.key]
+    names = {int: "an int", float: "a number", str: "a string", bool: "true or false"}
+    return names.get(kind, f"a value of type {getattr(kind, '__name__', kind)}")
+
+
+def config_error_line(err: BaseException) -> str | None:
+    """One line naming the key and what is allowed, for a bad-input error; None otherwise.
+
+    Handles :class:`~tmaze.config.ConfigError`, Hydra's composition errors (a missing group
+    option, an override of a key that does not exist or of the wrong type, a malformed
+    override) and OmegaConf's errors.
+    """
+    from hydra.errors import (
+        ConfigCompositionException,
+        MissingConfigException,
+        OverrideParseException,
+    )
+    from omegaconf.errors import OmegaConfBaseException
+
+    def first(text: object) -> str:
+        lines = str(text).strip().splitlines()
+        return lines[0].strip() if lines else ""
+
+    if isinstance(err, ConfigError):
+        return str(err)
+    if isinstance(err, MissingConfigException):
+        missing = str(err.missing_cfg_file or "")
+        group = missing.rpartition("/")[0]
+        options = [o for o in (err.options or []) if not o.endswith("_schema")]
+        allowed = ", ".join(options) if options else "an existing config"
+        return f"{group or missing}: no config {missing!r}; allowed: {allowed}"
+    if isinstance(err, OverrideParseException):
+        return f"override {err.override!r}: {first(err.message)}; allowed: Hydra's override grammar"
+    cause = err.__cause__ if isinstance(err, ConfigCompositionException) else err
+    if isinstance(cause, OmegaConfBaseException):
+        key = getattr(cause, "full_key", None) or "config"
+        what = first(getattr(cause, "msg", None) or cause)
+        return f"{key}: {what}; allowed: {_schema_allowed(cause)}"
+    if isinstance(err, ConfigCompositionException):
+        return f"config: {first(err)}; allowed: see the stage's --help"
+    return None
 
 
 def _discard_output_dir() -> None:
@@ -82,9 +167,75 @@ def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) ->
 
 
 StageTask = Callable[[DictConfig, Any, Path], float]
+Precheck = Callable[[DictConfig, list[str]], None]
 
 
-def stage_main(config_name: str, objective: str) -> Callable[[StageTask], Callable[[], Any]]:
+def check_stage(
+    cfg: DictConfig,
+    config_name: str,
+    choices: Mapping[str, Any],
+    overrides: Sequence[str] = (),
+    precheck: Precheck | None = None,
+) -> None:
+    """Every check a stage makes before it starts.
+
+    ``stage`` equal to the primary config's name, :func:`tmaze.config.validate`, the checks
+    that need Hydra's group ``choices`` (:func:`tmaze.config.validate_choices`), the paper
+    stage's ``protocol.envs`` against the env configs on Hydra's search path, then
+    ``precheck(cfg, overrides)`` (e.g. :func:`check_paper_cells`). A Hydra composition error
+    raised by ``precheck`` becomes a :class:`ConfigError`. Needs an initialised Hydra (inside
+    a stage, or :func:`compose_config`'s context) only for the search path and ``precheck``.
+    """
+    if cfg.get("stage") != config_name:
+        raise ConfigError(
+            "stage",
+            f"got {cfg.get('stage')!r}",
+            f"{config_name!r} (set by conf/{config_name}.yaml)",
+        )
+    validate(cfg)
+    validate_choices(cfg, choices)
+    if cfg.stage == "paper":
+        options = _group_options("env")
+        for i, name in enumerate(cfg.protocol.envs):
+            if options and name not in options:
+                raise ConfigError(
+                    f"protocol.envs[{i}]", f"no env config {name!r}", ", ".join(options)
+                )
+    if precheck is not None:
+        try:
+            precheck(cfg, list(overrides))
+        except ConfigError:
+            raise
+        except Exception as err:
+            line = config_error_line(err)
+            if line is None:
+                raise
+            key, _, rest = line.partition(": ")
+            problem, _, allowed = rest.partition("; allowed: ")
+            raise ConfigError(key, problem, allowed) from err
+
+
+def check_paper_cells(cfg: DictConfig, overrides: list[str]) -> None:
+    """The paper stage's precheck: compose and validate every cell
+    (:func:`tmaze.stages.cell_configs`) before the run, and refuse two cells of one name
+    (cells, their controllers and outputs are keyed by env name, sensors and noise)."""
+    from tmaze.stages import cell_configs
+
+    seen: set[tuple[str, int, float]] = set()
+    for cell in cell_configs(cfg, overrides):
+        name = (str(cell.env.name), int(cell.robot.n_sensors), float(cell.evaluator.sensor_noise))
+        if name in seen:
+            raise ConfigError(
+                "protocol.envs",
+                f"two cells named env {name[0]}, {name[1]} sensors, noise {name[2]:g}",
+                "env configs whose env.name is their file name",
+            )
+        seen.add(name)
+
+
+def stage_main(
+    config_name: str, objective: str, precheck: Precheck | None = None
+) -> Callable[[StageTask], Callable[[], Any]]:
     """Decorate a stage ``task(cfg, run, out) -> metric`` into a Hydra application.
 
     The wrapper validates ``cfg``, configures MLflow from ``cfg.tracking`` and opens the
@@ -98,6 +249,8 @@ def stage_main(config_name: str, objective: str) -> Callable[[StageTask], Callab
         Primary config in ``conf/`` and the stage's name.
     objective : str
         Metric the stage returns (read back from a reused run).
+    precheck : callable, optional
+        ``precheck(cfg, overrides)``: further checks before any work (see :func:`check_stage`).
     """
 
     def decorate(task: StageTask) -> Callable[[], Any]:
@@ -105,8 +258,17 @@ def stage_main(config_name: str, objective: str) -> Callable[[StageTask], Callab
 
         @functools.wraps(task)
         def checked(cfg: DictConfig) -> Any:
+            from hydra.core.hydra_config import HydraConfig
+
+            hydra_cfg = HydraConfig.get()
             try:
-                validate(cfg)
+                check_stage(
+                    cfg,
+                    config_name,
+                    dict(hydra_cfg.runtime.choices),
+                    list(hydra_cfg.overrides.task),
+                    precheck,
+                )
             except ConfigError as err:
                 _discard_output_dir()
                 print(f"config error: {err}", file=sys.stderr)
@@ -130,7 +292,23 @@ def stage_main(config_name: str, objective: str) -> Callable[[StageTask], Callab
         def main() -> Any:
             _pin_blas_threads()
             register_configs()
-            return app()
+            os.environ[LAUNCH_ENV] = launch_id()  # before Hydra resolves its folders
+            if os.environ.get("HYDRA_FULL_ERROR") == "1":
+                return app()  # the user asked for Hydra's full traces
+            # Hydra re-raises instead of printing a composition error over several lines and
+            # exiting 1; a bad input then gets one line and exit status 2 like a ConfigError.
+            os.environ["HYDRA_FULL_ERROR"] = "1"
+            try:
+                return app()
+            except Exception as err:
+                line = config_error_line(err)
+                if line is None:
+                    raise
+                if not isinstance(err, ConfigError):  # a ConfigError was printed by its job
+                    print(f"config error: {line}", file=sys.stderr)
+                sys.exit(2)
+            finally:
+                os.environ.pop("HYDRA_FULL_ERROR", None)
 
         return main
 

@@ -5,9 +5,21 @@ dimension or default is written once.
 
 Every YAML file under ``conf/`` is merged onto one of these dataclasses (registered in Hydra's
 ``ConfigStore`` by :func:`register_configs`), so a mistyped value fails at composition time.
-Range checks that types cannot express live in each dataclass's ``validate`` method and raise
-:class:`ConfigError` with the dotted key and what is allowed; :func:`validate` runs them all
-before a stage does any work.
+:func:`validate` then checks everything a type cannot express, before a stage does any work,
+and raises :class:`ConfigError` (one line, naming the dotted key and what is allowed):
+
+* every key is one of its schema's fields (a ``+``-added typo is rejected);
+* every float, anywhere (model arguments included), is finite and of magnitude at most
+  :data:`MAX_MAGNITUDE`;
+* names that end up in paths or MLflow names (``study``, ``env.name``, ``protocol.envs``,
+  ``experiment``, model and node names) match :data:`NAME_PATTERN`; ``stage`` is a stage;
+  ``seed`` is an int >= 0;
+* each group's ranges (its dataclass's ``validate``); protocol lists are non-empty, without
+  repeats;
+* the model graph (:func:`tmaze.models.graph.validate_model`: allowed node classes, checked
+  arguments, structure), without drawing a weight;
+* ``inputs.*`` name an existing file, an MLflow run id or a ``runs:/`` URI;
+* the work the stage will do fits ``limits.*`` (:mod:`tmaze.budget`).
 
 Units are given in brackets: [d.u.] distance units of the paper's simulator, [deg] degrees,
 [steps] simulation timesteps, [1] dimensionless.
@@ -15,26 +27,79 @@ Units are given in brackets: [d.u.] distance units of the paper's simulator, [de
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import re
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 
 class ConfigError(ValueError):
     """A configuration value outside what the framework accepts.
 
-    The message is one line: ``<dotted.key>: <problem>; allowed: <what is allowed>``.
+    The message is one line: ``<dotted.key>: <problem>; allowed: <what is allowed>``. The
+    exception pickles (its ``args`` are the constructor's), so a sweep worker can send it back.
     """
 
     def __init__(self, key: str, problem: str, allowed: str) -> None:
-        super().__init__(f"{key}: {problem}; allowed: {allowed}")
+        super().__init__(key, problem, allowed)
         self.key = key
+        self.problem = problem
+        self.allowed = allowed
+
+    def __str__(self) -> str:
+        return f"{self.key}: {self.problem}; allowed: {self.allowed}"
+
+
+def shown(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, clipped to ``limit`` characters so an error stays one short line."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 5]}...{text[-2:]}"
 
 
 def _require(ok: bool, key: str, value: Any, allowed: str) -> None:
     if not ok:
-        raise ConfigError(key, f"got {value!r}", allowed)
+        raise ConfigError(key, f"got {shown(value)}", allowed)
+
+
+#: Names used in paths, MLflow experiment/run/model names and cell keys.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_.-]+")
+NAME_ALLOWED = "a name of letters, digits, '_', '.' and '-' (not '.' or '..')"
+
+#: The stages, each a primary config ``conf/<stage>.yaml`` and a ``pipelines.<stage>`` module.
+STAGES = ("demonstrate", "train", "evaluate", "paper")
+
+#: Largest magnitude of any float leaf. No quantity of this simulator (lengths [d.u.], angles
+#: [deg], noise, hyperparameters) is meaningful beyond it, and squares of larger lengths
+#: start to lose the precision the ray caster needs.
+MAX_MAGNITUDE = 1e9
+
+#: An MLflow run id, and the URI forms ``inputs.*`` accept besides a path and a run id.
+RUN_ID_PATTERN = re.compile(r"[0-9a-f]{32}")
+RUNS_URI_PATTERN = re.compile(r"runs:/([0-9a-f]{32})/(\S+)")
+INPUT_SPEC_ALLOWED = (
+    "null (the latest matching run), an existing file path, a 32-hex MLflow run id, "
+    "or runs:/<run id>/<artifact path>"
+)
+
+
+def is_safe_name(value: Any) -> bool:
+    """Whether ``value`` is a string matching :data:`NAME_PATTERN`, other than ``.``/``..``."""
+    return (
+        isinstance(value, str)
+        and NAME_PATTERN.fullmatch(value) is not None
+        and value not in (".", "..")
+    )
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 @dataclass
@@ -235,6 +300,11 @@ class TrackingConfig:
     artifact_root: str = MISSING
     experiment: str = MISSING
 
+    def validate(self, prefix: str = "tracking") -> None:
+        _require(
+            is_safe_name(self.experiment), f"{prefix}.experiment", self.experiment, NAME_ALLOWED
+        )
+
 
 @dataclass
 class TrainerConfig:
@@ -280,6 +350,20 @@ class ProtocolConfig:
     noises: list[float] = MISSING
 
     def validate(self, prefix: str = "protocol") -> None:
+        for key, allowed in (
+            ("envs", "a non-empty list of env names without repeats"),
+            ("sensors", "a non-empty list of ints >= 1 without repeats"),
+            ("noises", "a non-empty list of floats >= 0 without repeats"),
+        ):
+            values = list(getattr(self, key))
+            _require(
+                len(values) > 0 and len(set(values)) == len(values),
+                f"{prefix}.{key}",
+                values,
+                allowed,
+            )
+        for i, name in enumerate(self.envs):
+            _require(is_safe_name(name), f"{prefix}.envs[{i}]", name, NAME_ALLOWED)
         _require(self.reservoirs >= 1, f"{prefix}.reservoirs", self.reservoirs, "an int >= 1")
         _require(
             self.runs_per_reservoir >= 2 and self.runs_per_reservoir % 2 == 0,
@@ -291,6 +375,21 @@ class ProtocolConfig:
             _require(n >= 1, f"{prefix}.sensors[{i}]", n, "ints >= 1")
         for i, s in enumerate(self.noises):
             _require(s >= 0, f"{prefix}.noises[{i}]", s, "floats >= 0")
+
+
+@dataclass
+class LimitsConfig:
+    """The work budget (``conf/limits/*.yaml``): a stage whose estimated work exceeds a limit
+    is refused before it starts (:mod:`tmaze.budget`); raise a limit to run it anyway."""
+
+    max_robot_steps: float = MISSING  # [robot-steps] simulated + network steps of the stage
+    max_operations: float = MISSING  # [1] ray-segment tests + multiply-adds, all phases
+    max_memory_gb: float = MISSING  # [GB] estimated peak of the largest arrays alive at once
+
+    def validate(self, prefix: str = "limits") -> None:
+        for key in ("max_robot_steps", "max_operations", "max_memory_gb"):
+            value = getattr(self, key)
+            _require(value > 0, f"{prefix}.{key}", value, "> 0")
 
 
 @dataclass
@@ -309,6 +408,7 @@ class Config:
     evaluator: EvaluatorConfig = MISSING
     protocol: ProtocolConfig = MISSING
     tracking: TrackingConfig = MISSING
+    limits: LimitsConfig = MISSING
     inputs: Any = None  # upstream run ids / paths for stages that chain (train, evaluate)
     experiment: Any = None
     sweep: Any = None
@@ -328,15 +428,19 @@ def register_configs() -> None:
     cs.store(group="evaluator", name="evaluator_schema", node=EvaluatorConfig)
     cs.store(group="protocol", name="protocol_schema", node=ProtocolConfig)
     cs.store(group="tracking", name="tracking_schema", node=TrackingConfig)
+    cs.store(group="limits", name="limits_schema", node=LimitsConfig)
 
 
 def to_object(cfg: Any, schema: type) -> Any:
     """Convert a config node (``DictConfig`` or dataclass) to an instance of ``schema``."""
     if isinstance(cfg, schema):
         return cfg
+    if isinstance(cfg, DictConfig) and OmegaConf.get_type(cfg) is schema:
+        return OmegaConf.to_object(cfg)  # composed onto the schema already: fields checked
     if isinstance(cfg, DictConfig):
         base = OmegaConf.structured(schema)
-        merged = OmegaConf.merge(base, cfg)
+        # resolved in place first: an interpolation such as ${study} refers to the root
+        merged = OmegaConf.merge(base, OmegaConf.to_container(cfg, resolve=True))
         return OmegaConf.to_object(merged)
     if isinstance(cfg, dict):
         return to_object(OmegaConf.create(cfg), schema)
@@ -350,12 +454,171 @@ _VALIDATED_GROUPS: dict[str, type] = {
     "trainer": TrainerConfig,
     "evaluator": EvaluatorConfig,
     "protocol": ProtocolConfig,
+    "tracking": TrackingConfig,
+    "limits": LimitsConfig,
 }
+
+#: Keys of ``inputs`` (upstream products of chained stages).
+INPUT_KEYS = ("demos", "controllers")
+
+
+def _join(prefix: str, key: Any) -> str:
+    return f"{prefix}.{key}" if prefix else str(key)
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def _dataclass_fields(schema: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(schema)
+    return {f.name: hints[f.name] for f in dataclasses.fields(schema)}
+
+
+#: Subtrees whose floats may exceed :data:`MAX_MAGNITUDE` (they count work, not the world).
+UNBOUNDED_KEYS = ("limits",)
+
+
+def check_leaves(
+    node: Any, schema: type | None = None, prefix: str = "", bounded: bool = True
+) -> None:
+    """Generic checks of a config tree: keys against the dataclass ``schema`` (nested
+    dataclass fields recursively), and every float leaf finite, with magnitude at most
+    :data:`MAX_MAGNITUDE` unless under :data:`UNBOUNDED_KEYS` (or ``bounded`` is false).
+
+    Raises
+    ------
+    ConfigError
+        For an unknown key, a missing (``???``) or unresolvable value, or a bad float.
+    """
+    if isinstance(node, DictConfig):
+        fields = _dataclass_fields(schema) if schema is not None else {}
+        for key in node.keys():
+            dotted = _join(prefix, key)
+            if schema is not None and key not in fields:
+                if key == "hydra" and not prefix:
+                    continue
+                raise ConfigError(dotted, "unknown key", f"one of {', '.join(fields)}")
+            try:
+                value = node[key]
+            except OmegaConfBaseException as err:
+                raise ConfigError(
+                    dotted, f"cannot be resolved ({_first_line(err)})", "a value"
+                ) from err
+            sub = fields.get(key)
+            sub = sub if dataclasses.is_dataclass(sub) else None
+            check_leaves(value, sub, dotted, bounded and dotted not in UNBOUNDED_KEYS)
+    elif isinstance(node, ListConfig):
+        for i in range(len(node)):
+            try:
+                value = node[i]
+            except OmegaConfBaseException as err:
+                raise ConfigError(f"{prefix}[{i}]", _first_line(err), "a value") from err
+            check_leaves(value, None, f"{prefix}[{i}]", bounded)
+    elif isinstance(node, float) and not math.isfinite(node):
+        raise ConfigError(prefix, f"got {shown(node)}", "a finite number")
+    elif isinstance(node, float) and bounded and abs(node) > MAX_MAGNITUDE:
+        raise ConfigError(
+            prefix, f"got {shown(node)}", f"a number of magnitude <= {MAX_MAGNITUDE:g}"
+        )
+
+
+def _check_run_keys(cfg: DictConfig) -> None:
+    stage = cfg.get("stage")
+    _require(stage in STAGES, "stage", stage, ", ".join(STAGES))
+    seed = cfg.get("seed")
+    _require(_is_int(seed) and seed >= 0, "seed", seed, "an int >= 0")
+    _require(is_safe_name(cfg.get("study")), "study", cfg.get("study"), NAME_ALLOWED)
+    experiment = cfg.get("experiment")  # a tag on every run
+    _require(
+        experiment is None or is_safe_name(experiment),
+        "experiment",
+        experiment,
+        f"null or {NAME_ALLOWED}",
+    )
+
+
+def check_input_spec(spec: Any, key: str) -> None:
+    """``spec`` is None, an existing file, a 32-hex MLflow run id or ``runs:/<id>/<path>``."""
+    if spec is None:
+        return
+    if not isinstance(spec, str) or not spec:
+        raise ConfigError(key, f"got {shown(spec)}", INPUT_SPEC_ALLOWED)
+    if RUN_ID_PATTERN.fullmatch(spec) or RUNS_URI_PATTERN.fullmatch(spec):
+        return
+    if spec.startswith("runs:/"):
+        raise ConfigError(
+            key, f"got {shown(spec)}: not runs:/<32-hex run id>/<path>", INPUT_SPEC_ALLOWED
+        )
+    if "://" in spec or spec.startswith("models:/"):
+        raise ConfigError(key, f"got {shown(spec)}: URI scheme not supported", INPUT_SPEC_ALLOWED)
+    path = Path(spec)
+    if not path.is_file():
+        problem = "is a directory" if path.is_dir() else "no such file"
+        raise ConfigError(key, f"got {shown(spec)}: {problem}", INPUT_SPEC_ALLOWED)
+
+
+def _check_inputs(inputs: Any, tracking: Any) -> None:
+    if inputs is None:
+        return
+    if not isinstance(inputs, Mapping):
+        raise ConfigError(
+            "inputs", f"got {shown(inputs)}", f"a mapping with keys {', '.join(INPUT_KEYS)}"
+        )
+    for key, spec in inputs.items():
+        if key not in INPUT_KEYS:
+            raise ConfigError(f"inputs.{key}", "unknown key", f"one of {', '.join(INPUT_KEYS)}")
+        check_input_spec(spec, f"inputs.{key}")
+        from_store = isinstance(spec, str) and not Path(spec).is_file()
+        if from_store and (tracking is None or not tracking.get("enabled", False)):
+            raise ConfigError(
+                f"inputs.{key}",
+                f"run {shown(spec)} named while tracking is off",
+                "a file path, or a run id with tracking=sqlite|server",
+            )
 
 
 def validate(cfg: DictConfig) -> None:
-    """Run every group's range checks on a composed config; raise :class:`ConfigError`."""
+    """Check every value of a composed stage config before any work; raise :class:`ConfigError`.
+
+    In order: :func:`check_leaves` (unknown keys, finite floats), the run keys (``stage``,
+    ``seed``, ``study``, ``experiment``), each group's ``validate``, the model graph, the
+    ``inputs`` and the work budget (:func:`tmaze.budget.check_budget`). Imports reservoirpy
+    (for the model's node classes) but draws no weight and allocates nothing large.
+    """
+    check_leaves(cfg, Config)
+    _check_run_keys(cfg)
     for key, schema in _VALIDATED_GROUPS.items():
         node = cfg.get(key)
         if node is not None:
             to_object(node, schema).validate(key)
+    if cfg.get("model") is not None:
+        from tmaze.models.graph import validate_model
+
+        validate_model(cfg.model)
+    _check_inputs(cfg.get("inputs"), cfg.get("tracking"))
+    if cfg.get("limits") is not None:
+        from tmaze.budget import check_budget
+
+        check_budget(cfg)
+
+
+def validate_choices(cfg: DictConfig, choices: Mapping[str, Any]) -> None:
+    """Checks that need Hydra's runtime group choices (``HydraConfig.get().runtime.choices``).
+
+    The paper stage composes each cell as ``env=<env.name>`` and keys its controllers by
+    ``env.name``, so there ``env.name`` must be the name of the env config it came from: an
+    ``env.name=X`` override would give every env the name X and let env-B cells reuse the
+    env-A controllers.
+    """
+    if cfg.get("stage") == "paper":
+        choice = choices.get("env")
+        name = cfg.env.name
+        _require(
+            choice is None or name == choice,
+            "env.name",
+            name,
+            f"{shown(choice)} in a paper run, the name of env={choice} (cells are keyed by it); "
+            "choose another env config instead",
+        )

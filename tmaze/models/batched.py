@@ -61,11 +61,16 @@ class UnsupportedGraph(ValueError):
     """
 
     def __init__(self, model_name: str, node: str, why: str) -> None:
-        super().__init__(
-            f"model {model_name} has node {node} the batched engine cannot vectorise "
-            f"({why}); using the reference path"
-        )
+        super().__init__(model_name, node, why)  # args pickle: a sweep worker sends it back
+        self.model_name = model_name
         self.node = node
+        self.why = why
+
+    def __str__(self) -> str:
+        return (
+            f"model {self.model_name} has node {self.node} the batched engine cannot "
+            f"vectorise ({self.why}); using the reference path"
+        )
 
 
 def _dense(w: object, dtype: np.dtype) -> np.ndarray:

@@ -9,65 +9,236 @@ A model config is::
     edges:                      # [src, dst] or [src, dst, delay]
       - [input, reservoir]
       - [reservoir, readout]
+    allowed_modules: [mynodes]  # optional: modules of custom node classes
 
 Nodes are wired by name rather than by Hydra interpolation because ``${...}`` to a node config
 would instantiate a second, independent copy of that node.  The reserved source ``input`` is
 the sensor vector; it becomes one reservoirpy ``Input`` node, which (unlike "every parentless
 node is a model input") lets the same sensor vector reach several nodes, e.g. the reservoir
 and, as a skip connection, the readout.
+
+A model config is data, never code: a ``_target_`` names a reservoirpy ``Node`` subclass under
+``reservoirpy.nodes`` or under a module listed in ``allowed_modules``, and this is checked on
+the dotted string before anything is imported; node arguments are plain values (numbers,
+strings, booleans, lists of them), checked against the class's signature and the ranges of
+:data:`ARGUMENT_RULES`; nothing is instantiated recursively.  :func:`validate_model` runs every
+check (arguments and graph structure) without drawing a weight, so a stage can reject a bad
+model before any work.
 """
 
 from __future__ import annotations
 
+import importlib
 import inspect
-from collections.abc import Mapping
+import math
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
-import hydra.utils
-from hydra.errors import InstantiationException
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from reservoirpy import Model
-from reservoirpy.node import Node
+from reservoirpy.node import Node, TrainableNode
 from reservoirpy.nodes import Input
 
-from tmaze.config import ConfigError
-from tmaze.rng import int_seed
+from tmaze.config import NAME_ALLOWED, ConfigError, is_safe_name, shown
 
 #: Reserved source name for the sensor vector in ``edges``.
 INPUT = "input"
 
+#: Modules whose node classes every model config may use.
+NODE_MODULES = ("reservoirpy.nodes",)
 
-def _accepts_seed(target: str) -> bool:
-    """True if the ``_target_`` callable takes a ``seed`` argument (e.g. ``Reservoir``)."""
-    obj = hydra.utils.get_object(target)
-    func = obj.__init__ if inspect.isclass(obj) else obj
+#: Keys of a model config.
+MODEL_KEYS = ("name", "nodes", "edges", "allowed_modules")
+
+_DOTTED = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+
+# reservoirpy.activationsfunc.get_function's names
+_ACTIVATIONS = ("tanh", "identity", "id", "relu", "re", "sigmoid", "sig", "softmax", "smax")
+_ACTIVATIONS += ("softplus", "sp")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _scalar_or_list(check: Callable[[Any], bool]) -> Callable[[Any], bool]:
+    def ok(v: Any) -> bool:
+        if isinstance(v, (list, tuple)):
+            return len(v) > 0 and all(ok(x) for x in v)
+        return check(v)
+
+    return ok
+
+
+def _in_unit_interval(v: Any) -> bool:
+    return _is_real(v) and 0 < v <= 1
+
+
+#: Range of every node argument the project's graphs use, by argument name, whichever node
+#: class takes it: ``name -> (check, allowed)``.  Arguments without a rule must be plain data.
+ARGUMENT_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "units": (lambda v: _is_int(v) and v >= 1, "an int >= 1"),
+    "sr": (lambda v: _is_real(v) and v >= 0, "a finite float >= 0 (spectral radius)"),
+    "lr": (_scalar_or_list(_in_unit_interval), "a float in (0, 1] (or a list of them)"),
+    "ridge": (lambda v: _is_real(v) and v >= 0, "a finite float >= 0"),
+    "input_connectivity": (_in_unit_interval, "a float in (0, 1]"),
+    "rc_connectivity": (_in_unit_interval, "a float in (0, 1]"),
+    "fb_connectivity": (_in_unit_interval, "a float in (0, 1]"),
+    "input_scaling": (_scalar_or_list(_is_real), "a finite float (or a list of them)"),
+    "fb_scaling": (_scalar_or_list(_is_real), "a finite float (or a list of them)"),
+    "bias": (_is_real, "a finite float (weights are drawn from the seed)"),
+    "proximity": (_scalar_or_list(_in_unit_interval), "a float in (0, 1] (or a list of them)"),
+    "activation": (lambda v: v in _ACTIVATIONS, f"one of {', '.join(_ACTIVATIONS)}"),
+    "seed": (lambda v: v is None or (_is_int(v) and v >= 0), "an int >= 0 or null"),
+    "input_dim": (lambda v: v is None or (_is_int(v) and v >= 1), "an int >= 1 or null"),
+    "output_dim": (lambda v: v is None or (_is_int(v) and v >= 1), "an int >= 1 or null"),
+    "fit_bias": (lambda v: isinstance(v, bool), "true or false"),
+    "delay": (lambda v: _is_int(v) and v >= 1, "an int >= 1"),
+    "order": (lambda v: _is_int(v) and v >= 1, "an int >= 1"),
+    "strides": (lambda v: _is_int(v) and v >= 1, "an int >= 1"),
+    "learning_rate": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
+    "alpha": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
+    "forgetting": (_in_unit_interval, "a float in (0, 1]"),
+    "dtype": (lambda v: v == "float64", "float64 (the test precision is evaluator.dtype)"),
+}
+
+#: Arguments that must be given even where the class has a default (Reservoir's ``units``
+#: defaults to None, which only works with an explicit weight matrix).
+REQUIRED_ARGUMENTS = ("units",)
+
+#: Weight arguments: always drawn by reservoirpy's initialisers from the node's seed.
+WEIGHT_ARGUMENTS = ("W", "Win", "Wout", "Wfb", "O")
+
+
+def _plain(value: Any) -> bool:
+    """A number, string, boolean, None, or a list of plain values (no mapping, no object)."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return True
+    return isinstance(value, (list, tuple)) and all(_plain(v) for v in value)
+
+
+def node_class(target: Any, allowed_modules: tuple[str, ...], key: str) -> type[Node]:
+    """The reservoirpy ``Node`` subclass named by ``target``, checked before it is imported.
+
+    Parameters
+    ----------
+    target : str
+        Dotted path ``package.module.Class``.
+    allowed_modules : tuple of str
+        Extra module names (``model.allowed_modules``) besides :data:`NODE_MODULES`.
+    key : str
+        Config key of the ``_target_`` (for the error message).
+
+    Raises
+    ------
+    ConfigError
+        When the string is not a dotted path under an allowed module, the module cannot be
+        imported, or the object is not a ``Node`` subclass.
+    """
+    modules = (*NODE_MODULES, *allowed_modules)
+    allowed = f"a reservoirpy Node class under {', '.join(modules)} (model.allowed_modules)"
+    if not isinstance(target, str) or not _DOTTED.fullmatch(target) or "." not in target:
+        raise ConfigError(key, f"got {shown(target)}", allowed)
+    module_name, _, class_name = target.rpartition(".")
+    if not any(module_name == m or module_name.startswith(m + ".") for m in modules):
+        raise ConfigError(key, f"{shown(target)} is outside the allowed modules", allowed)
     try:
-        params = inspect.signature(func).parameters
-    except (TypeError, ValueError):  # builtins without a signature cannot take our seed
-        return False
-    return "seed" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ConfigError(key, f"cannot import {shown(module_name)} ({err})", allowed) from err
+    cls = getattr(module, class_name, None)
+    if not (inspect.isclass(cls) and issubclass(cls, Node)):
+        what = "nothing" if cls is None else type(cls).__name__
+        raise ConfigError(key, f"{shown(target)} is {what}, not a Node class", allowed)
+    return cls
+
+
+def _parameters(cls: type) -> tuple[dict[str, inspect.Parameter], bool]:
+    """Keyword parameters of ``cls.__init__`` and whether it takes ``**kwargs``."""
+    try:
+        params = dict(inspect.signature(cls.__init__).parameters)
+    except (TypeError, ValueError):
+        return {}, True
+    params.pop("self", None)
+    var_kw = any(p.kind is p.VAR_KEYWORD for p in params.values())
+    named = {n: p for n, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+    return named, var_kw
+
+
+def node_arguments(node_cfg: Mapping[str, Any], cls: type, key: str) -> dict[str, Any]:
+    """The checked keyword arguments of one node config (everything but ``_target_``).
+
+    Raises
+    ------
+    ConfigError
+        For a nested mapping (a nested ``_target_`` is never instantiated), a Hydra
+        special key, an argument the class does not take, a missing required argument,
+        weights given explicitly, or a value outside :data:`ARGUMENT_RULES`.
+    """
+    params, var_kw = _parameters(cls)
+    args: dict[str, Any] = {}
+    for arg, value in node_cfg.items():
+        arg = str(arg)
+        akey = f"{key}.{arg}"
+        if arg == "_target_":
+            continue
+        if arg.startswith("_"):
+            raise ConfigError(akey, "Hydra instantiation keys are not node arguments", "unset")
+        if arg not in params and not var_kw:
+            settable = sorted(set(params) - {"name", *WEIGHT_ARGUMENTS})
+            raise ConfigError(
+                akey, f"{cls.__name__} takes no argument {shown(arg)}", f"one of {settable}"
+            )
+        if arg in WEIGHT_ARGUMENTS:
+            raise ConfigError(akey, "set explicitly", "unset (drawn from the node's seed)")
+        if not _plain(value):
+            raise ConfigError(
+                akey,
+                f"got {shown(value)} (nested settings are never instantiated)",
+                "a number, string, boolean, null or a list of them",
+            )
+        rule = ARGUMENT_RULES.get(arg)
+        if rule is not None and not rule[0](value):
+            raise ConfigError(akey, f"got {shown(value)}", rule[1])
+        args[arg] = value
+    for arg, p in params.items():
+        missing = arg not in args and arg not in ("name", "seed")
+        if missing and (p.default is p.empty or arg in REQUIRED_ARGUMENTS):
+            allowed = ARGUMENT_RULES[arg][1] if arg in ARGUMENT_RULES else "a value"
+            raise ConfigError(f"{key}.{arg}", f"{cls.__name__} needs it", allowed)
+    return args
 
 
 def _parse_edges(edges: Any, names: set[str], prefix: str) -> list[tuple[str, int, str]]:
     """Validate ``edges`` and return ``(src, delay, dst)`` triples in config order."""
-    if edges is None or isinstance(edges, (str, Mapping)):
-        raise ConfigError(f"{prefix}.edges", f"got {edges!r}", "a list of [src, dst(, delay)]")
+    if not isinstance(edges, (list, tuple)) or not edges:
+        raise ConfigError(
+            f"{prefix}.edges", f"got {shown(edges)}", "a non-empty list of [src, dst(, delay)]"
+        )
     parsed: list[tuple[str, int, str]] = []
     for i, edge in enumerate(edges):
         key = f"{prefix}.edges[{i}]"
-        if isinstance(edge, (str, Mapping)) or len(edge) not in (2, 3):
-            raise ConfigError(key, f"got {edge!r}", "[src, dst] or [src, dst, delay]")
-        src, dst = str(edge[0]), str(edge[1])
+        if not isinstance(edge, (list, tuple)) or len(edge) not in (2, 3):
+            raise ConfigError(key, f"got {shown(edge)}", "[src, dst] or [src, dst, delay]")
+        src, dst = edge[0], edge[1]
         delay = edge[2] if len(edge) == 3 else 0
         for end, name in (("source", src), ("destination", dst)):
             known = names | {INPUT} if end == "source" else names
-            if name not in known:
+            if not isinstance(name, str) or name not in known:
                 raise ConfigError(
-                    key, f"unknown {end} node {name!r}", f"one of {sorted(known)} ({prefix}.nodes)"
+                    key,
+                    f"unknown {end} node {shown(name)}",
+                    f"one of {sorted(known)} ({prefix}.nodes)",
                 )
         # bool is an int subclass; `true` as a delay is a typo, not 1 step.
-        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
-            raise ConfigError(f"{key}[2]", f"delay {delay!r}", "an int >= 0 [steps]")
+        if not _is_int(delay) or delay < 0:
+            raise ConfigError(f"{key}[2]", f"delay {shown(delay)}", "an int >= 0 [steps]")
         if src == INPUT and delay > 0:
             # A delayed sensor vector would need a buffer on the Input node; nothing in the
             # project needs it and it would only hide a mistake.
@@ -78,16 +249,167 @@ def _parse_edges(edges: Any, names: set[str], prefix: str) -> list[tuple[str, in
     return parsed
 
 
+def _plain_config(model_cfg: Any, prefix: str) -> dict[str, Any]:
+    if isinstance(model_cfg, (DictConfig, ListConfig)):
+        model_cfg = OmegaConf.to_container(model_cfg, resolve=True)
+    if not isinstance(model_cfg, Mapping):
+        raise ConfigError(prefix, f"got {shown(model_cfg)}", "a mapping with nodes and edges")
+    cfg = dict(model_cfg)
+    for k in cfg:
+        if k not in MODEL_KEYS:
+            raise ConfigError(f"{prefix}.{k}", "unknown key", f"one of {', '.join(MODEL_KEYS)}")
+    return cfg
+
+
+def _allowed_modules(value: Any, prefix: str) -> tuple[str, ...]:
+    key = f"{prefix}.allowed_modules"
+    allowed = "a list of module names (dotted identifiers)"
+    if value is None:
+        return ()
+    if not isinstance(value, list):
+        raise ConfigError(key, f"got {shown(value)}", allowed)
+    for i, m in enumerate(value):
+        if not isinstance(m, str) or not _DOTTED.fullmatch(m):
+            raise ConfigError(f"{key}[{i}]", f"got {shown(m)}", allowed)
+    return tuple(value)
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """A checked model config, before anything is instantiated.
+
+    Attributes
+    ----------
+    name : str
+    classes : dict of str to type
+        Node name -> its reservoirpy ``Node`` subclass, in config order.
+    arguments : dict of str to dict
+        Node name -> the keyword arguments the config gives (checked).
+    settings : dict of str to dict
+        Node name -> every argument with the class's defaults filled in.
+    trainable : dict of str to bool
+    edges : list of (src, delay, dst)
+    """
+
+    name: str
+    classes: dict[str, type]
+    arguments: dict[str, dict[str, Any]]
+    settings: dict[str, dict[str, Any]]
+    trainable: dict[str, bool]
+    edges: list[tuple[str, int, str]]
+
+
+def graph_spec(model_cfg: Any, prefix: str = "model") -> GraphSpec:
+    """Check a model config's keys, names, node classes, arguments and edges.
+
+    Raises
+    ------
+    ConfigError
+        See :func:`build_model` (everything but the structural checks that need the graph).
+    """
+    cfg = _plain_config(model_cfg, prefix)
+    name = cfg.get("name", "model")
+    if not is_safe_name(name):
+        raise ConfigError(f"{prefix}.name", f"got {shown(name)}", NAME_ALLOWED)
+    modules = _allowed_modules(cfg.get("allowed_modules"), prefix)
+    nodes_cfg = cfg.get("nodes")
+    if not isinstance(nodes_cfg, Mapping) or len(nodes_cfg) == 0:
+        raise ConfigError(
+            f"{prefix}.nodes", f"got {shown(nodes_cfg)}", "a non-empty mapping name -> node"
+        )
+    if INPUT in nodes_cfg:
+        raise ConfigError(f"{prefix}.nodes.{INPUT}", "reserved name", "any other node name")
+    for n in nodes_cfg:
+        if not is_safe_name(n):
+            raise ConfigError(f"{prefix}.nodes", f"node name {shown(n)}", NAME_ALLOWED)
+    edges = _parse_edges(cfg.get("edges"), set(nodes_cfg), prefix)
+    classes, arguments, settings, trainable = {}, {}, {}, {}
+    for n, node_cfg in nodes_cfg.items():
+        nkey = f"{prefix}.nodes.{n}"
+        if not isinstance(node_cfg, Mapping) or "_target_" not in node_cfg:
+            raise ConfigError(nkey, f"got {shown(node_cfg)}", "a mapping with a _target_")
+        if node_cfg.get("name", n) != n:
+            raise ConfigError(
+                f"{nkey}.name", f"got {shown(node_cfg['name'])}", f"{shown(n)} or unset"
+            )
+        cls = node_class(node_cfg["_target_"], modules, f"{nkey}._target_")
+        params, _ = _parameters(cls)
+        defaults = {k: p.default for k, p in params.items() if p.default is not p.empty}
+        classes[n] = cls
+        arguments[n] = node_arguments(node_cfg, cls, nkey)
+        settings[n] = {**defaults, **arguments[n]}
+        trainable[n] = issubclass(cls, TrainableNode)
+    return GraphSpec(str(name), classes, arguments, settings, trainable, edges)
+
+
+def _build(model_cfg: Any, seed: int, key: tuple, prefix: str) -> Model:
+    from tmaze.rng import int_seed
+
+    spec = graph_spec(model_cfg, prefix)
+    edges = spec.edges
+    nodes: dict[str, Node] = {INPUT: Input(name=INPUT)}
+    for n, cls in spec.classes.items():
+        args = {**spec.arguments[n], "name": n}
+        params, var_kw = _parameters(cls)
+        if args.get("seed") is None and ("seed" in params or var_kw):
+            args["seed"] = int_seed(seed, *key, "node", n)
+        try:
+            nodes[n] = cls(**args)  # reservoirpy nodes are lazy: no weight is drawn here
+        except Exception as err:  # a node's own argument check, e.g. a custom class's
+            problem = str(err).splitlines()[0] if str(err) else type(err).__name__
+            raise ConfigError(
+                f"{prefix}.nodes.{n}", problem, f"valid arguments of {cls.__name__}"
+            ) from err
+
+    used = [nodes[INPUT]] if any(src == INPUT for src, _, _ in edges) else []
+    try:
+        model = Model(
+            nodes=used + [nodes[n] for n in spec.classes],
+            edges=[(nodes[s], d, nodes[t]) for s, d, t in edges],
+        )
+    except ValueError as err:  # reservoirpy's topological sort reports an undelayed cycle
+        problem = str(err).splitlines()[0] if str(err) else "invalid graph"
+        raise ConfigError(
+            f"{prefix}.edges", problem, "a graph whose cycles all have a delay"
+        ) from err
+
+    outs = [n.name for n in model.outputs]
+    trainable = [n.name for n in model.trainable_nodes]
+    if len(outs) != 1 or trainable != outs:
+        raise ConfigError(
+            f"{prefix}.edges",
+            f"outputs (nodes without an outgoing undelayed edge) {outs}, trainable nodes {trainable}",
+            "exactly one trainable node (the readout), which is the only output",
+        )
+    model.name = spec.name  # reservoirpy's Model has no name; batched/log messages use this one
+    return model
+
+
+def validate_model(model_cfg: Any, prefix: str = "model") -> None:
+    """Every check :func:`build_model` makes, without drawing a weight.
+
+    reservoirpy nodes are lazy (weights, spectral radius, states are made by ``initialize``),
+    so building the uninitialised graph costs microseconds at any size.
+
+    Raises
+    ------
+    ConfigError
+        See :func:`build_model`.
+    """
+    _build(model_cfg, 0, (), prefix)
+
+
 def build_model(model_cfg: DictConfig | Mapping[str, Any], seed: int, key: tuple = ()) -> Model:
     """Instantiate the nodes of a model config once each and wire them into a ``Model``.
 
     Parameters
     ----------
     model_cfg : DictConfig or dict
-        ``name`` (str), ``nodes`` (mapping name -> ``{_target_: ..., **kwargs}``) and ``edges``
+        ``name`` (str), ``nodes`` (mapping name -> ``{_target_: ..., **kwargs}``), ``edges``
         (list of ``[src, dst]`` or ``[src, dst, delay]``; ``delay`` [steps] is an int >= 0,
         mapped to reservoirpy's ``(src, delay, dst)`` edge, i.e. ``dst`` reads ``src``'s output
-        of ``delay`` steps ago).  ``input`` as a source is the sensor vector.
+        of ``delay`` steps ago) and optionally ``allowed_modules`` (modules of custom node
+        classes).  ``input`` as a source is the sensor vector.
     seed : int
         The run seed.  Every node named ``n`` whose constructor takes ``seed`` and whose config
         sets none gets ``seed = tmaze.rng.int_seed(seed, *key, "node", n)``, so each reservoir
@@ -104,64 +426,12 @@ def build_model(model_cfg: DictConfig | Mapping[str, Any], seed: int, key: tuple
     Raises
     ------
     tmaze.config.ConfigError
-        (a ``ValueError``) naming the config key, for: a missing/empty ``nodes``, a node named
-        ``input``, a node that cannot be instantiated or is not a reservoirpy ``Node``, an edge to an unknown node, a bad
-        or duplicate edge or delay, a cycle without delay, or a graph that does not have
-        exactly one trainable node as its one output.
+        (a ``ValueError``) naming the config key, for: an unknown key; a missing/empty
+        ``nodes``; a node named ``input``; a name outside ``[A-Za-z0-9_.-]+``; a ``_target_``
+        that is not a ``Node`` class under ``reservoirpy.nodes`` or ``allowed_modules``; an
+        argument the class does not take, a missing one, a nested mapping or a value outside
+        :data:`ARGUMENT_RULES`; an edge to an unknown node; a bad or duplicate edge or delay;
+        a cycle without delay; or a graph that does not have exactly one trainable node as
+        its one output.
     """
-    cfg = model_cfg if isinstance(model_cfg, DictConfig) else OmegaConf.create(dict(model_cfg))
-    prefix = "model"
-    name = str(cfg.get("name", "model"))
-    nodes_cfg = cfg.get("nodes")
-    if not isinstance(nodes_cfg, Mapping) or len(nodes_cfg) == 0:
-        raise ConfigError(
-            f"{prefix}.nodes", f"got {nodes_cfg!r}", "a non-empty mapping name -> node"
-        )
-    if INPUT in nodes_cfg:
-        raise ConfigError(f"{prefix}.nodes.{INPUT}", "reserved name", "any other node name")
-    edges = _parse_edges(cfg.get("edges"), set(nodes_cfg), prefix)
-
-    nodes: dict[str, Node] = {INPUT: Input(name=INPUT)}
-    for n, node_cfg in nodes_cfg.items():
-        nkey = f"{prefix}.nodes.{n}"
-        if not isinstance(node_cfg, Mapping) or "_target_" not in node_cfg:
-            raise ConfigError(nkey, f"got {node_cfg!r}", "a mapping with a _target_")
-        if node_cfg.get("name", n) != n:
-            raise ConfigError(f"{nkey}.name", f"got {node_cfg.name!r}", f"{n!r} or unset")
-        overrides: dict[str, Any] = {"name": n}
-        if node_cfg.get("seed") is None and _accepts_seed(node_cfg._target_):
-            overrides["seed"] = int_seed(seed, *key, "node", n)
-        # _convert_="all": reservoirpy does numpy maths on its arguments and must not get
-        # ListConfig/DictConfig objects (e.g. a per-input input_scaling list).
-        try:
-            node = hydra.utils.instantiate(node_cfg, _convert_="all", **overrides)
-        except InstantiationException as err:
-            problem = str(err).splitlines()[1] if "\n" in str(err) else str(err)
-            raise ConfigError(nkey, problem, f"valid arguments of {node_cfg._target_}") from err
-        if not isinstance(node, Node):
-            raise ConfigError(
-                f"{nkey}._target_", f"built a {type(node).__name__}", "a reservoirpy Node"
-            )
-        nodes[n] = node
-
-    used = [nodes[INPUT]] if any(src == INPUT for src, _, _ in edges) else []
-    try:
-        model = Model(
-            nodes=used + [nodes[n] for n in nodes_cfg],
-            edges=[(nodes[s], d, nodes[t]) for s, d, t in edges],
-        )
-    except ValueError as err:  # reservoirpy's topological sort reports an undelayed cycle
-        raise ConfigError(
-            f"{prefix}.edges", str(err), "a graph whose cycles all have a delay"
-        ) from err
-
-    outs = [n.name for n in model.outputs]
-    trainable = [n.name for n in model.trainable_nodes]
-    if len(outs) != 1 or trainable != outs:
-        raise ConfigError(
-            f"{prefix}.edges",
-            f"outputs (nodes without an outgoing undelayed edge) {outs}, trainable nodes {trainable}",
-            "exactly one trainable node (the readout), which is the only output",
-        )
-    model.name = name  # reservoirpy's Model has no name; batched/log messages use this one
-    return model
+    return _build(model_cfg, seed, key, "model")
