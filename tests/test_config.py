@@ -90,13 +90,19 @@ def demonstrate(cwd: Path, *args: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize(
     ("override", "expect"),
-    [("robot.n_sensors=0", "robot.n_sensors: got 0; allowed: an int >= 1"), ("env=C", "env/C")],
+    [
+        ("robot.n_sensors=0", "robot.n_sensors: got 0; allowed: an int >= 1"),
+        ("env=C", "env: no config 'env/C'; allowed: A, B, long"),
+        ("robot.n_sensors=seven", "robot.n_sensors: Value 'seven' of type 'str' could not"),
+        ("experiment=1", "experiment: got 1; allowed: null or one of best, paper"),
+    ],
 )
-def test_bad_override_exits_nonzero_and_writes_nothing(tmp_path: Path, override, expect):
+def test_bad_override_is_one_line_exit_2_and_writes_nothing(tmp_path: Path, override, expect):
     run_dir = tmp_path / "run"
-    proc = demonstrate(tmp_path, override, "tracking=off", f"hydra.run.dir={run_dir}")
-    assert proc.returncode != 0
-    assert expect in proc.stderr
+    proc = demonstrate(tmp_path, override, f"hydra.run.dir={run_dir}")
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"config error: {expect}"), lines
     assert not run_dir.exists()
     assert not (tmp_path / "mlruns").exists()
 

@@ -24,7 +24,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from tmaze.config import ConfigError, register_configs, validate, validate_choices
+from tmaze.config import ConfigError, register_configs, shown, validate, validate_choices
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 
@@ -127,6 +127,31 @@ def config_error_line(err: BaseException) -> str | None:
     if isinstance(err, ConfigCompositionException):
         return f"config: {first(err)}; allowed: see the stage's --help"
     return None
+
+
+def check_group_overrides(args: Sequence[str]) -> None:
+    """Refuse a config-group override whose value is not an option name (``experiment=1``),
+    before Hydra composes (Hydra raises a bare ``ValueError`` for it).
+
+    Raises
+    ------
+    ConfigError
+    hydra.errors.OverrideParseException
+        For an override that does not parse.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir() and p.name != "hydra"}
+    candidates = [a for a in args if "=" in a and not a.startswith("-")]
+    for override in OverridesParser.create().parse_overrides(candidates):
+        if override.key_or_group not in groups or override.is_sweep_override():
+            continue
+        value = override.value()
+        if value is not None and not isinstance(value, str):
+            options = sorted(p.stem for p in (CONF_DIR / override.key_or_group).glob("*.yaml"))
+            raise ConfigError(
+                override.key_or_group, f"got {shown(value)}", f"null or one of {', '.join(options)}"
+            )
 
 
 def _discard_output_dir() -> None:
@@ -272,6 +297,7 @@ def stage_main(
             except ConfigError as err:
                 _discard_output_dir()
                 print(f"config error: {err}", file=sys.stderr)
+                err.printed = True  # pickled with it from a sweep worker
                 if _in_multirun():
                     raise  # a failed job: Hydra runs the rest of the sweep, then reports it
                 sys.exit(2)
@@ -299,12 +325,13 @@ def stage_main(
             # exiting 1; a bad input then gets one line and exit status 2 like a ConfigError.
             os.environ["HYDRA_FULL_ERROR"] = "1"
             try:
+                check_group_overrides(sys.argv[1:])
                 return app()
             except Exception as err:
                 line = config_error_line(err)
                 if line is None:
                     raise
-                if not isinstance(err, ConfigError):  # a ConfigError was printed by its job
+                if not getattr(err, "printed", False):  # a sweep job printed its own
                     print(f"config error: {line}", file=sys.stderr)
                 sys.exit(2)
             finally:

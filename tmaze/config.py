@@ -89,6 +89,10 @@ INPUT_SPEC_ALLOWED = (
 )
 
 
+#: A tracking URI names its scheme (MLflow 3 refuses a bare path as a file store).
+TRACKING_URI_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*:\S+")
+
+
 def is_safe_name(value: Any) -> bool:
     """Whether ``value`` is a string matching :data:`NAME_PATTERN`, other than ``.``/``..``."""
     return (
@@ -301,6 +305,13 @@ class TrackingConfig:
     experiment: str = MISSING
 
     def validate(self, prefix: str = "tracking") -> None:
+        if self.enabled:
+            _require(
+                TRACKING_URI_PATTERN.match(self.uri) is not None,
+                f"{prefix}.uri",
+                self.uri,
+                "a URI with a scheme (sqlite:///path, http://host:port, postgresql://...)",
+            )
         _require(
             is_safe_name(self.experiment), f"{prefix}.experiment", self.experiment, NAME_ALLOWED
         )
@@ -530,6 +541,9 @@ def _check_run_keys(cfg: DictConfig) -> None:
     seed = cfg.get("seed")
     _require(_is_int(seed) and seed >= 0, "seed", seed, "an int >= 0")
     _require(is_safe_name(cfg.get("study")), "study", cfg.get("study"), NAME_ALLOWED)
+    env = cfg.get("env")
+    if env is not None:  # cells, files and model names are keyed by it
+        _require(is_safe_name(env.get("name")), "env.name", env.get("name"), NAME_ALLOWED)
     experiment = cfg.get("experiment")  # a tag on every run
     _require(
         experiment is None or is_safe_name(experiment),
@@ -557,6 +571,42 @@ def check_input_spec(spec: Any, key: str) -> None:
     if not path.is_file():
         problem = "is a directory" if path.is_dir() else "no such file"
         raise ConfigError(key, f"got {shown(spec)}: {problem}", INPUT_SPEC_ALLOWED)
+
+
+def check_demos_file(path: Path, key: str, cfg: DictConfig) -> None:
+    """A demonstrations file must be an ``.npz`` of :class:`tmaze.demonstrator.Demonstrations`
+    arrays recorded for this config's robot and episode length (read without pickle)."""
+    import zipfile
+
+    import numpy as np
+
+    from tmaze.demonstrator import Demonstrations
+
+    allowed = "a demos.npz written by the demonstrate stage for this env and robot"
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = sorted(set(Demonstrations.__dataclass_fields__) - set(data.files))
+            shape = data["inputs"].shape if "inputs" in data.files else None
+    except (OSError, ValueError, zipfile.BadZipFile) as err:
+        problem = f"{shown(str(path))} is not an .npz of arrays ({type(err).__name__})"
+        raise ConfigError(key, problem, allowed) from err
+    if missing:
+        raise ConfigError(key, f"{shown(str(path))} lacks {', '.join(missing)}", allowed)
+    expected = (cfg.env.warmup_steps + cfg.env.horizon, 2 * cfg.robot.n_sensors)
+    if shape is None or len(shape) != 3 or tuple(shape[1:]) != expected:
+        raise ConfigError(
+            key,
+            f"{shown(str(path))} holds inputs of shape {shape}",
+            f"(episodes, {expected[0]} steps, {expected[1]} readings) for this env and robot",
+        )
+
+
+def _check_output_scale(cfg: DictConfig) -> None:
+    # the readout is fitted to commands / [max_turn_deg, max_speed] (tmaze.protocol)
+    if cfg.get("stage") in ("train", "evaluate", "paper") and cfg.get("robot") is not None:
+        for key in ("max_turn_deg", "max_speed"):
+            value = cfg.robot[key]
+            _require(value > 0, f"robot.{key}", value, "> 0 (it scales the readout's targets)")
 
 
 def _check_inputs(inputs: Any, tracking: Any) -> None:
@@ -597,7 +647,11 @@ def validate(cfg: DictConfig) -> None:
         from tmaze.models.graph import validate_model
 
         validate_model(cfg.model)
+    _check_output_scale(cfg)
     _check_inputs(cfg.get("inputs"), cfg.get("tracking"))
+    demos = (cfg.get("inputs") or {}).get("demos")
+    if isinstance(demos, str) and Path(demos).is_file():
+        check_demos_file(Path(demos), "inputs.demos", cfg)
     if cfg.get("limits") is not None:
         from tmaze.budget import check_budget
 

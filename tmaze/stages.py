@@ -16,7 +16,14 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from tmaze.app import CONF_DIR
-from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object, validate
+from tmaze.config import (
+    RUNS_URI_PATTERN,
+    DemonstratorConfig,
+    EnvConfig,
+    RobotConfig,
+    to_object,
+    validate,
+)
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
@@ -335,8 +342,8 @@ def upstream_artifact(cfg: DictConfig, spec: str | None, stage: str, rel_path: s
     Parameters
     ----------
     spec : str or None
-        A local file path, an MLflow run id, or None for the latest finished ``stage`` run
-        whose product hash matches ``cfg``.
+        A local file path, an MLflow run id, ``runs:/<run id>/<artifact path>``, or None for
+        the latest finished ``stage`` run whose product hash matches ``cfg``.
 
     Returns
     -------
@@ -347,8 +354,10 @@ def upstream_artifact(cfg: DictConfig, spec: str | None, stage: str, rel_path: s
 
     if spec is not None and Path(str(spec)).exists():
         return Path(str(spec))
-    if spec is not None:
-        return tracking.download_artifact(str(spec), rel_path)
+    if spec is not None:  # a run id, or runs:/<run id>/<artifact path> (tmaze.config)
+        uri = RUNS_URI_PATTERN.fullmatch(str(spec))
+        run_id, rel_path = (uri.group(1), uri.group(2)) if uri else (str(spec), rel_path)
+        return tracking.download_artifact(run_id, rel_path)
     if not cfg.tracking.enabled:
         return None
     run_id = tracking.find_latest_finished(stage, tags=product_tags(cfg, stage))

@@ -246,6 +246,10 @@ def _parse_edges(edges: Any, names: set[str], prefix: str) -> list[tuple[str, in
         if (src, delay, dst) in parsed:
             raise ConfigError(key, f"duplicate edge {list(edge)!r}", "each edge once")
         parsed.append((src, delay, dst))
+    if not any(src == INPUT for src, _, _ in parsed):
+        raise ConfigError(
+            f"{prefix}.edges", "no edge from input", "at least one [input, <node>] edge"
+        )
     return parsed
 
 

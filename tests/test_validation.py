@@ -1,0 +1,334 @@
+"""Every value is checked before any work (issue 12): the issue's named bad inputs, names that
+reach paths, upstream specs, the work budget, model graphs as data, pickling exceptions."""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import pickle
+import pkgutil
+import sys
+import tracemalloc
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf, open_dict
+
+import tmaze
+from tests.conftest import CONF_DIR, compose_config
+from tmaze.app import check_paper_cells, check_stage
+from tmaze.budget import estimate_work
+from tmaze.config import ConfigError, validate
+from tmaze.models.graph import build_model, validate_model
+
+
+def checked(stage: str, *overrides: str, precheck=None) -> None:
+    """What a stage checks before any work, on ``conf/<stage>.yaml`` with ``overrides``."""
+    from hydra import compose, initialize_config_dir
+
+    from tmaze.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(stage, overrides=list(overrides), return_hydra_config=True)
+        choices = dict(cfg.hydra.runtime.choices)
+        with open_dict(cfg):
+            del cfg["hydra"]
+        check_stage(cfg, stage, choices, list(overrides), precheck)
+
+
+def rejected(stage: str, *overrides: str, precheck=None) -> str:
+    with pytest.raises(ConfigError) as err:
+        checked(stage, *overrides, precheck=precheck)
+    message = str(err.value)
+    assert "\n" not in message and "; allowed: " in message, message
+    return message
+
+
+# The issue's examples that are values (not geometry): each one line naming its key.
+NAMED = [
+    ("env.corridor_scale=inf", "env.corridor_scale"),
+    ("env.start_heading_deg=nan", "env.start_heading_deg"),
+    ("robot.turn_noise_deg=inf", "robot.turn_noise_deg"),
+    ("evaluator.sensor_noise=inf", "evaluator.sensor_noise"),
+    ("model.nodes.readout.ridge=-1", "model.nodes.readout.ridge"),
+    ("model.nodes.reservoir.units=0", "model.nodes.reservoir.units"),
+    ("model.nodes.reservoir.units=-5", "model.nodes.reservoir.units"),
+    ("model.nodes.reservoir.units=1e7", "model.nodes.reservoir.units"),
+    ("model.nodes.reservoir.units=abc", "model.nodes.reservoir.units"),
+    ("model.nodes.reservoir.sr=nan", "model.nodes.reservoir.sr"),
+    ("model.nodes.reservoir.lr=0", "model.nodes.reservoir.lr"),
+    ("model.nodes.reservoir.rc_connectivity=1.5", "model.nodes.reservoir.rc_connectivity"),
+    ("model.nodes.reservoir._target_=nope.Reservoir", "model.nodes.reservoir._target_"),
+    ("model.edges=[]", "model.edges"),
+    ("seed=-1", "seed"),
+    ("study=", "study"),
+    ("study=../../../x", "study"),
+    ("stage=../../x", "stage"),
+    ("protocol.envs=[]", "protocol.envs"),
+    ("protocol.sensors=[3,3]", "protocol.sensors"),
+    ("env.name=../x", "env.name"),
+    ("+env.horizn=100", "env.horizn"),
+    ("+foo=1", "foo"),
+    ("robot.n_sensors=10000", "limits.max_memory_gb"),
+    ("env.horizon=1000000", "limits.max_robot_steps"),
+    ("protocol.reservoirs=100000", "limits.max_robot_steps"),
+    ("model.nodes.reservoir.units=10000000", "limits.max_operations"),
+]
+
+
+@pytest.mark.parametrize(("override", "key"), NAMED, ids=[o for o, _ in NAMED])
+def test_named_bad_inputs_are_one_line_naming_the_key(override: str, key: str) -> None:
+    assert rejected("paper", override).startswith(f"{key}:")
+
+
+@pytest.mark.parametrize("stage", ["demonstrate", "train", "evaluate", "paper"])
+def test_the_shipped_defaults_pass_every_check(stage: str) -> None:
+    checked(stage, precheck=check_paper_cells if stage == "paper" else None)
+
+
+def test_paper_env_name_must_be_its_env_config() -> None:
+    # cells are composed as env=<env.name> and keyed by it: X would run env-B cells on env-A
+    # controllers
+    assert rejected("paper", "env.name=X").startswith("env.name:")
+    assert rejected("paper", "env=A", "env.name=B").startswith("env.name:")
+    checked("paper", "env=B")
+    checked("evaluate", "env.name=X")  # one cell: any safe name labels it
+
+
+def test_paper_protocol_envs_must_be_env_configs() -> None:
+    assert rejected("paper", "protocol.envs=[A,C]").startswith("protocol.envs[1]:")
+
+
+def test_paper_cells_are_checked_before_the_run() -> None:
+    # a pinned sensor count reaches every cell; each cell is composed and validated up front
+    checked("paper", "robot.n_sensors=5", precheck=check_paper_cells)
+    message = rejected("paper", "robot.n_sensors=10000", precheck=check_paper_cells)
+    assert message.startswith("limits.")
+
+
+@pytest.mark.parametrize("value", ["", ".", "..", "a/b", "../x", "a b", "é"])
+def test_names_that_reach_paths_are_restricted(value: str) -> None:
+    cfg = compose_config("demonstrate")
+    for key in ("study", "env.name", "experiment"):
+        bad = cfg.copy()
+        OmegaConf.update(bad, key, value)
+        with pytest.raises(ConfigError, match=rf"^{key}: "):
+            validate(bad)
+
+
+def test_model_and_node_names_are_restricted() -> None:
+    cfg = compose_config("demonstrate", ["model.name=../m"])
+    with pytest.raises(ConfigError, match=r"^model\.name: "):
+        validate(cfg)
+    model = OmegaConf.to_container(compose_config("demonstrate").model)
+    model["nodes"]["a/b"] = model["nodes"].pop("reservoir")
+    model["edges"] = [["input", "a/b"], ["a/b", "readout"]]
+    with pytest.raises(ConfigError, match=r"^model\.nodes: node name 'a/b'"):
+        validate_model(model)
+
+
+def test_input_specs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "demos.npz").write_bytes(b"")
+    run_id = "0123456789abcdef0123456789abcdef"
+    ok = [
+        ("tracking=off", "inputs.demos=demos.npz"),
+        ("tracking=off", f"inputs.demos={tmp_path / 'demos.npz'}"),
+        ("tracking=sqlite", f"inputs.demos={run_id}"),
+        ("tracking=sqlite", f"inputs.controllers=runs:/{run_id}/controllers.pkl"),
+    ]
+    for overrides in ok:
+        validate(compose_config("train", overrides))
+    bad = [
+        ("tracking=off", "inputs.demos=nothing.npz", "no such file"),
+        ("tracking=off", f"inputs.demos={tmp_path}", "is a directory"),
+        ("tracking=off", f"inputs.demos={run_id}", "tracking is off"),
+        ("tracking=sqlite", "inputs.demos=runs:/abc/demos.npz", "not runs:/"),
+        ("tracking=sqlite", "inputs.controllers=models:/controller/1", "not supported"),
+        ("tracking=sqlite", "inputs.demos=''", "got ''"),
+    ]
+    for tracking, override, problem in bad:
+        key = override.partition("=")[0]
+        with pytest.raises(ConfigError, match=rf"^{key}: .*{problem}"):
+            validate(compose_config("train", [tracking, override]))
+    with pytest.raises(ConfigError, match=r"^inputs\.demo: unknown key"):
+        validate(compose_config("train", ["+inputs.demo=x"]))
+
+
+@pytest.mark.parametrize(
+    "experiment", [None, *sorted(p.stem for p in (CONF_DIR / "experiment").glob("*.yaml"))]
+)
+def test_shipped_paper_runs_fit_the_default_limits_with_headroom(experiment) -> None:
+    cfg = compose_config("paper", [f"experiment={experiment}"] if experiment else [])
+    work = estimate_work(cfg)
+    limits = cfg.limits
+    assert work.robot_steps * 20 < limits.max_robot_steps
+    assert work.operations * 20 < limits.max_operations
+    assert work.memory_bytes * 20 < limits.max_memory_gb * 1e9
+
+
+def test_a_raised_limit_lets_a_big_run_pass() -> None:
+    raised = ["limits.max_robot_steps=1e12", "limits.max_operations=1e15"]
+    validate(compose_config("paper", ["env.horizon=100000", *raised, "limits.max_memory_gb=1e3"]))
+    with pytest.raises(ConfigError, match=r"^limits\.max_robot_steps: .*raise"):
+        validate(compose_config("paper", ["env.horizon=100000"]))
+    with pytest.raises(ConfigError, match=r"^limits\.max_memory_gb: "):
+        validate(compose_config("paper", ["limits.max_memory_gb=0"]))
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["model.nodes.reservoir.units=300", "demonstrator.n_demos=10"],
+        ["robot.n_sensors=120", "protocol.runs_per_reservoir=30", "model.nodes.reservoir.units=50"],
+    ],
+    ids=["reservoir", "sensors"],
+)
+def test_the_memory_estimate_is_close_to_the_measured_peak(overrides) -> None:
+    from tmaze.protocol import evaluate_controllers, train_controllers
+
+    cfg = compose_config("evaluate", ["tracking=off", "protocol.reservoirs=2", *overrides])
+    validate(cfg)
+    estimate = estimate_work(cfg).memory_bytes
+    tracemalloc.start()
+    try:
+        trained = train_controllers(cfg, progress=False)
+        evaluate_controllers(cfg, [t.controller for t in trained], progress=False)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert 0.5 < estimate / peak < 3, (estimate, peak)
+
+
+def test_validation_draws_no_weights() -> None:
+    # a 5000-unit reservoir's sparse W alone is ~30 MB; validation builds the lazy graph only
+    cfg = compose_config("evaluate", ["model.nodes.reservoir.units=5000"])
+    validate(cfg)  # imports warmed up
+    tracemalloc.start()
+    try:
+        validate(cfg)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 5e6
+
+
+def _model(**reservoir) -> dict:
+    cfg = OmegaConf.to_container(compose_config("demonstrate").model)
+    cfg["nodes"]["reservoir"].update(reservoir)
+    return cfg
+
+
+def test_a_target_outside_the_allowed_modules_is_never_imported(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    marker = tmp_path / "imported"
+    (tmp_path / "tmaze_planted.py").write_text(
+        f"from pathlib import Path\nPath({str(marker)!r}).write_text('ran')\nclass Node: pass\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    cfg = _model(_target_="tmaze_planted.Node")
+    with pytest.raises(ConfigError, match="outside the allowed modules"):
+        validate_model(cfg)
+    assert not marker.exists() and "tmaze_planted" not in sys.modules
+    # listed explicitly, it is imported, and still refused: not a reservoirpy Node
+    cfg["allowed_modules"] = ["tmaze_planted"]
+    with pytest.raises(ConfigError, match="not a Node class"):
+        validate_model(cfg)
+    assert marker.exists()
+    sys.modules.pop("tmaze_planted", None)
+
+
+@pytest.mark.parametrize(
+    "target",
+    ["builtins.open", "os.system", "reservoirpy.nodes.ridge.np.load", "reservoirpy", "a b"],
+)
+def test_only_node_classes_are_targets(target: str) -> None:
+    with pytest.raises(ConfigError, match=r"^model\.nodes\.reservoir\._target_: "):
+        validate_model(_model(_target_=target))
+
+
+def test_nested_settings_are_never_instantiated(tmp_path: Path) -> None:
+    pth = tmp_path / "evil.pth"
+    nested = {"_target_": "builtins.open", "file": str(pth), "mode": "w"}
+    for key in ("activation", "W", "input_scaling"):
+        with pytest.raises(ConfigError, match=rf"^model\.nodes\.reservoir\.{key}: "):
+            build_model(_model(**{key: nested}), seed=0)
+    with pytest.raises(ConfigError, match=r"_recursive_: .*not node arguments"):
+        build_model(_model(_recursive_=False), seed=0)
+    assert not pth.exists()
+
+
+@pytest.mark.parametrize(
+    ("argument", "value"),
+    [
+        ("units", 0),
+        ("units", 2.0),
+        ("units", True),
+        ("sr", -0.1),
+        ("lr", 1.5),
+        ("lr", [0.5, 0]),
+        ("input_connectivity", 0),
+        ("rc_connectivity", 1.01),
+        ("input_scaling", "big"),
+        ("activation", "numpy.exp"),
+        ("seed", -1),
+        ("W", [[1.0]]),
+        ("bogus", 1),
+    ],
+)
+def test_node_arguments_are_checked(argument: str, value) -> None:
+    with pytest.raises(ConfigError, match=rf"^model\.nodes\.reservoir\.{argument}: "):
+        validate_model(_model(**{argument: value}))
+
+
+def test_a_required_argument_must_be_given() -> None:
+    cfg = _model()
+    del cfg["nodes"]["reservoir"]["units"]
+    with pytest.raises(ConfigError, match=r"^model\.nodes\.reservoir\.units: Reservoir needs it"):
+        validate_model(cfg)
+
+
+def test_a_custom_node_class_of_an_allowed_module_builds() -> None:
+    cfg = _model()
+    cfg["nodes"]["double"] = {"_target_": "tests.test_batched.Doubler"}
+    cfg["edges"] = [["input", "reservoir"], ["reservoir", "double"], ["double", "readout"]]
+    with pytest.raises(ConfigError, match="outside the allowed modules"):
+        validate_model(cfg)
+    cfg["allowed_modules"] = ["tests"]
+    model = build_model(cfg, seed=0)
+    assert type(model.named_nodes["double"]).__name__ == "Doubler"
+
+
+def _project_exceptions() -> list[type[BaseException]]:
+    found = {}
+    for info in pkgutil.walk_packages(tmaze.__path__, "tmaze."):
+        module = importlib.import_module(info.name)
+        for obj in vars(module).values():
+            if (
+                inspect.isclass(obj)
+                and issubclass(obj, BaseException)
+                and obj.__module__.startswith("tmaze")
+            ):
+                found[f"{obj.__module__}.{obj.__qualname__}"] = obj
+    return [found[k] for k in sorted(found)]
+
+
+def test_every_project_exception_pickles_with_its_message() -> None:
+    classes = _project_exceptions()
+    names = {c.__name__ for c in classes}
+    assert {"ConfigError", "UnsupportedGraph"} <= names
+    for cls in classes:
+        params = [
+            p
+            for p in inspect.signature(cls.__init__).parameters.values()
+            if p.name != "self"
+            and p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)
+            and p.default is p.empty
+        ]
+        args = [f"{p.name}-value" for p in params] or [3]
+        err = cls(*args)
+        copy = pickle.loads(pickle.dumps(err))
+        assert type(copy) is cls and str(copy) == str(err), cls
+        assert vars(copy) == vars(err), cls
