@@ -22,8 +22,8 @@ every run), and the examples the issue names. Every case ends as one of
 * ``traceback``: any other exception;
 * ``hang``: longer than ``--timeout`` seconds.
 
-In process, validation is :func:`tmaze.app.check_stage` on the full (unshrunk) config, as a
-stage runs it (the paper stage's per-cell precheck only for ``protocol.*`` keys, where cells
+In process, validation is :func:`tmaze.app.check_group_overrides` and
+:func:`tmaze.app.check_stage` on the full (unshrunk) config, as a stage runs them (the paper stage's per-cell precheck only for ``protocol.*`` keys, where cells
 differ from the parent config). ``--subprocess N`` also runs N cases (the named ones first) as
 ``python -m pipelines.<stage> <override> tracking=off debug=quick`` and classifies them by exit
 status, stderr, the output folder and the written episodes. Counts are printed and written
@@ -395,6 +395,9 @@ def run_in_process(cases: Sequence[Case], timeout_s: float = 60.0) -> list[Outco
 
 
 def _classify(case: Case, compose: Any, check_stage: Any, check_paper_cells: Any) -> tuple:
+    from tmaze.app import check_group_overrides
+
+    check_group_overrides([case.override])  # what a stage's main() checks before Hydra
     cfg = compose(case.stage, overrides=[case.override], return_hydra_config=True)
     choices = dict(cfg.hydra.runtime.choices)
     with open_dict(cfg):

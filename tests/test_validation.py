@@ -332,3 +332,27 @@ def test_every_project_exception_pickles_with_its_message() -> None:
         copy = pickle.loads(pickle.dumps(err))
         assert type(copy) is cls and str(copy) == str(err), cls
         assert vars(copy) == vars(err), cls
+
+
+def test_an_episode_of_many_sensors_plots_as_images(tmp_path: Path) -> None:
+    # one panel per reading made 2 x 10 000 axes for robot.n_sensors=10000: a hang
+    import numpy as np
+
+    from tests.conftest import load_env
+    from tmaze.report import MAX_SENSOR_PANELS, plot_episode
+    from tmaze.sim.geometry import MazeGeometry
+
+    n, steps = 50 * MAX_SENSOR_PANELS, 30
+    rng = np.random.default_rng(0)
+    path = plot_episode(
+        MazeGeometry.from_config(load_env("A")),
+        n,
+        5,
+        rng.uniform(size=(steps, 2 * n)),
+        rng.normal(size=(steps, 2)),
+        np.tile([350.0, 40.0, 90.0], (steps + 1, 1)),
+        0,
+        tmp_path / "episode.png",
+        "many sensors",
+    )
+    assert path.stat().st_size > 0

@@ -84,6 +84,11 @@ def plot_trajectories(
     return path
 
 
+#: Sensor positions up to which the episode figure draws one panel per reading; beyond,
+#: each column of readings is one image (thousands of axes take minutes to lay out).
+MAX_SENSOR_PANELS = 16
+
+
 def plot_episode(
     geometry: MazeGeometry,
     n_sensors: int,
@@ -115,7 +120,8 @@ def plot_episode(
         and drawn as vertical lines on the traces (the paper's Fig. 5).
     """
     fig = Figure(figsize=(15, 6.5), layout="constrained")
-    rows = 2 * n_sensors  # even, so the two actuator panels split the height
+    panels = n_sensors if n_sensors <= MAX_SENSOR_PANELS else 1
+    rows = 2 * panels  # even, so the two actuator panels split the height
     grid = fig.add_gridspec(rows, 4, width_ratios=[1.4, 0.8, 0.8, 1])
     ax = fig.add_subplot(grid[:, 0])
     draw_maze(ax, geometry, sign_side)
@@ -133,9 +139,27 @@ def plot_episode(
     ax.legend(loc="lower right", fontsize=8)
     ax.set_title(title)
     steps = np.arange(inputs.shape[0] - warmup)
+    if panels == 1:  # many sensors: each column of readings is one image, sensor x step
+        for col, name in enumerate(("distance", "colour (hue)")):
+            a = fig.add_subplot(grid[:, 1 + col])
+            block = inputs[warmup:, col * n_sensors : (col + 1) * n_sensors].T
+            a.imshow(
+                block,
+                aspect="auto",
+                origin="lower",
+                vmin=0.0,
+                vmax=1.0,
+                cmap="Blues" if col == 0 else "Reds",
+                extent=(0, len(steps), 0, n_sensors),
+            )
+            a.set_title(name, fontsize=8)
+            a.set_xlabel("step")
+            a.set_ylabel("sensor", fontsize=7)
+            for step in (marks or {}).values():
+                a.axvline(step, color="k", lw=0.5)
     # one panel per reading, distances in the left column and colours in the right, each
     # panel two grid rows high and scaled to its own trace so small changes stay visible
-    for i in range(2 * n_sensors):
+    for i in range(2 * n_sensors if panels > 1 else 0):
         col, k = divmod(i, n_sensors)
         a = fig.add_subplot(grid[2 * k : 2 * k + 2, 1 + col])
         trace = inputs[warmup:, i]
