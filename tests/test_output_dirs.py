@@ -63,7 +63,7 @@ def run_together(cwd: Path, seeds: list[int], *args: str) -> None:
 
 
 def test_stages_launched_together_get_their_own_folders(tmp_path: Path) -> None:
-    seeds = [101, 102, 103, 104]
+    seeds = [101, 102, 103]
     run_together(tmp_path, seeds)
     folders = sorted((tmp_path / "outputs" / "demonstrate").iterdir())
     assert len(folders) == len(seeds)

@@ -129,8 +129,24 @@ def test_model_and_node_names_are_restricted() -> None:
 
 
 def test_input_specs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import numpy as np
+
+    from tmaze.demonstrator import Demonstrations
+
     monkeypatch.chdir(tmp_path)
-    (tmp_path / "demos.npz").write_bytes(b"")
+    cfg = compose_config("train")
+    steps, readings = cfg.env.warmup_steps + cfg.env.horizon, 2 * cfg.robot.n_sensors
+
+    def demos(path: Path, steps: int = steps) -> None:
+        shapes = {"inputs": (2, steps, readings), "targets": (2, steps, 2)}
+        shapes |= {"poses": (2, steps, 3), "final_poses": (2, 3), "sign_side": (2,)}
+        shapes |= {"steps_to_goal": (2,), "collisions": (2, steps)}
+        Demonstrations(**{k: np.zeros(v) for k, v in shapes.items()}).save(path)
+
+    demos(tmp_path / "demos.npz")
+    demos(tmp_path / "short.npz", steps=steps - 1)
+    (tmp_path / "empty.npz").write_bytes(b"")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
     run_id = "0123456789abcdef0123456789abcdef"
     ok = [
         ("tracking=off", "inputs.demos=demos.npz"),
@@ -142,6 +158,9 @@ def test_input_specs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         validate(compose_config("train", overrides))
     bad = [
         ("tracking=off", "inputs.demos=nothing.npz", "no such file"),
+        ("tracking=off", "inputs.demos=empty.npz", "not an .npz of arrays"),
+        ("tracking=off", "inputs.demos=other.npz", "lacks collisions"),
+        ("tracking=off", "inputs.demos=short.npz", "holds inputs of shape"),
         ("tracking=off", f"inputs.demos={tmp_path}", "is a directory"),
         ("tracking=off", f"inputs.demos={run_id}", "tracking is off"),
         ("tracking=sqlite", "inputs.demos=runs:/abc/demos.npz", "not runs:/"),

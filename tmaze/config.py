@@ -587,7 +587,7 @@ def check_demos_file(path: Path, key: str, cfg: DictConfig) -> None:
         with np.load(path, allow_pickle=False) as data:
             missing = sorted(set(Demonstrations.__dataclass_fields__) - set(data.files))
             shape = data["inputs"].shape if "inputs" in data.files else None
-    except (OSError, ValueError, zipfile.BadZipFile) as err:
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
         problem = f"{shown(str(path))} is not an .npz of arrays ({type(err).__name__})"
         raise ConfigError(key, problem, allowed) from err
     if missing:
