@@ -131,6 +131,7 @@ _INPUT_SPECS = (
     "../../etc/passwd",
     "/tmp",
     "0123456789abcdef0123456789abcdef",
+    "runs:/0123456789abcdef0123456789abcdef/demos",
     "runs:/0123456789abcdef0123456789abcdef/demos.npz",
     "runs:/xyz/demos.npz",
     "models:/controller/1",

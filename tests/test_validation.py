@@ -7,6 +7,7 @@ import importlib
 import inspect
 import pickle
 import pkgutil
+import re
 import sys
 import tracemalloc
 from pathlib import Path
@@ -132,44 +133,50 @@ def test_input_specs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import numpy as np
 
     from tmaze.demonstrator import Demonstrations
+    from tmaze.stages import save_dataset
 
     monkeypatch.chdir(tmp_path)
     cfg = compose_config("train")
     steps, readings = cfg.env.warmup_steps + cfg.env.horizon, 2 * cfg.robot.n_sensors
 
-    def demos(path: Path, steps: int = steps) -> None:
+    def dataset(folder: str, steps: int = steps) -> Path:
         shapes = {"inputs": (2, steps, readings), "targets": (2, steps, 2)}
         shapes |= {"poses": (2, steps, 3), "final_poses": (2, 3), "sign_side": (2,)}
         shapes |= {"steps_to_goal": (2,), "collisions": (2, steps)}
-        Demonstrations(**{k: np.zeros(v) for k, v in shapes.items()}).save(path)
+        demos = Demonstrations(**{k: np.zeros(v) for k, v in shapes.items()})
+        save_dataset(demos, cfg, tmp_path / folder)
+        return tmp_path / folder
 
-    demos(tmp_path / "demos.npz")
-    demos(tmp_path / "short.npz", steps=steps - 1)
-    (tmp_path / "empty.npz").write_bytes(b"")
-    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    dataset("demos")
+    dataset("short", steps=steps - 1)
+    tampered = dataset("tampered") / "demos.npz"
+    tampered.write_bytes(tampered.read_bytes()[:-10])
+    (tmp_path / "empty").mkdir()
     run_id = "0123456789abcdef0123456789abcdef"
     ok = [
-        ("tracking=off", "inputs.demos=demos.npz"),
-        ("tracking=off", f"inputs.demos={tmp_path / 'demos.npz'}"),
+        ("tracking=off", "inputs.demos=demos"),
+        ("tracking=off", f"inputs.demos={tmp_path / 'demos' / 'demos.npz'}"),
         ("tracking=sqlite", f"inputs.demos={run_id}"),
-        ("tracking=sqlite", f"inputs.controllers=runs:/{run_id}/controllers.pkl"),
+        ("tracking=sqlite", f"inputs.demos=runs:/{run_id}/demos"),
+        ("tracking=sqlite", f"inputs.controllers=runs:/{run_id}/controllers"),
     ]
     for overrides in ok:
         validate(compose_config("train", overrides))
     bad = [
         ("tracking=off", "inputs.demos=nothing.npz", "no such file"),
-        ("tracking=off", "inputs.demos=empty.npz", "not an .npz of arrays"),
-        ("tracking=off", "inputs.demos=other.npz", "lacks collisions"),
-        ("tracking=off", "inputs.demos=short.npz", "holds inputs of shape"),
-        ("tracking=off", f"inputs.demos={tmp_path}", "is a directory"),
+        ("tracking=off", "inputs.demos=empty", "no manifest.json"),
+        ("tracking=off", "inputs.demos=short", "dataset has 14 inputs x 57 steps"),
+        ("tracking=off", "inputs.demos=tampered", "sha256 does not match"),
+        ("tracking=off", "inputs.controllers=demos", "expected 'controllers'"),
         ("tracking=off", f"inputs.demos={run_id}", "tracking is off"),
-        ("tracking=sqlite", "inputs.demos=runs:/abc/demos.npz", "not runs:/"),
+        ("tracking=sqlite", "inputs.demos=runs:/abc/demos", "not runs:/"),
+        ("tracking=sqlite", f"inputs.controllers=runs:/{run_id}/demos", "got 'runs:/"),
         ("tracking=sqlite", "inputs.controllers=models:/controller/1", "not supported"),
         ("tracking=sqlite", "inputs.demos=''", "got ''"),
     ]
     for tracking, override, problem in bad:
         key = override.partition("=")[0]
-        with pytest.raises(ConfigError, match=rf"^{key}: .*{problem}"):
+        with pytest.raises(ConfigError, match=rf"^{key}: .*{re.escape(problem)}"):
             validate(compose_config("train", [tracking, override]))
     with pytest.raises(ConfigError, match=r"^inputs\.demo: unknown key"):
         validate(compose_config("train", ["+inputs.demo=x"]))

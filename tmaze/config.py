@@ -18,7 +18,8 @@ and raises :class:`ConfigError` (one line, naming the dotted key and what is all
   repeats;
 * the model graph (:func:`tmaze.models.graph.validate_model`: allowed node classes, checked
   arguments, structure), without drawing a weight;
-* ``inputs.*`` name an existing file, an MLflow run id or a ``runs:/`` URI;
+* ``inputs.*`` name a product folder that verifies and fits the config, an MLflow run id
+  or a ``runs:/<run id>/<product>`` URI;
 * the work the stage will do fits ``limits.*`` (:mod:`tmaze.budget`).
 
 Units are given in brackets: [d.u.] distance units of the paper's simulator, [deg] degrees,
@@ -84,8 +85,8 @@ MAX_MAGNITUDE = 1e9
 RUN_ID_PATTERN = re.compile(r"[0-9a-f]{32}")
 RUNS_URI_PATTERN = re.compile(r"runs:/([0-9a-f]{32})/(\S+)")
 INPUT_SPEC_ALLOWED = (
-    "null (the latest matching run), an existing file path, a 32-hex MLflow run id, "
-    "or runs:/<run id>/<artifact path>"
+    "null (the latest matching run), a product folder (or a file in it), a 32-hex MLflow "
+    "run id, or runs:/<run id>/<product>"
 )
 
 
@@ -554,7 +555,7 @@ def _check_run_keys(cfg: DictConfig) -> None:
 
 
 def check_input_spec(spec: Any, key: str) -> None:
-    """``spec`` is None, an existing file, a 32-hex MLflow run id or ``runs:/<id>/<path>``."""
+    """``spec`` is None, an existing path, a 32-hex MLflow run id or ``runs:/<id>/<path>``."""
     if spec is None:
         return
     if not isinstance(spec, str) or not spec:
@@ -567,37 +568,36 @@ def check_input_spec(spec: Any, key: str) -> None:
         )
     if "://" in spec or spec.startswith("models:/"):
         raise ConfigError(key, f"got {shown(spec)}: URI scheme not supported", INPUT_SPEC_ALLOWED)
-    path = Path(spec)
-    if not path.is_file():
-        problem = "is a directory" if path.is_dir() else "no such file"
-        raise ConfigError(key, f"got {shown(spec)}: {problem}", INPUT_SPEC_ALLOWED)
+    if not Path(spec).exists():
+        raise ConfigError(key, f"got {shown(spec)}: no such file or folder", INPUT_SPEC_ALLOWED)
 
 
-def check_demos_file(path: Path, key: str, cfg: DictConfig) -> None:
-    """A demonstrations file must be an ``.npz`` of :class:`tmaze.demonstrator.Demonstrations`
-    arrays recorded for this config's robot and episode length (read without pickle)."""
-    import zipfile
+def _check_local_product(path: Path, key: str, cfg: DictConfig) -> None:
+    """A local ``inputs.*`` product must verify (manifest checksums) and fit this config."""
+    from tmaze.models import store
+    from tmaze.products import ProductError, read_manifest
+    from tmaze.stages import check_dataset_fits, load_dataset
 
-    import numpy as np
-
-    from tmaze.demonstrator import Demonstrations
-
-    allowed = "a demos.npz written by the demonstrate stage for this env and robot"
+    directory = path if path.is_dir() else path.parent
     try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = sorted(set(Demonstrations.__dataclass_fields__) - set(data.files))
-            shape = data["inputs"].shape if "inputs" in data.files else None
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
-        problem = f"{shown(str(path))} is not an .npz of arrays ({type(err).__name__})"
-        raise ConfigError(key, problem, allowed) from err
-    if missing:
-        raise ConfigError(key, f"{shown(str(path))} lacks {', '.join(missing)}", allowed)
-    expected = (cfg.env.warmup_steps + cfg.env.horizon, 2 * cfg.robot.n_sensors)
-    if shape is None or len(shape) != 3 or tuple(shape[1:]) != expected:
+        if key == "inputs.demos":
+            check_dataset_fits(load_dataset(path), cfg, str(path))
+            return
+        meta = read_manifest(directory, store.KIND, (store.FORMAT,))["metadata"]
+    except ProductError as err:
+        raise ConfigError(key, str(err), "a product folder a tmaze stage wrote") from err
+    sensors, count = meta.get("sensors"), meta.get("n_controllers")
+    if sensors is not None and sensors != cfg.robot.n_sensors:
         raise ConfigError(
             key,
-            f"{shown(str(path))} holds inputs of shape {shape}",
-            f"(episodes, {expected[0]} steps, {expected[1]} readings) for this env and robot",
+            f"{shown(str(path))} holds controllers of {sensors} sensors",
+            f"controllers of robot.n_sensors ({cfg.robot.n_sensors}) sensors",
+        )
+    if count is not None and count != cfg.protocol.reservoirs:
+        raise ConfigError(
+            key,
+            f"{shown(str(path))} holds {count} controllers",
+            f"protocol.reservoirs ({cfg.protocol.reservoirs}) of them",
         )
 
 
@@ -609,24 +609,37 @@ def _check_output_scale(cfg: DictConfig) -> None:
             _require(value > 0, f"robot.{key}", value, "> 0 (it scales the readout's targets)")
 
 
-def _check_inputs(inputs: Any, tracking: Any) -> None:
+def _check_inputs(cfg: DictConfig) -> None:
+    inputs = cfg.get("inputs")
     if inputs is None:
         return
     if not isinstance(inputs, Mapping):
         raise ConfigError(
             "inputs", f"got {shown(inputs)}", f"a mapping with keys {', '.join(INPUT_KEYS)}"
         )
-    for key, spec in inputs.items():
-        if key not in INPUT_KEYS:
-            raise ConfigError(f"inputs.{key}", "unknown key", f"one of {', '.join(INPUT_KEYS)}")
-        check_input_spec(spec, f"inputs.{key}")
-        from_store = isinstance(spec, str) and not Path(spec).is_file()
-        if from_store and (tracking is None or not tracking.get("enabled", False)):
+    tracking = cfg.get("tracking")
+    for name, spec in inputs.items():
+        key = f"inputs.{name}"
+        if name not in INPUT_KEYS:
+            raise ConfigError(key, "unknown key", f"one of {', '.join(INPUT_KEYS)}")
+        check_input_spec(spec, key)
+        if spec is None:
+            continue
+        if Path(spec).exists():
+            _check_local_product(Path(spec), key, cfg)
+            continue
+        if tracking is None or not tracking.get("enabled", False):
             raise ConfigError(
-                f"inputs.{key}",
+                key,
                 f"run {shown(spec)} named while tracking is off",
-                "a file path, or a run id with tracking=sqlite|server",
+                "a local path, or a run id with tracking=sqlite|server",
             )
+        uri = RUNS_URI_PATTERN.fullmatch(spec)
+        if uri is not None:
+            from tmaze.stages import CONTROLLERS_DIR, DATASET_DIR
+
+            product = DATASET_DIR if name == "demos" else CONTROLLERS_DIR
+            _require(uri.group(2) == product, key, spec, f"runs:/<run id>/{product}")
 
 
 def validate(cfg: DictConfig) -> None:
@@ -648,10 +661,7 @@ def validate(cfg: DictConfig) -> None:
 
         validate_model(cfg.model)
     _check_output_scale(cfg)
-    _check_inputs(cfg.get("inputs"), cfg.get("tracking"))
-    demos = (cfg.get("inputs") or {}).get("demos")
-    if isinstance(demos, str) and Path(demos).is_file():
-        check_demos_file(Path(demos), "inputs.demos", cfg)
+    _check_inputs(cfg)
     if cfg.get("limits") is not None:
         from tmaze.budget import check_budget
 
