@@ -50,7 +50,7 @@ def launch(cwd: Path, *args: str) -> subprocess.Popen:
 
 
 def seed_of(folder: Path) -> int:
-    with np.load(folder / "demos.npz", allow_pickle=False) as data:
+    with np.load(folder / "demos" / "demos.npz", allow_pickle=False) as data:
         config = str(data["config"])
     return int(next(ln for ln in config.splitlines() if ln.startswith("seed:")).split()[1])
 

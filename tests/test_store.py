@@ -51,6 +51,7 @@ def test_delayed_edges_and_a_custom_node_survive_the_round_trip(tmp_path):
 
     cfg = model_config("esn", units=20)
     cfg.nodes["double"] = {"_target_": "tests.test_batched.Doubler"}
+    cfg.allowed_modules = ["tests.test_batched"]  # a custom node's module is listed explicitly
     cfg.edges = [["input", "double"], ["double", "reservoir"], ["reservoir", "readout"]]
     cfg.edges.append(["readout", "reservoir", 1])  # output feedback, one step late
     model = initialised(build_model(cfg, seed=3))
