@@ -40,7 +40,7 @@ def launch(cwd: Path, *args: str) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "TQDM_DISABLE": "1"}
     env.pop(LAUNCH_ENV, None)  # each stage process sets its own
     return subprocess.Popen(
-        [sys.executable, "-m", "pipelines.demonstrate", "debug=quick", "tracking=off", *args],
+        [sys.executable, "-m", "pipelines.demonstrate", *args, "debug=quick", "tracking=off"],
         cwd=cwd,
         env=env,
         stdout=subprocess.PIPE,
