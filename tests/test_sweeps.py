@@ -131,15 +131,15 @@ def test_failing_job_is_failed_others_finished_with_models(tmp_path: Path) -> No
     kids = {
         r.data.params["model.nodes.reservoir._target_"]: r for r in children[parent.info.run_id]
     }
-    good, bad = kids["reservoirpy.nodes.Reservoir"], kids["tmaze.no_such_node"]
+    # the bad job is refused by validation before any run exists (issue 12): no child run,
+    # the reason on the parent
+    assert set(kids) == {"reservoirpy.nodes.Reservoir"}
+    good = kids["reservoirpy.nodes.Reservoir"]
     assert good.info.status == "FINISHED"
-    assert bad.info.status == "FAILED"
-    assert bad.data.tags["tmaze.exception.type"]
-    client = store_client(tmp_path)
-    traceback_file = client.download_artifacts(
-        bad.info.run_id, "error/traceback.txt", str(tmp_path)
-    )
-    assert "no_such_node" in Path(traceback_file).read_text()
+    errors = [v for k, v in parent.data.tags.items() if k.endswith(".error")]
+    assert len(errors) == 1 and errors[0].startswith("ConfigError: model.nodes.reservoir._target_")
+    assert "no_such_node" in errors[0]
+    assert "config error: model.nodes.reservoir._target_" in proc.stderr
     assert parent.info.status == "FAILED"
     assert "tmaze.no_such_node" in parent.data.tags["tmaze.failed_jobs"]
     assert parent.info.end_time is not None
