@@ -434,6 +434,9 @@ def _check_outputs(run_dir: Path, stage: str, override: str) -> str | None:
     cfg = compose_config(stage, [override])
     env, robot = to_object(cfg.env, EnvConfig), to_object(cfg.robot, RobotConfig)
     geometry = MazeGeometry.from_config(env)
+    problem = geometry_problem(env, robot, geometry)
+    if problem is not None:
+        return problem
     for path in sorted(run_dir.glob("episodes*.npz")):
         with np.load(path, allow_pickle=False) as data:
             traj = data["trajectory"].reshape(-1, 3)
@@ -497,12 +500,19 @@ def counts(outcomes: Sequence[Outcome]) -> dict[str, int]:
 
 
 def _report(title: str, outcomes: Sequence[Outcome]) -> dict[str, Any]:
+    """Print the counts and every case that is neither rejected nor sensible; the record
+    keeps every accepted case in full and, of the rejected ones, the override and message."""
     c = counts(outcomes)
     print(f"{title}: {len(outcomes)} cases: " + ", ".join(f"{k} {v}" for k, v in c.items()))
     for o in outcomes:
         if o.kind not in ("rejected", "sensible"):
             print(f"  {o.kind:9s} {o.stage} {o.override}: {o.detail[:200]}")
-    return {"cases": len(outcomes), "counts": c, "outcomes": [asdict(o) for o in outcomes]}
+    return {
+        "cases": len(outcomes),
+        "counts": c,
+        "accepted": [asdict(o) for o in outcomes if o.kind != "rejected"],
+        "rejected": {o.override: o.detail[:120] for o in outcomes if o.kind == "rejected"},
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
