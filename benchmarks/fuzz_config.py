@@ -360,7 +360,7 @@ def run_in_process(cases: Sequence[Case], timeout_s: float = 60.0) -> list[Outco
     """Classify every case in this process (see the module docstring)."""
     from hydra import compose, initialize_config_dir
 
-    from tmaze.app import CONF_DIR, check_paper_cells, check_stage, config_error_line
+    from tmaze.app import CONF_DIR, as_config_error, check_paper_cells, check_stage
     from tmaze.config import ConfigError, register_configs
 
     register_configs()
@@ -377,9 +377,9 @@ def run_in_process(cases: Sequence[Case], timeout_s: float = 60.0) -> list[Outco
             except ConfigError as err:
                 kind, detail = ("rejected" if _one_line(str(err)) else "traceback"), str(err)
             except Exception as err:
-                line = config_error_line(err)
-                if line is not None and _one_line(line):
-                    kind, detail = "rejected", line
+                bad_input = as_config_error(err)
+                if bad_input is not None and _one_line(str(bad_input)):
+                    kind, detail = "rejected", str(bad_input)
                 else:
                     kind, detail = "traceback", f"{type(err).__name__}: {err}"[:500]
             outcomes.append(

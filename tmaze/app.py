@@ -91,12 +91,13 @@ def _schema_allowed(err: Any) -> str:
     return names.get(kind, f"a value of type {getattr(kind, '__name__', kind)}")
 
 
-def config_error_line(err: BaseException) -> str | None:
-    """One line naming the key and what is allowed, for a bad-input error; None otherwise.
+def as_config_error(err: BaseException) -> ConfigError | None:
+    """The bad-input error ``err`` as a one-line :class:`~tmaze.config.ConfigError` naming
+    the key and what is allowed; None for any other error.
 
-    Handles :class:`~tmaze.config.ConfigError`, Hydra's composition errors (a missing group
-    option, an override of a key that does not exist or of the wrong type, a malformed
-    override) and OmegaConf's errors.
+    Handles a ``ConfigError`` itself, Hydra's composition errors (a missing group option, an
+    override of a key that does not exist or of the wrong type, a malformed override) and
+    OmegaConf's errors.
     """
     from hydra.errors import (
         ConfigCompositionException,
@@ -110,22 +111,23 @@ def config_error_line(err: BaseException) -> str | None:
         return lines[0].strip() if lines else ""
 
     if isinstance(err, ConfigError):
-        return str(err)
+        return err
     if isinstance(err, MissingConfigException):
         missing = str(err.missing_cfg_file or "")
         group = missing.rpartition("/")[0]
         options = [o for o in (err.options or []) if not o.endswith("_schema")]
         allowed = ", ".join(options) if options else "an existing config"
-        return f"{group or missing}: no config {missing!r}; allowed: {allowed}"
+        return ConfigError(group or missing, f"no config {missing!r}", allowed)
     if isinstance(err, OverrideParseException):
-        return f"override {err.override!r}: {first(err.message)}; allowed: Hydra's override grammar"
+        return ConfigError(
+            f"override {err.override!r}", first(err.message), "Hydra's override grammar"
+        )
     cause = err.__cause__ if isinstance(err, ConfigCompositionException) else err
     if isinstance(cause, OmegaConfBaseException):
         key = getattr(cause, "full_key", None) or "config"
-        what = first(getattr(cause, "msg", None) or cause)
-        return f"{key}: {what}; allowed: {_schema_allowed(cause)}"
+        return ConfigError(key, first(getattr(cause, "msg", None) or cause), _schema_allowed(cause))
     if isinstance(err, ConfigCompositionException):
-        return f"config: {first(err)}; allowed: see the stage's --help"
+        return ConfigError("config", first(err), "see the stage's --help")
     return None
 
 
@@ -232,12 +234,10 @@ def check_stage(
         except ConfigError:
             raise
         except Exception as err:
-            line = config_error_line(err)
-            if line is None:
+            bad_input = as_config_error(err)
+            if bad_input is None:
                 raise
-            key, _, rest = line.partition(": ")
-            problem, _, allowed = rest.partition("; allowed: ")
-            raise ConfigError(key, problem, allowed) from err
+            raise bad_input from err
 
 
 def check_paper_cells(cfg: DictConfig, overrides: list[str]) -> None:
@@ -328,11 +328,11 @@ def stage_main(
                 check_group_overrides(sys.argv[1:])
                 return app()
             except Exception as err:
-                line = config_error_line(err)
-                if line is None:
+                bad_input = as_config_error(err)
+                if bad_input is None:
                     raise
                 if not getattr(err, "printed", False):  # a sweep job printed its own
-                    print(f"config error: {line}", file=sys.stderr)
+                    print(f"config error: {bad_input}", file=sys.stderr)
                 sys.exit(2)
             finally:
                 os.environ.pop("HYDRA_FULL_ERROR", None)
