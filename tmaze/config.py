@@ -646,9 +646,11 @@ def validate(cfg: DictConfig) -> None:
     """Check every value of a composed stage config before any work; raise :class:`ConfigError`.
 
     In order: :func:`check_leaves` (unknown keys, finite floats), the run keys (``stage``,
-    ``seed``, ``study``, ``experiment``), each group's ``validate``, the model graph, the
-    ``inputs`` and the work budget (:func:`tmaze.budget.check_budget`). Imports reservoirpy
-    (for the model's node classes) but draws no weight and allocates nothing large.
+    ``seed``, ``study``, ``env.name``, ``experiment``), each group's ``validate``, the model
+    graph (:func:`tmaze.models.graph.validate_model`), the readout's target scale, the
+    ``inputs`` (a local product is verified against its manifest and must fit the config) and
+    the work budget (:func:`tmaze.budget.check_budget`). Imports reservoirpy (for the model's
+    node classes) but draws no weight; the only data it reads is a local ``inputs.*`` product.
     """
     check_leaves(cfg, Config)
     _check_run_keys(cfg)
