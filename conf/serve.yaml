@@ -10,6 +10,7 @@ defaults:
   - protocol: paper
   - model: esn
   - tracking: sqlite
+  - limits: default
   - experiment: null
   - sweep: null
   - debug: null
@@ -22,11 +23,12 @@ seed: 0                    # the one seed every random stream is derived from
 study: tmaze               # MLflow experiment name
 force: true                # a server always serves: never "reuse" an earlier serve run
 
+# One folder per launching process (see conf/evaluate.yaml).
 hydra:
   run:
-    dir: outputs/${stage}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S}_${oc.env:TMAZE_LAUNCH_ID}
   sweep:
-    dir: multirun/${stage}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: multirun/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S}_${oc.env:TMAZE_LAUNCH_ID}
     subdir: ${hydra.job.num}
 inputs:
   demos: null              # unused by serve

@@ -65,10 +65,14 @@ class RemoteError(RuntimeError):
         try:
             self.code: ErrorCode | int = ErrorCode(code)
             name = self.code.name
-        except ValueError:
+        except ValueError:  # a code newer than this client
             self.code, name = code, f"error {code}"
-        self.index = None if index == wire.NO_INDEX else int(index)
+        self.index = None if index == wire.NO_INDEX else index
+        self._args = (code, index, message)
         super().__init__(f"{name}: {message}")
+
+    def __reduce__(self) -> tuple:  # picklable with its fields, like every tmaze error
+        return type(self), self._args
 
 
 class Client:

@@ -85,8 +85,11 @@ class WireError(ValueError):
 
     def __init__(self, code: ErrorCode, message: str, index: int = NO_INDEX) -> None:
         super().__init__(message)
-        self.code = ErrorCode(code)
-        self.index = int(index)
+        self.code, self.index = code, index
+        self._args = (code, message, index)
+
+    def __reduce__(self) -> tuple:  # picklable with its fields, like every tmaze error
+        return type(self), self._args
 
 
 @dataclass(frozen=True)
