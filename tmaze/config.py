@@ -29,7 +29,12 @@ class ConfigError(ValueError):
 
     def __init__(self, key: str, problem: str, allowed: str) -> None:
         super().__init__(f"{key}: {problem}; allowed: {allowed}")
-        self.key = key
+        self.key, self.problem, self.allowed = key, problem, allowed
+
+    def __reduce__(self) -> tuple:
+        # launcher workers send exceptions back pickled; the default would call
+        # ConfigError(message) and fail
+        return type(self), (self.key, self.problem, self.allowed)
 
 
 def _require(ok: bool, key: str, value: Any, allowed: str) -> None:
@@ -231,9 +236,10 @@ class TrackingConfig:
     """Where results go (``conf/tracking/*.yaml``); ``enabled: false`` turns MLflow off."""
 
     enabled: bool = MISSING
-    uri: str = MISSING  # relative paths resolve against the project root
+    uri: str = MISSING  # relative paths resolve against the launch directory
     artifact_root: str = MISSING
     experiment: str = MISSING
+    register: bool = MISSING  # also register every logged controller in the Model Registry
 
 
 @dataclass
@@ -319,15 +325,9 @@ def register_configs() -> None:
     """Register the schemas in Hydra's ``ConfigStore``; called by the pipelines, never on import."""
     from hydra.core.config_store import ConfigStore
 
-    cs = ConfigStore.instance()
-    cs.store(name="config_schema", node=Config)
-    cs.store(group="env", name="env_schema", node=EnvConfig)
-    cs.store(group="robot", name="robot_schema", node=RobotConfig)
-    cs.store(group="demonstrator", name="demonstrator_schema", node=DemonstratorConfig)
-    cs.store(group="trainer", name="trainer_schema", node=TrainerConfig)
-    cs.store(group="evaluator", name="evaluator_schema", node=EvaluatorConfig)
-    cs.store(group="protocol", name="protocol_schema", node=ProtocolConfig)
-    cs.store(group="tracking", name="tracking_schema", node=TrackingConfig)
+    # Only the root schema: it types every group through its fields. Group schemas stored as
+    # group options would be listed by --help as choices (env=env_schema crashes).
+    ConfigStore.instance().store(name="config_schema", node=Config)
 
 
 def to_object(cfg: Any, schema: type) -> Any:
@@ -353,8 +353,27 @@ _VALIDATED_GROUPS: dict[str, type] = {
 }
 
 
+def _check_known_keys(cfg: DictConfig) -> None:
+    """Refuse keys the schemas do not know (``+env.horizn=100``, ``+foo=1``): Hydra's ``+``
+    adds them even to a typed node, and nothing would ever read them."""
+    from dataclasses import fields
+
+    known = {f.name for f in fields(Config)}
+    for key in cfg:
+        if key not in known and key != "hydra":
+            raise ConfigError(str(key), "unknown key", f"one of {sorted(known)}")
+    for key, schema in {**_VALIDATED_GROUPS, "tracking": TrackingConfig}.items():
+        node = cfg.get(key)
+        if isinstance(node, DictConfig):
+            allowed = {f.name for f in fields(schema)}
+            for sub in node:
+                if sub not in allowed:
+                    raise ConfigError(f"{key}.{sub}", "unknown key", f"one of {sorted(allowed)}")
+
+
 def validate(cfg: DictConfig) -> None:
     """Run every group's range checks on a composed config; raise :class:`ConfigError`."""
+    _check_known_keys(cfg)
     for key, schema in _VALIDATED_GROUPS.items():
         node = cfg.get(key)
         if node is not None:

@@ -3,3 +3,4 @@ enabled: false
 uri: ""
 artifact_root: ""
 experiment: ${study}
+register: false          # also register every logged controller in the Model Registry (alias best)

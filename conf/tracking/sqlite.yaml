@@ -3,3 +3,4 @@ enabled: true
 uri: sqlite:///mlruns/mlflow.db
 artifact_root: mlruns/artifacts
 experiment: ${study}
+register: false          # also register every logged controller in the Model Registry (alias best)
