@@ -9,12 +9,13 @@ defaults:
   - evaluator: default
   - protocol: paper
   - model: esn
-  - tracking: sqlite
+  - tracking: default
   - experiment: null
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow
+  - override hydra/help: tmaze
   - _self_
 
 stage: demonstrate
@@ -23,6 +24,10 @@ study: tmaze               # MLflow experiment name
 force: false               # recompute even if a finished run with the same config exists
 
 hydra:
+  help:
+    header: |-
+      tmaze demonstrate: drive the scripted expert through the T-maze and record an imitation
+      dataset (demos/: demos.npz + checksummed manifest), its summary and two figures.
   run:
     dir: outputs/${stage}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

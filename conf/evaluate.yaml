@@ -8,12 +8,13 @@ defaults:
   - evaluator: default
   - protocol: paper
   - model: esn
-  - tracking: sqlite
+  - tracking: default
   - experiment: null
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow
+  - override hydra/help: tmaze
   - _self_
 
 stage: evaluate
@@ -22,6 +23,11 @@ study: tmaze               # MLflow experiment name
 force: false               # recompute even if a finished run with the same config exists
 
 hydra:
+  help:
+    header: |-
+      tmaze evaluate: one table cell (env x sensors x test noise): closed-loop test of a train
+      run's controllers (inputs.controllers, or the latest matching train run; else it trains
+      them), success per goal side with 95 % intervals.
   run:
     dir: outputs/${stage}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

@@ -9,12 +9,13 @@ defaults:
   - evaluator: default
   - protocol: paper
   - model: esn
-  - tracking: sqlite
+  - tracking: default
   - experiment: null
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow
+  - override hydra/help: tmaze
   - _self_
 
 stage: paper
@@ -23,6 +24,11 @@ study: tmaze               # MLflow experiment name
 force: false               # recompute even if a finished run with the same config exists
 
 hydra:
+  help:
+    header: |-
+      tmaze paper: the paper's Tables I and II -- every (env, sensors, test noise) cell of
+      protocol.*, each protocol.reservoirs controllers x protocol.runs_per_reservoir runs, one
+      nested MLflow run per cell; prints both tables.
   run:
     dir: outputs/${stage}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

@@ -8,12 +8,13 @@ defaults:
   - evaluator: default
   - protocol: paper
   - model: esn
-  - tracking: sqlite
+  - tracking: default
   - experiment: null
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow
+  - override hydra/help: tmaze
   - _self_
 
 stage: train
@@ -22,6 +23,11 @@ study: tmaze               # MLflow experiment name
 force: false               # recompute even if a finished run with the same config exists
 
 hydra:
+  help:
+    header: |-
+      tmaze train: fit the readouts of the protocol.reservoirs controllers of one (env, sensors)
+      pair on demonstrations (inputs.demos, or the latest matching demonstrate run) and log
+      each controller as an MLflow model.
   run:
     dir: outputs/${stage}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:

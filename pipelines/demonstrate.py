@@ -7,21 +7,21 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from tmaze.app import stage_main
+from tmaze.app import progress_enabled, stage_main
 from tmaze.products import manifest_sha256
-from tmaze.stages import DATASET_DIR, PRODUCT_SHA_TAG, demonstrate, product_tags
+from tmaze.stages import DATASET_DIR, demonstrate, describe
 from tmaze.tracking import StageRun
 
 
-@stage_main("demonstrate", objective="steps_mean")
+@stage_main("demonstrate", objective="steps_mean", produces=DATASET_DIR, results=["summary.json"])
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
-    summary = demonstrate(cfg, out)
-    sha = manifest_sha256(out / DATASET_DIR)
-    run.set_tags({**product_tags(cfg, "demonstrate"), PRODUCT_SHA_TAG + DATASET_DIR: sha})
+    summary = demonstrate(cfg, out, progress=progress_enabled())
+    folder = out / DATASET_DIR
+    run.log_product(DATASET_DIR, folder, manifest_sha256(folder))
     run.log_metrics(summary)
-    run.log_artifacts(out / DATASET_DIR, artifact_path=DATASET_DIR)
     for name in ("summary.json", "demos_trajectories.png", "demo_episode.png"):
         run.log_artifacts(out / name)
+    run.describe(f"{describe('demonstrate', cfg)} Success {summary['success_rate']:.0%}.")
     return summary["steps_mean"]
 
 

@@ -10,37 +10,62 @@ from pathlib import Path
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from tmaze.app import stage_main
+from tmaze.app import progress_enabled, stage_main
 from tmaze.protocol import cell_metrics
-from tmaze.stages import cell_name, mean_success, run_protocol
+from tmaze.stages import (
+    cell_configs,
+    cell_name,
+    describe,
+    paper_metrics,
+    run_protocol,
+    training_means,
+)
 from tmaze.tracking import StageRun
 
+FIGURES = (
+    "fig4_episode_A.png",
+    "fig5_time_gap_B.png",
+    "fig6_final_positions_A.png",
+    "fig7_final_positions_B.png",
+)
 
-@stage_main("paper", objective="mean_success")
+
+@stage_main(
+    "paper", objective="success_mean", covers=cell_configs, results=["tables.json", "tables.md"]
+)
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
-    def log_cell(cell: dict, trained: list, fresh: bool) -> None:
-        params = {"env": cell["env"], "sensors": cell["sensors"], "noise": cell["noise"]}
-        with run.nested(cell_name(cell), params) as child:
-            child.log_metrics(cell_metrics(cell))
-            for r, t in enumerate(trained):
-                child.log_metrics({f"train_{k}": v for k, v in t.metrics.items()}, step=r)
-        if fresh:  # each controller once, on the stage run, by the cell pair that trained it
-            for r, t in enumerate(trained):
-                name = f"controller_{cell['env']}{cell['sensors']}_{r}"
-                run.log_controller(t.controller, name, t.demos.inputs[0])
+    models: dict[tuple, list] = {}
+    nrmse = []
 
-    cells = run_protocol(cfg, list(HydraConfig.get().overrides.task), out, log_cell)
-    run.log_artifacts(out, artifact_path="outputs")
-    run.log_metrics({"mean_success": mean_success(cells)})
-    run.log_metrics(
-        {
-            f"{cell_name(c)}.{k}".replace(" ", "_"): v
-            for c in cells
-            for k, v in cell_metrics(c).items()
-        }
-    )
+    def log_cell(
+        cell: dict, cell_cfg: DictConfig, trained: list, fresh: bool, folder: Path
+    ) -> None:
+        pair = (cell["env"], cell["sensors"])
+        if fresh:  # each controller once, on the stage run, by the cell that trained it
+            models[pair] = run.log_controllers(cell_cfg, trained)
+            nrmse.extend(t.metrics for t in trained)
+        text = f"{describe('evaluate', cell_cfg)} Success left {cell['left']:.0%}, right {cell['right']:.0%}."
+        with run.nested(cell_name(cell), cell_cfg, text) as child:
+            child.log_model_inputs([m.model_id for m in models.get(pair, [])])
+            child.log_metrics(
+                {**cell_metrics(cell), **training_means([t.metrics for t in trained])}
+            )
+            child.log_table([cell], "tables/success.json")
+            child.log_artifacts(folder)
+
+    overrides = list(HydraConfig.get().overrides.task)
+    cells = run_protocol(cfg, overrides, out, log_cell, progress_enabled(), configs=run.cells)
+    for name in ("tables.json", "tables.md", *FIGURES):
+        if (out / name).exists():
+            run.log_artifacts(out / name)
     run.log_table(cells, "tables/success.json")
-    return mean_success(cells)
+    headline = paper_metrics(cells, nrmse)
+    run.log_metrics(headline)
+    run.describe(
+        f"{describe('paper', cfg, run.cells)} Mean success {headline['success_mean']:.0%} "
+        f"(lowest entry {headline['success_min']:.0%})."
+    )
+    return headline["success_mean"]
 
 
 if __name__ == "__main__":

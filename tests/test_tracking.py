@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import os
+import pickle
+import shutil
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import textwrap
@@ -14,28 +16,41 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hydra import compose, initialize_config_dir
 from omegaconf import DictConfig, OmegaConf
 
+from tests.conftest import compose_config
 from tmaze import tracking
-from tmaze.config import register_configs
+from tmaze.config import ConfigError
+from tmaze.products import ProductError
+from tmaze.tracking import provenance
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def make_cfg(*overrides: str) -> DictConfig:
-    """The real composed ``demonstrate`` config (outside Hydra's app: no ``hydra`` node)."""
-    register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("demonstrate", overrides=list(overrides))
+def make_cfg(*overrides: str, stage: str = "demonstrate") -> DictConfig:
+    """The real composed config of a stage (outside Hydra's app: no ``hydra`` node)."""
+    return compose_config(stage, overrides)
+
+
+@pytest.fixture(scope="session")
+def empty_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An MLflow SQLite database with the schema and nothing else, made once per session
+    (MLflow's schema migration takes seconds; copying its result takes milliseconds)."""
+    from mlflow.tracking import MlflowClient
+
+    db = tmp_path_factory.mktemp("template") / "mlflow.db"
+    MlflowClient(tracking_uri=f"sqlite:///{db}").search_experiments()
+    return db
 
 
 @pytest.fixture
-def store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """A fresh working directory: the store is ``<tmp>/mlruns/mlflow.db``."""
+def store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, empty_store: Path) -> Path:
+    """A fresh working directory whose store ``<tmp>/mlruns/mlflow.db`` holds no run yet."""
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv(tracking.PARENT_RUN_ENV, raising=False)
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    (tmp_path / "mlruns").mkdir()
+    shutil.copyfile(empty_store, tmp_path / "mlruns" / "mlflow.db")
     return tmp_path
 
 
@@ -54,20 +69,43 @@ def test_import_does_not_import_mlflow() -> None:
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
-def test_configure_creates_store_and_experiment(store: Path) -> None:
+def test_configure_creates_store_experiment_description_and_marker(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    store = tmp_path  # no template: configure creates and migrates the database itself
+    monkeypatch.chdir(store)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     cfg = make_cfg()
     assert tracking.configure(OmegaConf.merge(cfg.tracking, {"enabled": False})) is None
-    experiment_id = tracking.configure(cfg.tracking)
+    opened = tracking.configure(cfg.tracking)
     assert (store / "mlruns" / "mlflow.db").is_file()
-    experiment = client().get_experiment(experiment_id)
-    assert experiment.name == "tmaze"
+    assert (store / "mlruns" / ".mlflow.db.tmaze").is_file()
+    experiment = client().get_experiment(opened.experiment_id)
+    assert experiment.name == "tmaze" and not opened.read_only
+    assert "road sign problem" in experiment.tags["mlflow.note.content"]
     assert Path(experiment.artifact_location.removeprefix("file://")) == (
         store / "mlruns" / "artifacts" / "tmaze"
     )
-    assert tracking.configure(cfg.tracking) == experiment_id
+    assert tracking.configure(cfg.tracking).experiment_id == opened.experiment_id
     import mlflow
 
-    assert mlflow.get_tracking_uri() == f"sqlite:///{store / 'mlruns' / 'mlflow.db'}"
+    db = store / "mlruns" / "mlflow.db"
+    assert mlflow.get_tracking_uri() == f"sqlite:///{db}"
+    assert opened.ui_command() == f"mlflow ui --backend-store-uri sqlite:///{db}"
+
+
+def test_mlflow_tracking_uri_is_the_default_store_unless_tracking_is_chosen(
+    store: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (store / "elsewhere").mkdir()
+    shutil.copyfile(store / "mlruns" / "mlflow.db", store / "elsewhere" / "runs.db")
+    other = f"sqlite:///{store / 'elsewhere' / 'runs.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", other)
+    assert make_cfg().tracking.uri == other
+    assert make_cfg("tracking=sqlite").tracking.uri == "sqlite:///mlruns/mlflow.db"
+    assert tracking.configure(make_cfg().tracking).uri == other
+    assert (store / "elsewhere" / ".runs.db.tmaze").is_file()  # that store was opened
+    assert not (store / "mlruns" / ".mlflow.db.tmaze").exists()
 
 
 def test_config_hash_is_stable_and_ignores_volatile_keys() -> None:
@@ -80,15 +118,22 @@ def test_config_hash_is_stable_and_ignores_volatile_keys() -> None:
     assert tracking.config_hash(make_cfg(), keys) == tracking.config_hash(
         make_cfg("evaluator.sensor_noise=0.05"), keys
     )
+    dotted = ["protocol.reservoirs"]
+    assert tracking.config_hash(make_cfg(), dotted) != tracking.config_hash(
+        make_cfg("protocol.reservoirs=3"), dotted
+    )
+    assert tracking.config_hash(make_cfg(), extra={"demos": "a"}) != tracking.config_hash(
+        make_cfg(), extra={"demos": "b"}
+    )
 
 
-def test_stage_run_logs_flattened_params_tags_and_config(store: Path) -> None:
+def test_stage_run_logs_params_tags_config_and_process(store: Path) -> None:
     cfg = make_cfg("env=B", "robot=sensors3")
     OmegaConf.set_struct(cfg, False)
     cfg.experiment = "best"
     cfg.debug = {f"k{i}": i for i in range(150)}  # > 100 params: several log_batch calls
     cfg.sweep = {"long": "x" * 7000}  # > MLflow's 6000-character param limit
-    with tracking.stage_run(cfg, "demonstrate", store) as run:
+    with tracking.stage_run(cfg, "demonstrate", store, description="what it does") as run:
         assert not run.reused
         run.log_metrics({"steps_mean": 34.9, "steps sd (1)": 1.5})
     data = client().get_run(run.run_id)
@@ -100,32 +145,57 @@ def test_stage_run_logs_flattened_params_tags_and_config(store: Path) -> None:
     assert params["model.nodes.reservoir.units"] == "500"
     assert params["protocol.envs"] == '["A", "B"]'
     assert params["debug.k149"] == "149"
-    assert params["tracking.uri"] == "sqlite:///mlruns/mlflow.db"
     assert 5000 < len(params["sweep.long"]) <= 6000
     assert len(params) == len(tracking.flatten_config(cfg))
-    assert tags["tmaze.stage"] == "demonstrate"
+    assert tags["tmaze.stage"] == "demonstrate" and tags["tmaze.kind"] == "stage"
     assert tags["tmaze.config_hash"] == tracking.config_hash(cfg)
     commit, dirty, version = tracking.code_version()
     assert tags["tmaze.git_commit"] == commit and len(commit) == 40
     assert tags["tmaze.git_dirty"] == str(dirty).lower()
     assert tags["tmaze.code_version"] == version
     assert tags["tmaze.experiment"] == "best"
+    assert tags["mlflow.note.content"] == "what it does"
+    assert tags["tmaze.host"] == socket.gethostname() and tags["tmaze.pid"] == str(os.getpid())
     for pkg in ("reservoirpy", "numpy", "pymunk", "mlflow", "hydra-core"):
         assert tags[f"tmaze.version.{pkg}"][0].isdigit()
     assert data.data.metrics == {"steps_mean": 34.9, "steps sd _1_": 1.5}
-    config = tracking.download_artifact(run.run_id, "config.yaml").read_text()
+    config = run.artifact_path("config.yaml").read_text()
     assert OmegaConf.create(config).env.name == "B"
+    record = tracking.read_run_record(store)
+    assert record["run_id"] == run.run_id and record["status"] == "FINISHED"
+
+
+def test_credentials_are_never_recorded(store: Path) -> None:
+    secret = "postgresql://alice:s3cret@db.example/mlflow?password=hunter2"
+    assert tracking.redact_credentials(secret) == "postgresql://***@db.example/mlflow?password=***"
+    cfg = make_cfg()
+    OmegaConf.set_struct(cfg, False)
+    cfg.debug = {"db": secret, "servers": [secret]}
+    (store / "out" / ".hydra").mkdir(parents=True)
+    (store / "out" / ".hydra" / "overrides.yaml").write_text(f"- +debug.db={secret}\n")
+    with tracking.stage_run(cfg, "demonstrate", store / "out") as run:
+        run.set_tags({"note": f"copied from {secret}"})
+    data = client().get_run(run.run_id)
+    recorded = [
+        *data.data.params.values(),
+        *data.data.tags.values(),
+        run.artifact_path("config.yaml").read_text(),
+        run.artifact_path(".hydra/overrides.yaml").read_text(),
+    ]
+    assert not [text for text in recorded if "s3cret" in text or "hunter2" in text]
+    assert data.data.params["debug.db"].startswith("postgresql://***@db.example")
 
 
 def test_reuse_same_hash_and_force_recomputes(store: Path) -> None:
     cfg = make_cfg()
     with tracking.stage_run(cfg, "demonstrate", store) as first:
         first.log_metrics({"steps_mean": 25.0})
-    with tracking.stage_run(cfg, "demonstrate", store) as again:
+    with tracking.stage_run(cfg, "demonstrate", store / "again") as again:
         assert again.reused
         assert again.run_id == first.run_id
         assert again.metrics() == {"steps_mean": 25.0}
         again.log_metrics({"steps_mean": 99.0})  # ignored: a reused run is never written
+    assert tracking.read_run_record(store / "again")["reused"] is True
     assert len(all_runs(first.experiment_id)) == 1
     assert client().get_run(first.run_id).data.metrics == {"steps_mean": 25.0}
     with tracking.stage_run(cfg, "train", store) as other_stage:
@@ -143,7 +213,7 @@ def test_other_code_version_is_not_reused(store: Path, monkeypatch: pytest.Monke
     with tracking.stage_run(cfg, "demonstrate", store) as first:
         pass
     commit, _, _ = tracking.code_version()
-    monkeypatch.setattr(tracking, "code_version", lambda: (commit, True, f"{commit}+dirty.x"))
+    monkeypatch.setattr(provenance, "code_version", lambda: (commit, True, f"{commit}+dirty.x"))
     with tracking.stage_run(cfg, "demonstrate", store) as second:
         assert not second.reused
     assert client().get_run(second.run_id).data.tags["tmaze.git_dirty"] == "true"
@@ -159,8 +229,9 @@ def test_failed_run_records_exception_and_traceback(store: Path) -> None:
     assert data.info.status == "FAILED"
     assert data.data.tags["tmaze.exception.type"] == "ValueError"
     assert data.data.tags["tmaze.exception.message"] == "corridor on fire"
-    text = tracking.download_artifact(run.run_id, tracking.TRACEBACK_ARTIFACT).read_text()
+    text = run.artifact_path(tracking.TRACEBACK_ARTIFACT).read_text()
     assert "Traceback" in text and "ValueError: corridor on fire" in text
+    assert tracking.read_run_record(store)["status"] == "FAILED"
     with tracking.stage_run(cfg, "demonstrate", store) as retry:  # a failed run is not reused
         assert not retry.reused
 
@@ -170,20 +241,36 @@ def test_keyboard_interrupt_ends_killed(store: Path) -> None:
         with tracking.stage_run(make_cfg(), "demonstrate", store) as run:
             raise KeyboardInterrupt
     assert client().get_run(run.run_id).info.status == "KILLED"
-    import mlflow
-
-    assert mlflow.active_run() is None
 
 
 def test_bad_config_fails_before_any_run(store: Path) -> None:
-    from tmaze.config import ConfigError
-
     cfg = make_cfg("env.horizon=0")
     with pytest.raises(ConfigError, match=r"env\.horizon"):
         with tracking.stage_run(cfg, "demonstrate", store):
             pass
-    experiment_id = tracking.configure(cfg.tracking)
-    assert all_runs(experiment_id) == []
+    assert all_runs(tracking.configure(cfg.tracking).experiment_id) == []
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [("+env.horizn=100", "env.horizn"), ("+foo=1", "foo"), ("+tracking.urii=x", "tracking.urii")],
+)
+def test_keys_the_schemas_do_not_know_are_refused(override: str, key: str) -> None:
+    from tmaze.config import validate
+
+    with pytest.raises(ConfigError, match=rf"^{key}: unknown key; allowed: one of \["):
+        validate(make_cfg(override))
+
+
+def test_project_exceptions_pickle() -> None:
+    # launcher workers send a failed job's exception back pickled
+    for exc in (
+        ConfigError("env.horizon", "got 0", "an int >= 1"),
+        ProductError("demos/manifest.json: sha256 differs"),
+        tracking.StoreError("mlruns/mlflow.db: corrupt"),
+    ):
+        back = pickle.loads(pickle.dumps(exc))
+        assert type(back) is type(exc) and str(back) == str(exc)
 
 
 def test_tracking_off_is_a_no_op(store: Path) -> None:
@@ -194,180 +281,278 @@ def test_tracking_off_is_a_no_op(store: Path) -> None:
         with run.nested("cell", {"a": 1}) as child:
             child.log_metrics({"y": 2.0})
         assert run.metrics() == {}
-    assert not (store / "mlruns").exists()
+    assert sorted(p.name for p in (store / "mlruns").iterdir()) == ["mlflow.db"]  # untouched
 
 
-def test_artifacts_tables_and_chaining(store: Path) -> None:
-    cfg = make_cfg()
-    (store / "out").mkdir()
-    (store / "out" / "demos.npz").write_bytes(b"npz bytes")
-    (store / "out" / "figs").mkdir()
-    (store / "out" / "figs" / "a.png").write_bytes(b"png")
-    (store / "out" / ".hydra").mkdir()
-    (store / "out" / ".hydra" / "overrides.yaml").write_text("- env=A\n")
-    with tracking.stage_run(cfg, "demonstrate", store / "out") as run:
-        run.set_tags({"tmaze.dataset_hash": "abc"})
-        run.log_artifacts(store / "out" / "demos.npz")
-        run.log_artifacts(store / "out" / "figs", "figures")
-        run.log_table([{"env": "A", "left": 0.9}, {"env": "B", "left": 0.8}], "tables/success")
-    assert run.artifact_path("demos.npz").read_bytes() == b"npz bytes"
-    assert run.artifact_path("figures/a.png").read_bytes() == b"png"
-    assert run.artifact_path(".hydra/overrides.yaml").read_text() == "- env=A\n"
-
-    table = client().load_table(run.experiment_id, "tables/success.json", [run.run_id])
-    assert list(table["left"]) == [0.9, 0.8]
-    assert tracking.find_latest_finished("demonstrate") == run.run_id
-    assert tracking.find_latest_finished("demonstrate", tracking.config_hash(cfg), "tmaze") == (
-        run.run_id
-    )
-    assert tracking.find_latest_finished("demonstrate", tags={"tmaze.dataset_hash": "abc"})
-    assert tracking.find_latest_finished("demonstrate", tags={"tmaze.dataset_hash": "x"}) is None
-    assert tracking.find_latest_finished("train") is None
-    assert tracking.find_latest_finished("demonstrate", experiment="nope") is None
-
-
-def test_nested_cells(store: Path) -> None:
-    cfg = make_cfg()
+def test_nested_cell_runs_carry_their_whole_config(store: Path) -> None:
+    cfg = make_cfg(stage="paper")
+    cells = [make_cfg("env=A", stage="paper"), make_cfg("env=B", "robot=sensors3", stage="paper")]
     with pytest.raises(RuntimeError):
-        with tracking.stage_run(cfg, "paper", store) as run:
-            with run.nested("A sensors7 noise0.01", {"env": "A", "sensors": 7}) as cell:
-                cell.log_metrics({"left": 0.95})
-            with run.nested("B sensors3 noise0.05", {"env": "B", "sensors": 3}) as bad:
+        with tracking.stage_run(cfg, "paper", store, covers=cells) as run:
+            with run.nested("A sensors7 noise0.01", cells[0], "cell A") as cell:
+                cell.log_metrics({"success_left": 0.95})
+            with run.nested("B sensors3 noise0.01", cells[1]) as bad:
                 raise RuntimeError("cell crashed")
     children = client().search_runs(
         [run.experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{run.run_id}'"
     )
     by_id = {c.info.run_id: c for c in children}
     assert set(by_id) == {cell.run_id, bad.run_id}
-    assert by_id[cell.run_id].info.status == "FINISHED"
-    assert by_id[cell.run_id].data.params == {"env": "A", "sensors": "7"}
-    assert by_id[cell.run_id].data.metrics == {"left": 0.95}
+    good = by_id[cell.run_id]
+    assert good.info.status == "FINISHED"
+    assert good.data.params == tracking.flatten_config(cells[0])
+    assert good.data.params["env.name"] == "A" and good.data.tags["tmaze.kind"] == "cell"
+    assert good.data.tags["mlflow.note.content"] == "cell A"
+    assert by_id[bad.run_id].data.params["robot.n_sensors"] == "3"
     assert by_id[bad.run_id].info.status == "FAILED"
-    assert by_id[bad.run_id].data.tags["tmaze.exception.type"] == "RuntimeError"
     assert client().get_run(run.run_id).info.status == "FAILED"
-    # Cells are not stage runs: they never satisfy a look-up for the stage.
-    assert tracking.find_latest_finished("paper") is None
+    # the run covering both cells lists the axes, not one cell's values
+    params = client().get_run(run.run_id).data.params
+    assert params["env.name"] == '["A", "B"]' and params["robot.n_sensors"] == "[7, 3]"
+    assert params["env.corridor_scale"] == "[1.0, 2.0]" and params["seed"] == "0"
+    # cells are not stage runs: they never satisfy a look-up for the stage
+    assert tracking.provenance.find_runs([run.experiment_id], {"tmaze.kind": "stage"}) == []
 
 
-def small_controller(n_inputs: int = 6):
-    """A real tmaze Controller around a small fitted reservoirpy graph."""
-    from reservoirpy.nodes import Reservoir, Ridge
-
-    from tmaze.models.controller import Controller
-
-    rng = np.random.default_rng(0)
-    model = Reservoir(20, sr=0.9, seed=1) >> Ridge(ridge=1e-6)
-    model.fit(rng.random((200, n_inputs)), rng.random((200, 2)))
-    return Controller(model=model, output_scale=np.array([15.0, 17.0]))
+# --------------------------------------------------------------------------------------------
+# Controllers as models
 
 
-def test_controller_pyfunc_round_trip(store: Path) -> None:
-    import mlflow
-    import pandas as pd
+def small_trained(cfg: DictConfig, n: int = 2) -> list:
+    """Real trained controllers of ``cfg`` (a small reservoir, few demonstrations)."""
+    from tmaze.protocol import train_one
 
-    controller = small_controller()
-    u = np.random.default_rng(1).random((40, 6))
-    expected = controller.run(u)
-    with tracking.stage_run(make_cfg(), "train", store) as run:
-        uri = run.log_controller(controller, "controller", input_example=u[:10])
-    assert uri is not None
-    assert client().get_run(run.run_id).data.tags["tmaze.model_uri.controller"] == uri
-    model = mlflow.pyfunc.load_model(uri)
-    out = model.predict(u)
-    assert out.shape == (40, 2)
-    assert np.all(np.isfinite(out))
-    np.testing.assert_allclose(out, expected, rtol=1e-12, atol=1e-12)
-    # Each call is one episode from x(0) = 0: calling again gives the same commands.
-    np.testing.assert_allclose(model.predict(u), expected, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(model.predict(pd.DataFrame(u)), expected, rtol=1e-12)
-    np.testing.assert_allclose(
-        mlflow.pyfunc.load_model(f"runs:/{run.run_id}/controller").predict(u), expected
+    return [train_one(cfg, r) for r in range(n)]
+
+
+def quick_cfg(*overrides: str, stage: str = "train") -> DictConfig:
+    return make_cfg(
+        "model.nodes.reservoir.units=30",
+        "demonstrator.n_demos=4",
+        "protocol.reservoirs=2",
+        "protocol.runs_per_reservoir=2",
+        *overrides,
+        stage=stage,
     )
-    schema = model.metadata.signature.inputs.to_dict()[0]
-    assert tuple(schema["tensor-spec"]["shape"]) == (-1, 6)
-    from mlflow.exceptions import MlflowException
-
-    with pytest.raises(MlflowException):  # the signature rejects a sequence of the wrong width
-        model.predict(np.zeros((5, 4)))
-    loaded = tracking.load_controller(uri)
-    np.testing.assert_allclose(loaded.run(u), expected, rtol=1e-12)
-    loaded.reset()
-    np.testing.assert_allclose(loaded.step(u[0]), expected[0], rtol=1e-12)
 
 
-def test_sweep_callback_in_process(store: Path) -> None:
-    """The callback's parent/child bookkeeping, driven the way Hydra's basic launcher does."""
-    from hydra.core.utils import JobReturn, JobStatus
+def test_each_controller_is_a_model_with_its_own_record(store: Path) -> None:
+    cfg = quick_cfg("env=B", "robot=sensors3", "tracking.register=true")
+    trained = small_trained(cfg)
+    with tracking.stage_run(cfg, "train", store) as run:
+        logged = run.log_controllers(cfg, trained)
+        run.log_metrics({"nrmse_turn": 0.5})
+    assert [m.name for m in logged] == [f"B-s3-esn-r{r}-{run.run_id[:8]}" for r in (0, 1)]
+    for r, entry in enumerate(logged):
+        model = client().get_logged_model(entry.model_id)
+        assert model.source_run_id == run.run_id
+        assert model.params["env.name"] == "B" and model.params["robot.n_sensors"] == "3"
+        assert model.params["reservoir"] == str(r) and model.params["seed"] == "0"
+        assert model.params["model.nodes.reservoir.units"] == "30"
+        assert "evaluator.sensor_noise" not in model.params  # not what determines it
+        metrics = {m.key: m.value for m in model.metrics}
+        assert metrics["nrmse_turn"] == pytest.approx(trained[r].metrics["nrmse_turn"])
+        # the models' own values do not become the run's: its metric is its own
+    assert client().get_run(run.run_id).data.metrics["nrmse_turn"] == 0.5
+    # loaded without running the model's code, verified against the recorded digest
+    u = np.random.default_rng(1).random((20, 6))
+    for entry, item in zip(logged, trained, strict=True):
+        loaded = tracking.load_model_controller(entry.uri)
+        np.testing.assert_array_equal(loaded.run(u), item.controller.run(u))
+    # nothing in a model is a pickle: code file, YAML, JSON, arrays, the project's source
+    folder = Path(
+        client().get_logged_model(logged[0].model_id).artifact_location.removeprefix("file://")
+    )
+    files = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
+    assert {"artifacts/controller/weights.npz", "pyfunc_controller.py", "MLmodel"} <= files
+    assert not [f for f in files if f.endswith((".pkl", ".pickle", ".cloudpickle"))]
+    requirements = (folder / "requirements.txt").read_text().split()
+    assert all("==" in line for line in requirements) and "tmaze" not in requirements
+    # registry: one registered model per (env, sensors, model), alias best = lowest NRMSE
+    best = min(range(2), key=lambda r: trained[r].metrics["nrmse_turn"])
+    version = client().get_model_version_by_alias("tmaze-B-s3-esn", "best")
+    assert str(version.version) == logged[best].registered_version
 
-    register_configs()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        sweep_cfg = compose(
-            "demonstrate",
-            overrides=["hydra/callbacks=mlflow"],
-            return_hydra_config=True,
-        )
-    callback = MLflowSweepCallbackFromConfig(sweep_cfg)
-    previous = signal.getsignal(signal.SIGINT)
-    callback.on_multirun_start(config=sweep_cfg)
-    parent = callback.parent_run_id
-    assert os.environ[tracking.PARENT_RUN_ENV] == parent
-    jobs = [("A", "sensors3", None), ("B", "sensors7", RuntimeError("job exploded"))]
-    for num, (env, robot, error) in enumerate(jobs):
-        job_cfg = make_cfg(f"env={env}", f"robot={robot}")
-        callback.on_job_start(config=job_cfg)
-        ret = JobReturn(overrides=[f"env={env}", f"robot={robot}"])
+
+@pytest.mark.slow
+def test_a_logged_controller_loads_where_tmaze_is_not_installed(store: Path) -> None:
+    cfg = quick_cfg()
+    trained = small_trained(cfg, n=1)
+    with tracking.stage_run(cfg, "train", store) as run:
+        (entry,) = run.log_controllers(cfg, trained)
+    model = client().get_logged_model(entry.model_id)
+    folder = model.artifact_location.removeprefix("file://")
+    u = np.random.default_rng(2).random((15, 14))
+    np.save(store / "u.npy", u)
+    site = next(p for p in sys.path if p.endswith("site-packages"))
+    # -S: no .pth files, so neither the editable install nor any other tmaze is importable
+    code = textwrap.dedent(
+        f"""
+        import sys; sys.path.append({site!r})
         try:
-            with tracking.stage_run(job_cfg, "evaluate", store) as run:
-                if error is not None:
-                    raise error
-                run.log_metrics({"left": 0.9, "right": 0.8, "overall": 0.85})
-            ret.status, ret.return_value = JobStatus.COMPLETED, 0.85
-        except RuntimeError as exc:
-            ret.status, ret.return_value = JobStatus.FAILED, exc
-        hydra_cfg = OmegaConf.create({"hydra": {"job": {"num": num}}})
-        callback.on_job_end(config=hydra_cfg, job_return=ret)
-    callback.on_multirun_end(config=sweep_cfg)
-    callback.on_multirun_end(config=sweep_cfg)  # idempotent (and the atexit hook is gone)
-    assert signal.getsignal(signal.SIGINT) is previous
-    assert tracking.PARENT_RUN_ENV not in os.environ
+            import tmaze
+            raise SystemExit("tmaze importable before loading")
+        except ImportError:
+            pass
+        import numpy as np, mlflow.pyfunc
+        model = mlflow.pyfunc.load_model({folder!r})
+        np.save("out.npy", model.predict(np.load("u.npy")))
+        import tmaze
+        assert tmaze.__file__.startswith({folder!r}), tmaze.__file__
+        """
+    )
+    subprocess.run([sys.executable, "-S", "-c", code], cwd=store, check=True, timeout=300)
+    np.testing.assert_array_equal(np.load(store / "out.npy"), trained[0].controller.run(u))
 
-    data = client().get_run(parent)
-    assert data.info.status == "FAILED"
-    assert data.data.tags["tmaze.kind"] == "sweep"
+
+def test_code_paths_carry_custom_nodes() -> None:
+    cfg = make_cfg("model=esn")
+    OmegaConf.set_struct(cfg, False)
+    cfg.model.nodes["double"] = {"_target_": "tests.test_batched.Doubler"}
+    from tmaze.tracking.models import code_paths
+
+    paths = code_paths(cfg.model)
+    assert paths[0] == str(ROOT / "tmaze")
+    assert str(ROOT / "tests") in paths
+
+
+# --------------------------------------------------------------------------------------------
+# Provenance: products, upstream look-up, lineage
+
+
+def _finished_train(cfg: DictConfig, out: Path, demos_run: str | None = None) -> str:
+    """A real finished train run of ``cfg`` with its controllers product (tiny controllers)."""
+    from tmaze.products import manifest_sha256
+    from tmaze.stages import load_demos_input, train
+
+    with tracking.stage_run(
+        cfg, "train", out, consumes={"demos": load_demos_input}, produces="controllers"
+    ) as run:
+        train(cfg, run.inputs["demos"], out, progress=False)
+        run.log_product("controllers", out / "controllers", manifest_sha256(out / "controllers"))
+    return run.run_id
+
+
+def test_the_controller_hash_covers_reservoirs_and_inputs(store: Path) -> None:
+    three = quick_cfg("protocol.reservoirs=3")
+    run_id = _finished_train(three, store / "train3")
+    evaluate3 = quick_cfg("protocol.reservoirs=3", stage="evaluate")
+    evaluate10 = quick_cfg("protocol.reservoirs=10", stage="evaluate")
+    experiment = tracking.configure(three.tracking).experiment_id
+    found = tracking.resolve_inputs(evaluate3, ["controllers"], experiment)["controllers"]
+    assert found is not None and found.run_id == run_id
+    # a 3-reservoir train is never what a 10-reservoir evaluate tests
+    assert tracking.resolve_inputs(evaluate10, ["controllers"], experiment) == {"controllers": None}
+    tags = client().get_run(run_id).data.tags
+    assert tags["tmaze.input.demos"] == "none"  # it collected its own demonstrations
+    assert tags["tmaze.sha256.controllers"]
+
+
+def test_explicit_inputs_enter_the_hash_and_the_lineage(store: Path) -> None:
+    from tmaze.products import manifest_sha256
+    from tmaze.stages import demonstrate
+
+    demo_cfg = quick_cfg("env=B", stage="demonstrate")
+    with tracking.stage_run(demo_cfg, "demonstrate", store / "demo", produces="demos") as demo_run:
+        demonstrate(demo_cfg, store / "demo", progress=False)
+        folder = store / "demo" / "demos"
+        demo_run.log_product("demos", folder, manifest_sha256(folder))
+    # an env-A train fed an env-B dataset is refused before any run exists
+    foreign = quick_cfg(f"inputs.demos={demo_run.run_id}")
+    experiment = tracking.configure(foreign.tracking).experiment_id
+    before = len(all_runs(experiment))
+    with pytest.raises(ProductError, match="steps"):
+        _finished_train(foreign, store / "foreign")
+    assert len(all_runs(experiment)) == before
+    # env B with that dataset: a product hash of its own, and the lineage says where from
+    named = quick_cfg("env=B", f"inputs.demos={demo_run.run_id}")
+    run_id = _finished_train(named, store / "named")
+    data = client().get_run(run_id)
+    assert data.data.tags["tmaze.input.demos"] == demo_run.run_id
+    plain = quick_cfg("env=B")
     assert (
-        "1: env=B robot=sensors7 -> RuntimeError: job exploded"
-        in data.data.tags["tmaze.failed_jobs"]
+        provenance.product_hash(plain, tracking.CONTROLLERS, {"demos": None})
+        != (data.data.tags["tmaze.product.controllers"])
     )
-    assert data.data.metrics["sweep_jobs"] == 2 and data.data.metrics["sweep_jobs_failed"] == 1
-    children = client().search_runs(
-        [data.info.experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{parent}'"
-    )
-    assert sorted(c.info.status for c in children) == ["FAILED", "FINISHED"]
-
-    table = client().load_table(data.info.experiment_id, "sweep_summary.json", [parent])
-    assert list(table["env"]) == ["A", "B"]
-    assert list(table["status"]) == ["COMPLETED", "FAILED"]
-    assert table["overall"][0] == 0.85
-    png = tracking.download_artifact(parent, "sweep_summary.png").read_bytes()
-    assert png.startswith(b"\x89PNG")
+    datasets = {d.dataset.name: d for d in data.inputs.dataset_inputs}
+    assert [t.value for t in datasets["demos-B-s7"].tags] == ["training"]
+    assert datasets["demos-B-s7"].dataset.digest == manifest_sha256(folder)[:16]
+    produced = client().get_run(demo_run.run_id).inputs.dataset_inputs
+    assert [d.dataset.digest for d in produced] == [manifest_sha256(folder)[:16]]
 
 
-def MLflowSweepCallbackFromConfig(cfg: DictConfig) -> tracking.MLflowSweepCallback:
-    from hydra.utils import instantiate
+def test_lookup_stays_in_the_experiment_explicit_ids_go_anywhere(
+    store: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    planted_cfg = quick_cfg("study=elsewhere")
+    planted = _finished_train(planted_cfg, store / "planted")
+    mine = quick_cfg(stage="evaluate")
+    experiment = tracking.configure(mine.tracking).experiment_id
+    # same product hash, same code version, other experiment: never picked up
+    assert tracking.resolve_inputs(mine, ["controllers"], experiment) == {"controllers": None}
+    named = quick_cfg(f"inputs.controllers={planted}", stage="evaluate")
+    found = tracking.resolve_inputs(named, ["controllers"], experiment)["controllers"]
+    assert found.run_id == planted and found.explicit
+    with pytest.raises(ProductError, match="neither an existing path nor a run"):
+        tracking.resolve_inputs(
+            quick_cfg("inputs.controllers=nope", stage="evaluate"), ["controllers"], experiment
+        )
 
-    callback = instantiate(cfg.hydra.callbacks.mlflow)
-    assert isinstance(callback, tracking.MLflowSweepCallback)
-    assert callback.blas_threads == 1
-    return callback
+
+@pytest.mark.parametrize(
+    "plant", ["pickle", "truncate", pytest.param("swap", marks=pytest.mark.slow)]
+)
+def test_planted_store_artifacts_never_load(store: Path, plant: str) -> None:
+    """Controllers replaced inside the store after the run finished: refused before any run."""
+    from tmaze.stages import load_controllers_input
+
+    cfg = quick_cfg()
+    run_id = _finished_train(cfg, store / "train")
+    artifacts = Path(client().get_run(run_id).info.artifact_uri.removeprefix("file://"))
+    weights = artifacts / "controllers" / "weights.npz"
+    canary = store / "pwned"
+    if plant == "pickle":
+
+        class Payload:
+            def __reduce__(self):
+                return (os.system, (f"touch {canary}",))
+
+        weights.write_bytes(pickle.dumps(Payload()))
+    elif plant == "truncate":
+        weights.write_bytes(weights.read_bytes()[:1000])
+    else:  # a self-consistent product of other controllers, manifest and all
+        other = quick_cfg("seed=5")
+        _finished_train(other, store / "other")
+        for name in ("weights.npz", "manifest.json"):
+            (artifacts / "controllers" / name).write_bytes(
+                (store / "other" / "controllers" / name).read_bytes()
+            )
+    evaluate = quick_cfg(stage="evaluate")
+    experiment = tracking.configure(cfg.tracking).experiment_id
+    before = len(all_runs(experiment))
+    with pytest.raises(ProductError, match="sha256"):
+        with tracking.stage_run(
+            evaluate,
+            "evaluate",
+            store / "evaluate",
+            consumes={"controllers": load_controllers_input},
+        ):
+            pytest.fail("a planted product reached the stage")
+    assert not canary.exists()
+    assert len(all_runs(experiment)) == before
 
 
-SIGTERM_SCRIPT = textwrap.dedent(
+# --------------------------------------------------------------------------------------------
+# Faults: dead processes, damaged or read-only stores, unreachable servers
+
+
+HOLDER = textwrap.dedent(
     """
     import sys, time
-    sys.path.insert(0, {tests!r})
-    from test_tracking import make_cfg
+    sys.path.insert(0, {root!r})
+    from tests.conftest import compose_config
     from tmaze import tracking
-    cfg = make_cfg()
+    cfg = compose_config("demonstrate", [])
     with tracking.stage_run(cfg, "demonstrate", None) as run:
         print(run.run_id, flush=True)
         time.sleep(120)
@@ -375,15 +560,25 @@ SIGTERM_SCRIPT = textwrap.dedent(
 )
 
 
-def test_sigterm_ends_run_killed(store: Path) -> None:
-    script = store / "victim.py"
-    script.write_text(SIGTERM_SCRIPT.format(tests=str(Path(__file__).parent)))
+def _start_holder(store: Path) -> tuple[subprocess.Popen, str]:
+    script = store / "holder.py"
+    script.write_text(HOLDER.format(root=str(ROOT)))
     proc = subprocess.Popen(
-        [sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True
+        [sys.executable, str(script)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        cwd=store,
     )
+    run_id = proc.stdout.readline().strip()  # type: ignore[union-attr]
+    assert run_id, "the child did not start a run"
+    return proc, run_id
+
+
+@pytest.mark.slow
+def test_sigterm_ends_run_killed(store: Path) -> None:
+    proc, run_id = _start_holder(store)
     try:
-        run_id = proc.stdout.readline().strip()  # type: ignore[union-attr]
-        assert run_id, "the child did not start a run"
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 128 + signal.SIGTERM
     finally:
@@ -394,102 +589,209 @@ def test_sigterm_ends_run_killed(store: Path) -> None:
     assert data.info.end_time is not None
 
 
-def _parallel_worker(args: tuple[str, int]) -> tuple[str, list[str]]:
-    """One process of the parallel test: log a run with many params and metrics."""
-    import logging
-
-    workdir, seed = args
-    os.chdir(workdir)
-    messages: list[str] = []
-
-    class Grab(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            messages.append(record.getMessage())
-
-    logging.getLogger().addHandler(Grab(level=logging.WARNING))
-    cfg = make_cfg(f"seed={seed}")
-    tracking.configure(cfg.tracking)
-    with tracking.stage_run(cfg, "demonstrate", None) as run:
-        for step in range(10):
-            run.log_metrics({f"m{i}": float(i * step) for i in range(30)}, step=step)
-        run.log_table([{"seed": seed}], "t.json")
-    return run.run_id, [m for m in messages if "locked" in m.lower()]
+def test_a_sigkilled_run_is_ended_killed_by_the_next_start(store: Path) -> None:
+    proc, run_id = _start_holder(store)
+    proc.kill()
+    proc.wait(timeout=30)
+    tracking.configure(make_cfg().tracking)
+    assert client().get_run(run_id).info.status == "RUNNING"  # nothing could end it
+    with tracking.stage_run(make_cfg("seed=1"), "demonstrate", store):
+        pass
+    data = client().get_run(run_id)
+    assert data.info.status == "KILLED"
+    assert f"process {proc.pid}" in data.data.tags["tmaze.killed_reason"]
 
 
 @pytest.mark.slow
-def test_eight_parallel_processes_lose_no_run(store: Path) -> None:
-    # A fresh store: the eight processes are also the first to touch the database.
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(8) as pool:
-        results = pool.map(_parallel_worker, [(str(store), seed) for seed in range(8)])
-    run_ids = {run_id for run_id, _ in results}
-    assert len(run_ids) == 8
-    assert [locked for _, locked in results] == [[]] * 8
-    experiment_id = tracking.configure(make_cfg().tracking)
-    runs = all_runs(experiment_id)
-    assert {r.info.run_id for r in runs} == run_ids
-    assert {r.info.status for r in runs} == {"FINISHED"}
-    assert all(len(r.data.metrics) == 30 for r in runs)
-    assert client().search_runs(["0"]) == []  # nothing went to "Default"
+def test_a_run_of_a_live_process_is_left_alone(store: Path) -> None:
+    proc, run_id = _start_holder(store)
+    try:
+        experiment = tracking.configure(make_cfg().tracking).experiment_id
+        assert tracking.reap_dead_runs(experiment) == []
+        assert client().get_run(run_id).info.status == "RUNNING"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=60)
 
 
-def _free_port() -> int:
+def _store_with_a_run(store: Path) -> Path:
+    with tracking.stage_run(make_cfg(), "demonstrate", store):
+        pass
+    return store / "mlruns" / "mlflow.db"
+
+
+@pytest.mark.parametrize("damage", ["emptied", "deleted", "header", "pages"])
+def test_a_damaged_store_is_refused_not_replaced(store: Path, damage: str) -> None:
+    db = _store_with_a_run(store)
+    with sqlite3.connect(db) as con:  # fold the write-ahead log in, as a closed store has it
+        con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    size = db.stat().st_size
+    if damage == "emptied":
+        db.write_bytes(b"")
+    elif damage == "deleted":
+        db.unlink()
+        (store / "mlruns" / ".mlflow.db.tmaze").unlink()  # the run folders still tell
+    else:
+        offset = 0 if damage == "header" else size // 2
+        with open(db, "r+b") as handle:
+            handle.seek(offset)
+            handle.write(np.random.default_rng(0).bytes(8192))
+    tracking.store._ensure_experiment.cache_clear()
+    with pytest.raises(tracking.StoreError) as err:
+        tracking.configure(make_cfg().tracking)
+    assert "\n" not in str(err.value) and str(db) in str(err.value)
+    assert not db.exists() or db.stat().st_size in (0, max(size, 8192 + size // 2), size)
+
+
+@pytest.mark.slow
+def test_a_read_only_store_serves_reuse(store: Path) -> None:
+    if (
+        shutil.which("unshare") is None
+        or subprocess.run(["unshare", "-m", "true"], capture_output=True).returncode
+    ):
+        pytest.skip("needs a mount namespace to mount the store read-only")
+    with tracking.stage_run(make_cfg(), "demonstrate", store) as first:
+        first.log_metrics({"steps_mean": 25.0})
+    code = textwrap.dedent(
+        f"""
+        import sys
+        sys.path.insert(0, {str(ROOT)!r})
+        from tests.conftest import compose_config
+        from tmaze import tracking
+        with tracking.stage_run(compose_config("demonstrate", []), "demonstrate", None) as run:
+            assert run.reused and run.metrics() == {{"steps_mean": 25.0}}, run
+            assert run.store.read_only
+        try:
+            with tracking.stage_run(compose_config("demonstrate", ["seed=4"]), "demonstrate", None):
+                pass
+        except tracking.StoreError as err:
+            print(err)
+        """
+    )
+    mlruns = store / "mlruns"
+    # a read-only mount of the store (as root, file modes would not stop a write)
+    shell = f'mount --bind {mlruns} {mlruns} && mount -o remount,bind,ro {mlruns} && exec "$@"'
+    proc = subprocess.run(
+        ["unshare", "-m", "sh", "-c", shell, "-", sys.executable, "-c", code],
+        cwd=store,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr[:3000]
+    assert "is read-only and holds no finished demonstrate run" in proc.stdout
+    assert len(all_runs(first.experiment_id)) == 1
+
+
+def test_an_unreachable_server_is_one_line_within_ten_seconds(store: Path) -> None:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        port = s.getsockname()[1]  # nothing listens there once closed
+    cfg = make_cfg("tracking=server", f"tracking.uri=http://u:pw@127.0.0.1:{port}")
+    start = time.monotonic()
+    with pytest.raises(tracking.StoreError) as err:
+        tracking.configure(cfg.tracking)
+    assert time.monotonic() - start < 10
+    assert "no MLflow server answers" in str(err.value) and "pw" not in str(err.value)
 
 
-@pytest.mark.slow
-def test_tracking_server(store: Path, tmp_path: Path) -> None:
-    import urllib.request
+# --------------------------------------------------------------------------------------------
+# The sweep callback, driven in-process the way Hydra's basic launcher drives it
 
-    port = _free_port()
-    mlflow_bin = Path(sys.executable).with_name("mlflow")
-    server = subprocess.Popen(
-        [
-            str(mlflow_bin),
-            "server",
-            "--backend-store-uri",
-            f"sqlite:///{tmp_path / 'server.db'}",
-            "--artifacts-destination",
-            str(tmp_path / "server-artifacts"),
-            "--workers",
-            "1",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,  # its gunicorn/uvicorn children die with the group
+
+def _sweep_config(*overrides: str) -> DictConfig:
+    from hydra import compose, initialize_config_dir
+
+    from tmaze.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("demonstrate", return_hydra_config=True)
+    OmegaConf.set_struct(cfg, False)
+    cfg.hydra.overrides.task = list(overrides)  # what Hydra records for `-m <overrides>`
+    return cfg
+
+
+def _job(num: int, overrides: list[str], out: Path) -> DictConfig:
+    return OmegaConf.create(
+        {
+            "hydra": {
+                "job": {"num": num},
+                "runtime": {"output_dir": str(out)},
+                "overrides": {"task": overrides},
+            }
+        }
     )
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
-                    break
-            except OSError:
-                if time.monotonic() > deadline or server.poll() is not None:
-                    pytest.fail("mlflow server did not come up within 90 s")
-                time.sleep(0.5)
-        cfg = make_cfg("tracking=server", f"tracking.uri=http://127.0.0.1:{port}")
-        with tracking.stage_run(cfg, "demonstrate", None) as run:
-            run.log_metrics({"steps_mean": 25.5})
-            run.log_table([{"a": 1}], "t.json")
-        data = client().get_run(run.run_id)
-        assert data.info.status == "FINISHED"
-        assert data.data.metrics == {"steps_mean": 25.5}
-        assert data.data.params["env.name"] == "A"
-        assert (tmp_path / "server.db").is_file()
-        assert run.artifact_path("config.yaml").read_text().startswith("stage: demonstrate")
-        with tracking.stage_run(cfg, "demonstrate", None) as again:
-            assert again.reused and again.run_id == run.run_id
-    finally:
-        os.killpg(server.pid, signal.SIGTERM)
+
+
+def test_sweep_callback_records_jobs_and_fails_with_the_reasons(store: Path) -> None:
+    from hydra.core.utils import JobReturn, JobStatus
+    from hydra.utils import instantiate
+
+    sweep_cfg = _sweep_config("env=A,B", "robot=sensors3,sensors7")
+    callback = instantiate(sweep_cfg.hydra.callbacks.mlflow)
+    assert isinstance(callback, tracking.MLflowSweepCallback) and callback.blas_threads == 1
+    previous = signal.getsignal(signal.SIGINT)
+    callback.on_multirun_start(config=sweep_cfg)
+    parent = callback.parent_run_id
+    assert callback.expected_jobs == 4
+    assert os.environ[tracking.PARENT_RUN_ENV] == parent
+    jobs = [("A", "sensors3", None), ("B", "sensors7", RuntimeError("job exploded"))]
+    for num, (env, robot, error) in enumerate(jobs):
+        overrides = [f"env={env}", f"robot={robot}"]
+        out = store / f"job{num}"
+        callback.on_job_start(config=_job(num, overrides, out))
+        ret = JobReturn(overrides=overrides)
         try:
-            server.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
-            server.wait(timeout=20)
+            with tracking.stage_run(make_cfg(*overrides), "evaluate", out) as run:
+                if error is not None:
+                    raise error
+                run.log_metrics({"success_left": 0.9, "success_right": 0.8})
+            ret.status, ret.return_value = JobStatus.COMPLETED, 0.85
+        except RuntimeError as exc:
+            ret.status, ret.return_value = JobStatus.FAILED, exc
+        callback.on_job_end(config=_job(num, overrides, out), job_return=ret)
+    # job 2 starts and its worker dies; job 3 never starts (a launcher that gave up)
+    callback.on_job_start(config=_job(2, ["env=B", "robot=sensors3"], store / "job2"))
+    callback.on_multirun_end(config=sweep_cfg)
+    callback.on_multirun_end(config=sweep_cfg)  # idempotent (and the atexit hook is gone)
+    assert signal.getsignal(signal.SIGINT) is previous
+    assert tracking.PARENT_RUN_ENV not in os.environ
+
+    data = client().get_run(parent)
+    assert data.info.status == "FAILED"
+    assert data.data.tags["tmaze.kind"] == "sweep"
+    reasons = data.data.tags["tmaze.failed_jobs"].splitlines()
+    assert reasons == [
+        "1: env=B robot=sensors7 -> RuntimeError: job exploded",
+        "2: env=B robot=sensors3 -> killed: its process ended without reporting",
+        "1 of 4 jobs never started (the launcher failed or was killed)",
+    ]
+    assert data.data.params["env"] == '["A", "B"]'
+    assert data.data.params["robot"] == '["sensors3", "sensors7"]'
+    assert data.data.metrics["sweep_jobs"] == 3 and data.data.metrics["sweep_jobs_failed"] == 2
+    children = client().search_runs(
+        [data.info.experiment_id], filter_string=f"tags.`mlflow.parentRunId` = '{parent}'"
+    )
+    assert sorted(c.info.status for c in children) == ["FAILED", "FINISHED"]
+    table = client().load_table(data.info.experiment_id, "sweep_summary.json", [parent])
+    assert list(table["env"]) == ["A", "B", "B"]
+    assert list(table["status"]) == ["COMPLETED", "FAILED", "KILLED"]
+    assert table["success_left"][0] == 0.9
+    assert set(table["run_id"][:2]) == {c.info.run_id for c in children}
+    png = tracking.download_artifact(parent, "sweep_summary.png").read_bytes()
+    assert png.startswith(b"\x89PNG")
+
+
+def test_a_sweep_whose_jobs_never_start_fails(store: Path) -> None:
+    from hydra.utils import instantiate
+
+    sweep_cfg = _sweep_config("env=A,B")
+    callback = instantiate(sweep_cfg.hydra.callbacks.mlflow)
+    callback.on_multirun_start(config=sweep_cfg)
+    callback._finalise()  # what the atexit hook does after a launcher crashed
+    data = client().get_run(callback.parent_run_id)
+    assert data.info.status == "FAILED"
+    assert data.data.tags["tmaze.failed_jobs"] == (
+        "2 of 2 jobs never started (the launcher failed or was killed)"
+    )

@@ -147,13 +147,19 @@ def cell_summary(env: str, sensors: int, noise: float, results: EpisodeResults) 
     return out
 
 
+SUCCESS_METRICS = {"left": "success_left", "right": "success_right", "overall": "success_overall"}
+"""Metric names of a cell's success fractions (the same in every stage and in the UI)."""
+
+
 def cell_metrics(cell: dict, prefix: str = "") -> dict[str, float]:
     """The numeric entries of a :func:`cell_summary` as flat MLflow metrics
-    (``left``, ``right``, ``overall``, ``neither``, ``*_ci_low`` / ``*_ci_high``, …)."""
+    (``success_left``, ``success_right``, ``success_overall``, ``neither``,
+    ``*_ci_low`` / ``*_ci_high``, …)."""
     out: dict[str, float] = {}
     for key, value in cell.items():
         if key.endswith("_ci"):
-            out[f"{prefix}{key}_low"], out[f"{prefix}{key}_high"] = map(float, value)
+            name = SUCCESS_METRICS.get(key[: -len("_ci")], key[: -len("_ci")])
+            out[f"{prefix}{name}_ci_low"], out[f"{prefix}{name}_ci_high"] = map(float, value)
         elif isinstance(value, float) and key != "noise":
-            out[f"{prefix}{key}"] = value
+            out[f"{prefix}{SUCCESS_METRICS.get(key, key)}"] = value
     return out

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,7 @@ from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object, 
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
-from tmaze.models.store import save_controllers
+from tmaze.models.store import load_controllers, save_controllers
 from tmaze.products import ProductError, read_manifest, write_manifest
 from tmaze.protocol import (
     TrainedController,
@@ -31,6 +30,7 @@ from tmaze.protocol import (
 )
 from tmaze.report import plot_episode, plot_final_positions, plot_trajectories, table_markdown
 from tmaze.sim.geometry import MazeGeometry
+from tmaze.tracking.provenance import CONTROLLERS, DEMOS
 
 
 def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, float]:
@@ -59,11 +59,11 @@ def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, 
     return summary
 
 
-DATASET_DIR = "demos"
+DATASET_DIR = DEMOS.name
 """Folder of the demonstrate stage's product (and its MLflow artifact path)."""
 DATASET_FILE = "demos.npz"
 DATASET_KIND, DATASET_FORMAT = "demonstrations", "tmaze.demonstrations/1"
-CONTROLLERS_DIR = "controllers"
+CONTROLLERS_DIR = CONTROLLERS.name
 """Folder of the train stage's product (and its MLflow artifact path)."""
 
 
@@ -103,6 +103,28 @@ def check_dataset_fits(demos: Demonstrations, cfg: DictConfig, source: str) -> N
             f"{source}: dataset has {got_inputs} inputs x {got_steps} steps; this config needs "
             f"{robot.n_inputs} inputs ({robot.n_sensors} sensors) x {steps} steps"
         )
+
+
+def load_demos_input(
+    path: Path, expected_sha256: str | None, cfg: DictConfig, source: str
+) -> Demonstrations:
+    """The ``demos`` a stage consumes: checksums verified, then fitted to ``cfg``.
+
+    The loader :func:`tmaze.app.stage_main` calls before any run starts, so a truncated,
+    swapped or mismatched dataset is one line of error, never a training run.
+    """
+    demos = load_dataset(path, expected_sha256)
+    check_dataset_fits(demos, cfg, source)
+    return demos
+
+
+def load_controllers_input(
+    path: Path, expected_sha256: str | None, cfg: DictConfig, source: str
+) -> list[Controller]:
+    """The ``controllers`` a stage consumes: checksums verified, rebuilt, fitted to ``cfg``."""
+    controllers = load_controllers(path, expected_sha256)
+    check_controllers_fit(controllers, cfg, source)
+    return controllers
 
 
 def write_demo_figures(
@@ -164,10 +186,7 @@ def train(
         Mean over controllers of ``nrmse_turn``, ``nrmse_speed`` (training NRMSE per output).
     """
     trained = train_controllers(cfg, progress=progress, first_demos=demos)
-    metrics = {
-        key: float(np.mean([t.metrics[key] for t in trained]))
-        for key in ("nrmse_turn", "nrmse_speed")
-    }
+    metrics = training_means([t.metrics for t in trained])
     out.mkdir(parents=True, exist_ok=True)
     per_controller = [t.metrics for t in trained]
     save_controllers(
@@ -190,15 +209,33 @@ def train(
 def evaluate(
     cfg: DictConfig, controllers: list[Controller], out: Path, progress: bool = True
 ) -> tuple[dict, EpisodeResults]:
-    """Closed-loop test of ``controllers`` in the config's cell; write ``tables.json``,
-    ``episodes.npz`` and the figures (an episode in Fig. 4 layout, final positions).
-    """
+    """Closed-loop test of ``controllers`` in the config's cell; write its outputs
+    (:func:`write_cell_outputs`) into ``out``."""
     env = to_object(cfg.env, EnvConfig)
     robot = to_object(cfg.robot, RobotConfig)
     results = evaluate_controllers(cfg, controllers, progress=progress)
     cell = cell_summary(env.name, robot.n_sensors, cfg.evaluator.sensor_noise, results)
+    write_cell_outputs(cell, results, cfg, out)
+    return cell, results
+
+
+CELL_OUTPUTS = ("tables.json", "tables.md", "episodes.npz", "episode.png", "final_positions.png")
+"""What :func:`write_cell_outputs` writes (an evaluate run's and a paper cell run's artifacts)."""
+
+
+def write_cell_outputs(cell: dict, results: EpisodeResults, cfg: DictConfig, out: Path) -> Path:
+    """One cell's outputs: ``tables.json`` / ``tables.md`` (the cell), ``episodes.npz`` and
+    the figures (episode 0 in the Fig. 4 layout, final positions of every run).
+
+    Returns
+    -------
+    Path
+        ``out``.
+    """
+    env = to_object(cfg.env, EnvConfig)
+    robot = to_object(cfg.robot, RobotConfig)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "tables.json").write_text(json.dumps({"cells": [cell]}, indent=2))
+    write_tables([cell], out)
     save_episodes(results, out / "episodes.npz")
     geometry = MazeGeometry.from_config(env)
     tag = cell_name(cell)
@@ -210,7 +247,19 @@ def evaluate(
         out / "final_positions.png",
         f"{tag}: final positions of {len(results.outcome)} runs",
     )
-    return cell, results
+    return out
+
+
+def write_tables(cells: list[dict], out: Path) -> list[Path]:
+    """``tables.json`` (every cell) and ``tables.md`` (the paper's table per noise level)."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "tables.json", out / "tables.md"]
+    paths[0].write_text(json.dumps({"cells": cells}, indent=2))
+    noises = sorted({c["noise"] for c in cells})
+    numbers = {0.01: "I", 0.05: "II"}
+    md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
+    paths[1].write_text("\n\n".join(md) + "\n")
+    return paths
 
 
 def save_episodes(results: EpisodeResults, path: Path) -> Path:
@@ -230,6 +279,11 @@ def save_episodes(results: EpisodeResults, path: Path) -> Path:
 def cell_name(cell: dict) -> str:
     """Short human name of a table cell, e.g. ``A sensors7 noise0.01``."""
     return f"{cell['env']} sensors{cell['sensors']} noise{cell['noise']:g}"
+
+
+def cell_folder(cell: dict) -> str:
+    """Folder of a paper cell's outputs, e.g. ``cells/A_sensors7_noise0.01``."""
+    return "cells/" + cell_name(cell).replace(" ", "_")
 
 
 def plot_episode_of(
@@ -318,7 +372,8 @@ def write_paper_outputs(
     cfgs: dict[str, DictConfig],
     out: Path,
 ) -> list[Path]:
-    """``tables.json``, ``tables.md`` and the paper's Figs. 4–7 for a finished protocol.
+    """``tables.json``, ``tables.md`` and the paper's Figs. 4–7 for a finished protocol
+    (each cell's own outputs are under :func:`cell_folder`).
 
     Parameters
     ----------
@@ -327,15 +382,7 @@ def write_paper_outputs(
     results, demos, cfgs : dict keyed by :func:`cell_name`
         Episodes, the first controller's demonstrations and the composed config of each cell.
     """
-    out.mkdir(parents=True, exist_ok=True)
-    written = [out / "tables.json", out / "tables.md"]
-    written[0].write_text(json.dumps({"cells": cells}, indent=2))
-    noises = sorted({c["noise"] for c in cells})
-    numbers = {0.01: "I", 0.05: "II"}
-    md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
-    written[1].write_text("\n\n".join(md) + "\n")
-    for name, res in results.items():
-        save_episodes(res, out / f"episodes_{name.replace(' ', '_')}.npz")
+    written = write_tables(cells, out)
 
     def pick(env: str) -> str | None:
         # the paper's figures show 7 sensors at 1 % noise; fall back to the richest cell
@@ -375,81 +422,16 @@ def write_paper_outputs(
     return written
 
 
-# Config keys that determine a stage's product: a train run looks for the demonstrate run
-# whose dataset hash matches its own, an evaluate run for the matching controller.
-DATASET_KEYS = ("seed", "env", "robot", "demonstrator")
-CONTROLLER_KEYS = (*DATASET_KEYS, "model", "trainer")
-PRODUCT_TAGS = {"demonstrate": ("tmaze.dataset_hash", DATASET_KEYS)}
-PRODUCT_TAGS["train"] = ("tmaze.controller_hash", CONTROLLER_KEYS)
-
-
-def product_tags(cfg: DictConfig, stage: str) -> dict[str, str]:
-    """The tag by which later stages find this stage's product (empty for other stages)."""
-    from tmaze import tracking
-
-    if stage not in PRODUCT_TAGS:
-        return {}
-    tag, keys = PRODUCT_TAGS[stage]
-    return {tag: tracking.config_hash(cfg, keys=keys)}
-
-
-PRODUCT_SHA_TAG = "tmaze.sha256."
-"""Tag prefix under which a run records the manifest digest of each product it wrote."""
-
-
-@dataclass(frozen=True)
-class Upstream:
-    """A product an earlier stage wrote: its local folder, the manifest digest recorded on
-    the producing run (None for a local path, verified against its own manifest only) and
-    where it came from (the run id, or the path as given)."""
-
-    path: Path
-    expected_sha256: str | None
-    source: str
-
-
-def upstream_product(
-    cfg: DictConfig, spec: str | None, stage: str, product: str
-) -> Upstream | None:
-    """Locate the product folder ``product`` a previous ``stage`` wrote for this config.
-
-    Parameters
-    ----------
-    spec : str or None
-        A local path (the product folder or a file in it), an MLflow run id, or None for the
-        latest finished ``stage`` run whose product hash matches ``cfg``.
-
-    Returns
-    -------
-    Upstream or None
-        None when ``spec`` is None and no matching run exists (or tracking is off).
-    """
-    from tmaze import tracking
-
-    if spec is not None and Path(str(spec)).exists():
-        return Upstream(Path(str(spec)), None, str(spec))
-    if spec is None:
-        if not cfg.tracking.enabled:
-            return None
-        run_id = tracking.find_latest_finished(stage, tags=product_tags(cfg, stage))
-        if run_id is None:
-            return None
-    else:
-        run_id = str(spec)
-    expected = tracking.run_tags(run_id).get(PRODUCT_SHA_TAG + product)
-    if expected is None:
-        raise ProductError(
-            f"run {run_id} records no checksum for its {product!r} product; refusing to use it"
-        )
-    return Upstream(tracking.download_artifact(run_id, product), expected, run_id)
+CellHook = Callable[[dict, DictConfig, list[TrainedController], bool, Path], None]
 
 
 def run_protocol(
     cfg: DictConfig,
     overrides: list[str],
     out: Path,
-    on_cell: Callable[[dict, list[TrainedController], bool], None] | None = None,
+    on_cell: CellHook | None = None,
     progress: bool = True,
+    configs: list[DictConfig] | None = None,
 ) -> list[dict]:
     """The ``paper`` stage: every cell of ``cfg.protocol``, then tables and figures.
 
@@ -458,8 +440,12 @@ def run_protocol(
     overrides : list of str
         The user's Hydra overrides, applied to every cell (see :func:`cell_configs`).
     on_cell : callable, optional
-        Called after each cell with its summary, its controllers and whether they were
-        trained for this cell (False when an earlier noise level trained them).
+        ``on_cell(cell, cell_cfg, trained, fresh, folder)`` after each cell: its summary,
+        composed config, controllers, whether they were trained for this cell (False when an
+        earlier noise level trained them) and the folder of its outputs
+        (:func:`write_cell_outputs`, under :func:`cell_folder`).
+    configs : list of DictConfig, optional
+        The cell configs, if the caller composed them already (``cell_configs(cfg, overrides)``).
 
     Returns
     -------
@@ -468,7 +454,8 @@ def run_protocol(
     """
     trained: dict[tuple, list[TrainedController]] = {}
     cells, results, demos, cfgs = [], {}, {}, {}
-    for cell_cfg in tqdm(cell_configs(cfg, overrides), desc="cells", disable=not progress):
+    configs = cell_configs(cfg, overrides) if configs is None else configs
+    for cell_cfg in tqdm(configs, desc="cells", disable=not progress):
         pair = (str(cell_cfg.env.name), int(cell_cfg.robot.n_sensors))
         fresh = pair not in trained
         if fresh:  # both noise levels test the same controllers
@@ -476,8 +463,9 @@ def run_protocol(
         controllers = [t.controller for t in trained[pair]]
         res = evaluate_controllers(cell_cfg, controllers, progress=progress)
         cell = cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res)
+        folder = write_cell_outputs(cell, res, cell_cfg, out / cell_folder(cell))
         if on_cell is not None:
-            on_cell(cell, trained[pair], fresh)
+            on_cell(cell, cell_cfg, trained[pair], fresh, folder)
         name = cell_name(cell)
         cells.append(cell)
         results[name], demos[name], cfgs[name] = res, trained[pair][0].demos, cell_cfg
@@ -488,3 +476,78 @@ def run_protocol(
 def mean_success(cells: list[dict]) -> float:
     """Mean of the table entries (left and right of every cell): the sweep objective."""
     return sum(c["left"] + c["right"] for c in cells) / (2 * len(cells))
+
+
+def paper_metrics(cells: list[dict], nrmse: list[dict[str, float]]) -> dict[str, float]:
+    """The headline metrics of a paper run (each cell's own are on its cell run).
+
+    Parameters
+    ----------
+    cells : list of dict
+        Every cell's summary.
+    nrmse : list of dict
+        The training metrics of every controller.
+
+    Returns
+    -------
+    dict
+        ``success_mean`` / ``success_min`` (over the table entries, left and right of every
+        cell), ``neither_mean`` (runs ending in no arm), ``nrmse_turn``, ``nrmse_speed``
+        (training NRMSE, mean over controllers).
+    """
+    entries = [c[side] for c in cells for side in ("left", "right")]
+    out = {
+        "success_mean": mean_success(cells),
+        "success_min": float(min(entries)),
+        "neither_mean": float(np.mean([c["neither"] for c in cells])),
+    }
+    return {**out, **training_means(nrmse)}
+
+
+def training_means(metrics: list[dict[str, float]]) -> dict[str, float]:
+    """Each training metric (``nrmse_turn``, ``nrmse_speed``, ``n_samples``), mean over the
+    given controllers: a run's value of the metric its controllers' models carry."""
+    return {k: float(np.mean([m[k] for m in metrics])) for k in metrics[0]} if metrics else {}
+
+
+def describe(stage: str, cfg: DictConfig, cells: list[DictConfig] | None = None) -> str:
+    """One sentence on what a stage run does (its MLflow description, before the result)."""
+    env, n = cfg.env.name, cfg.robot.n_sensors
+    if stage == "demonstrate":
+        return f"demonstrate: {cfg.demonstrator.n_demos} expert episodes, env {env}, {n} sensors, seed {cfg.seed}."
+    per_cell = f"{cfg.protocol.reservoirs} controllers ({cfg.model.get('name')})"
+    if stage == "train":
+        return f"train: {per_cell}, env {env}, {n} sensors, seed {cfg.seed}."
+    runs = f"{cfg.protocol.reservoirs} controllers ({cfg.model.get('name')}) x {cfg.protocol.runs_per_reservoir} runs"
+    if stage == "evaluate":
+        return f"evaluate: cell env {env}, {n} sensors, test noise {cfg.evaluator.sensor_noise:g}; {runs}, seed {cfg.seed}."
+    if stage == "paper" and cells:
+        names = ", ".join(
+            dict.fromkeys(
+                f"{c.env.name}{c.robot.n_sensors}@{c.evaluator.sensor_noise:g}" for c in cells
+            )
+        )
+        return f"paper: {len(cells)} cells ({names}); {runs} each, seed {cfg.seed}."
+    return f"{stage}: seed {cfg.seed}."
+
+
+def result_text(stage: str, out: Path) -> str:
+    """What a stage prints when it ends: its result, read from its output folder."""
+    if stage in ("paper", "evaluate"):
+        path = out / "tables.md"
+        return path.read_text().strip() if path.is_file() else ""
+    if stage == "demonstrate":
+        s = json.loads((out / "summary.json").read_text())
+        return (
+            f"demonstrations: {s['n_demos']} episodes, success {s['success_rate']:.0%}, "
+            f"steps to goal {s['steps_mean']:.1f} ± {s['steps_sd']:.1f}, "
+            f"collisions {s['collision_rate']:.0%}"
+        )
+    if stage == "train":
+        m = json.loads((out / "metrics.json").read_text())
+        n = len(m["controllers"])
+        return (
+            f"trained {n} controllers: training NRMSE turn {m['mean']['nrmse_turn']:.3f}, "
+            f"speed {m['mean']['nrmse_speed']:.3f} (mean over controllers)"
+        )
+    return ""

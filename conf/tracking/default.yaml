@@ -1,0 +1,7 @@
+# The default store: $MLFLOW_TRACKING_URI when it is set (a server, another database), else
+# the embedded SQLite store of tracking=sqlite. Choosing tracking=sqlite|server|off wins.
+enabled: true
+uri: ${oc.env:MLFLOW_TRACKING_URI,sqlite:///mlruns/mlflow.db}
+artifact_root: mlruns/artifacts  # where a SQLite store keeps artifacts (ignored by servers)
+experiment: ${study}
+register: false          # also register every logged controller in the Model Registry (alias best)

@@ -1,0 +1,335 @@
+"""Trained controllers as MLflow models: one pyfunc model per controller, data only.
+
+Each controller is a *logged model* (MLflow 3's ``models:/m-...``) of the run that trained
+it, built from code: its code is :mod:`tmaze.tracking.pyfunc_controller` (MLflow's
+models-from-code), its artifacts the controller's product folder (arrays + YAML, see
+:mod:`tmaze.models.store`) -- nothing pickled. The model carries exactly its own record:
+
+- name ``<env>-s<sensors>-<model>-r<reservoir>-<run id[:8]>``, unique and readable;
+- params: the config that determines the controller (seed, env, robot, demonstrator,
+  model, trainer, ``protocol.reservoirs``) and its ``reservoir`` index;
+- metrics: its own training NRMSE (``nrmse_turn``, ``nrmse_speed``, ``n_samples``);
+- tag ``tmaze.sha256.controller``: the manifest digest our loaders verify;
+- a tensor signature ``(-1, n_inputs) float64 -> (-1, 2) float64``, pinned requirements and
+  the project's code (and that of custom nodes) as ``code_paths``, so it loads in a fresh
+  environment.
+
+The models are written with MLflow's public LoggedModel API (create, save the pyfunc flavor,
+upload, finalize, link to the run) rather than ``mlflow.pyfunc.log_model``, which copies the
+run's params over the model's own and its step's run metrics onto the model, and loads the
+model back to check an input example. With ``tracking.register: true`` every controller is
+also a version of the registered model ``<experiment>-<env>-s<sensors>-<model>``, whose alias
+``best`` follows the lowest training ``nrmse_turn`` (training data only, never test episodes).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import tempfile
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from tmaze.tracking.provenance import CONTROLLERS, TAG_SHA256, flatten_config
+
+log = logging.getLogger(__name__)
+
+MODEL_TYPE = "tmaze-controller"
+BEST_ALIAS = "best"
+TAG_MODEL_SHA = TAG_SHA256 + "controller"
+MODEL_ARTIFACT = (
+    "controller"  # = tmaze.tracking.pyfunc_controller.ARTIFACT (that file imports mlflow)
+)
+REQUIREMENTS = (
+    "mlflow",
+    "reservoirpy",
+    "numpy",
+    "scipy",
+    "pandas",
+    "omegaconf",
+    "hydra-core",
+    "pyyaml",
+)
+"""Distributions a logged controller needs, pinned to the installed versions; the project's
+own code travels with the model (``code_paths``), so no unresolvable ``tmaze`` line."""
+
+
+@dataclass(frozen=True)
+class LoggedController:
+    """A controller logged as an MLflow model."""
+
+    model_id: str
+    name: str
+    uri: str  # models:/<model_id>
+    registered_version: str | None = None
+
+
+def model_name(cfg: DictConfig, reservoir: int, run_id: str) -> str:
+    """``<env>-s<sensors>-<model>-r<reservoir>-<run id[:8]>``, e.g. ``B-s3-esn-r4-0f3a9c1e``."""
+    return (
+        f"{cfg.env.name}-s{cfg.robot.n_sensors}-{cfg.model.get('name', 'model')}"
+        f"-r{reservoir}-{run_id[:8]}"
+    )
+
+
+def controller_params(cfg: DictConfig, reservoir: int) -> dict[str, str]:
+    """The config that determines controller ``reservoir`` of ``cfg``, flattened."""
+    data: dict[str, Any] = {}
+    for key in CONTROLLERS.keys:
+        node = data
+        *parents, leaf = key.split(".")
+        for part in parents:
+            node = node.setdefault(part, {})
+        value = OmegaConf.select(cfg, key)
+        node[leaf] = (
+            OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
+        )
+    flat = flatten_config(data)
+    flat["reservoir"] = str(reservoir)
+    return flat
+
+
+def pyfunc_code_path() -> str:
+    """The models-from-code file of a logged controller (:mod:`.pyfunc_controller`)."""
+    return str(Path(__file__).with_name("pyfunc_controller.py"))
+
+
+def _pip_requirements() -> list[str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = []
+    for name in REQUIREMENTS:
+        try:
+            out.append(f"{name}=={version(name)}")
+        except PackageNotFoundError:
+            continue
+    return out
+
+
+def code_paths(model_cfg: DictConfig | Mapping[str, Any]) -> list[str]:
+    """The project's package and the top-level package (or module) of every custom node.
+
+    A node whose ``_target_`` lives outside reservoirpy and tmaze (``mynodes.Doubler``) only
+    loads where its module is importable; its source travels with the model.
+    """
+    import tmaze
+
+    paths = [str(Path(tmaze.__file__).resolve().parent)]
+    nodes = model_cfg.get("nodes") or {}
+    for node in nodes.values():
+        target = str(node.get("_target_", "")) if isinstance(node, Mapping) else ""
+        top = target.split(".")[0]
+        if not top or top in ("reservoirpy", "tmaze"):
+            continue
+        spec = importlib.util.find_spec(top)
+        if spec is None or spec.origin in (None, "built-in", "frozen"):
+            continue
+        origin = Path(spec.origin)
+        path = str(origin.parent if origin.name == "__init__.py" else origin)
+        if "site-packages" not in path and path not in paths:
+            paths.append(path)
+    return paths
+
+
+def _signature(n_inputs: int) -> Any:
+    import numpy as np
+    from mlflow.models import ModelSignature
+    from mlflow.types import Schema, TensorSpec
+
+    return ModelSignature(
+        inputs=Schema([TensorSpec(np.dtype(np.float64), (-1, n_inputs))]),
+        outputs=Schema([TensorSpec(np.dtype(np.float64), (-1, 2))]),
+    )
+
+
+def log_controllers(
+    run_id: str,
+    experiment_id: str,
+    cfg: DictConfig,
+    trained: Sequence[Any],
+    register: bool = False,
+    registry_prefix: str = "tmaze",
+) -> list[LoggedController]:
+    """Log each trained controller of ``cfg``'s (env, sensors) pair as its own model.
+
+    Parameters
+    ----------
+    run_id, experiment_id : str
+        The run that trained them (the models' source run) and its experiment.
+    cfg : DictConfig
+        The composed config they were trained with (a cell's, for the paper stage).
+    trained : sequence of tmaze.protocol.TrainedController
+        In reservoir order; ``.controller`` and ``.metrics`` are used.
+    register : bool
+        Also register each as a version of ``<registry_prefix>-<env>-s<sensors>-<model>``
+        and move the alias ``best`` to the lowest training ``nrmse_turn``.
+
+    Returns
+    -------
+    list of LoggedController
+    """
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+    # MLflow warns at every save that there is no input example (on purpose: it would load
+    # each model back to check it); forty controllers would bury the console
+    quiet = logging.getLogger("mlflow.pyfunc")
+    previous = quiet.level
+    quiet.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*input example was not provided.*")
+            logged = _log_each(client, run_id, experiment_id, cfg, trained)
+    finally:
+        quiet.setLevel(previous)
+    if register:
+        logged = _register(client, cfg, trained, logged, registry_prefix)
+    return logged
+
+
+def _log_each(
+    client: Any, run_id: str, experiment_id: str, cfg: DictConfig, trained: Sequence[Any]
+) -> list[LoggedController]:
+    import mlflow.pyfunc
+    from mlflow.entities import LoggedModelOutput, LoggedModelStatus, Metric
+    from mlflow.models import Model
+
+    from tmaze.models.store import save_controllers
+
+    requirements = _pip_requirements()
+    paths = code_paths(cfg.model)
+    logged = []
+    for reservoir, item in enumerate(trained):
+        controller = item.controller
+        name = model_name(cfg, reservoir, run_id)
+        with tempfile.TemporaryDirectory(prefix="tmaze-model-") as tmp:
+            folder = Path(tmp) / MODEL_ARTIFACT
+            sha = save_controllers(
+                [controller],
+                cfg.model,
+                folder,
+                {
+                    "env": str(cfg.env.name),
+                    "sensors": int(cfg.robot.n_sensors),
+                    "seed": int(cfg.seed),
+                    "reservoir": reservoir,
+                },
+            )
+            model = client.create_logged_model(
+                experiment_id,
+                name=name,
+                source_run_id=run_id,
+                params=controller_params(cfg, reservoir),
+                tags={TAG_MODEL_SHA: sha, "tmaze.reservoir": str(reservoir)},
+                model_type=MODEL_TYPE,
+            )
+            local = Path(tmp) / "model"
+            mlflow.pyfunc.save_model(
+                str(local),
+                python_model=pyfunc_code_path(),
+                artifacts={MODEL_ARTIFACT: str(folder)},
+                signature=_signature(controller.n_inputs),
+                pip_requirements=requirements,
+                code_paths=paths,
+                mlflow_model=Model(
+                    artifact_path=model.artifact_location,
+                    run_id=run_id,
+                    model_uuid=model.model_id,
+                    model_id=model.model_id,
+                ),
+            )
+            client.log_model_artifacts(model.model_id, str(local))
+        client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
+        client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=reservoir)])
+        now = int(time.time() * 1000)
+        client.log_batch(
+            run_id,
+            metrics=[
+                Metric(k, float(v), now, 0, model_id=model.model_id, run_id=run_id)
+                for k, v in item.metrics.items()
+            ],
+        )
+        logged.append(LoggedController(model.model_id, name, f"models:/{model.model_id}"))
+    return logged
+
+
+def _register(
+    client: Any,
+    cfg: DictConfig,
+    trained: Sequence[Any],
+    logged: list[LoggedController],
+    prefix: str,
+) -> list[LoggedController]:
+    from mlflow.exceptions import MlflowException
+
+    registered = f"{prefix}-{cfg.env.name}-s{cfg.robot.n_sensors}-{cfg.model.get('name', 'model')}"
+    try:
+        client.create_registered_model(
+            registered,
+            description=f"tmaze controllers for env {cfg.env.name}, {cfg.robot.n_sensors} "
+            f"sensors, model {cfg.model.get('name')}; alias '{BEST_ALIAS}': lowest training "
+            f"nrmse_turn",
+        )
+    except MlflowException:
+        pass  # exists
+    out = []
+    for item, entry in zip(trained, logged, strict=True):
+        version = client.create_model_version(
+            registered,
+            source=entry.uri,
+            model_id=entry.model_id,
+            tags={k: str(v) for k, v in item.metrics.items()},
+        )
+        out.append(LoggedController(entry.model_id, entry.name, entry.uri, str(version.version)))
+    best = min(range(len(out)), key=lambda i: trained[i].metrics["nrmse_turn"])
+    candidate = trained[best].metrics["nrmse_turn"]
+    try:
+        current = client.get_model_version_by_alias(registered, BEST_ALIAS)
+        current_value = float(current.tags.get("nrmse_turn", "inf"))
+    except MlflowException:
+        current_value = float("inf")
+    if candidate < current_value:
+        client.set_registered_model_alias(registered, BEST_ALIAS, out[best].registered_version)
+    return out
+
+
+def load_model_controller(model_uri: str) -> Any:
+    """The Controller of a logged model, without running any of the model's code.
+
+    Downloads the model's ``controller/`` artifact (arrays + YAML), verifies it against the
+    digest recorded on the model (tag ``tmaze.sha256.controller``) and rebuilds it with the
+    graph builder; ``mlflow.pyfunc.load_model`` would execute the model's code file instead.
+
+    Parameters
+    ----------
+    model_uri : str
+        ``models:/<model_id>``.
+
+    Returns
+    -------
+    tmaze.models.controller.Controller
+        Reset (x = 0), ready to drive the simulator.
+    """
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    from tmaze.models.store import load_controllers
+    from tmaze.products import ProductError
+
+    model_id = model_uri.removeprefix("models:/")
+    model = MlflowClient().get_logged_model(model_id)
+    sha = model.tags.get(TAG_MODEL_SHA)
+    if sha is None:
+        raise ProductError(f"{model_uri}: records no sha256 of its controller; refusing to load it")
+    with tempfile.TemporaryDirectory(prefix="tmaze-model-") as tmp:
+        local = mlflow.artifacts.download_artifacts(
+            artifact_uri=f"{model.artifact_location}/artifacts/{MODEL_ARTIFACT}", dst_path=tmp
+        )
+        (controller,) = load_controllers(local, sha)
+    return controller

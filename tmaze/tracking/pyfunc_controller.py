@@ -1,0 +1,43 @@
+"""MLflow models-from-code definition of one tmaze controller.
+
+``mlflow.pyfunc.load_model`` runs this file (it is the model's code, copied into every logged
+controller); the model's artifacts hold only data: the controllers product ``controller/``
+(``manifest.json``, ``model.yaml``, ``weights.npz``), checked against its manifest and rebuilt
+by the graph builder -- nothing is unpickled. ``predict`` takes one sensor sequence
+(T, n_inputs) -- a float array or a DataFrame with n_inputs columns -- and returns the (T, 2)
+commands [turn deg, speed d.u.]; the reservoir is reset at the start of every call, so each
+call is one episode from x(0) = 0.
+
+The project's own loaders never go through this file: they download the artifacts and call
+:func:`tmaze.models.store.load_controllers` (see :func:`tmaze.tracking.models.load_model_controller`).
+"""
+
+import mlflow
+import numpy as np
+from mlflow.pyfunc import PythonModel
+
+ARTIFACT = "controller"
+
+
+class ControllerModel(PythonModel):
+    """pyfunc wrapper of a :class:`tmaze.models.controller.Controller`."""
+
+    # predict is typed by the tensor signature logged with every controller; MLflow's
+    # type-hint validation would only warn
+    _skip_type_hint_validation = True
+
+    def load_context(self, context):
+        from tmaze.models.store import load_controllers
+
+        (self.controller,) = load_controllers(context.artifacts[ARTIFACT])
+
+    def predict(self, context, model_input, params=None):  # MLflow's signature
+        if hasattr(model_input, "to_numpy"):
+            model_input = model_input.to_numpy(dtype=np.float64)
+        u = np.asarray(model_input, dtype=np.float64)
+        if u.ndim == 1:
+            u = u[None, :]
+        return np.asarray(self.controller.run(u), dtype=np.float64)
+
+
+mlflow.models.set_model(ControllerModel())

@@ -1,0 +1,392 @@
+"""The MLflow store: where runs go, and opening it so that nothing is silently lost.
+
+:func:`configure` turns ``cfg.tracking`` into a :class:`Store` and points MLflow at it. Before
+MLflow touches anything it checks what a user would otherwise discover too late:
+
+- a SQLite database that is corrupt, or missing/empty where runs were expected (the store's
+  marker file or run folders in the artifact root exist), is refused with one line -- MLflow
+  would create a fresh schema over it and the old runs would be unreachable;
+- a SQLite store on a read-only file system is opened through a private snapshot copy, so
+  finished runs can still be found and reused (``Store.read_only``; starting a new run is
+  refused by :mod:`tmaze.tracking.runs`);
+- a tracking server that does not answer is reported within ``SERVER_TIMEOUT_S`` seconds
+  (MLflow's own retries take minutes).
+
+The first touch of a new SQLite store (schema migration, experiment creation) happens under a
+file lock: eight processes that all migrate a new database collide in MLflow 3.18
+(``duplicate column name: step``) and leave it unusable.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import json
+import logging
+import os
+import re
+import shutil
+import sqlite3
+import tempfile
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+ENV_URI = "MLFLOW_TRACKING_URI"
+
+SERVER_TIMEOUT_S = 5.0
+"""[s] how long a tracking server gets to answer its health check."""
+
+EXPERIMENT_DESCRIPTION = (
+    "tmaze: reservoir-computing robot control on the road sign problem (Antonelo et al., "
+    "ICRA 2008). One run per stage execution (tag tmaze.stage: demonstrate, train, evaluate, "
+    "paper); paper runs have one nested run per table cell (tmaze.kind=cell); every Hydra "
+    "multirun has a parent run (tmaze.kind=sweep) with a summary table. Controllers are "
+    "logged models named <env>-s<sensors>-<model>-r<reservoir>-<run>. See docs/tracking.md."
+)
+NOTE_TAG = "mlflow.note.content"
+"""MLflow's description tag, shown on run and experiment pages."""
+
+# MLflow's HTTP client retries 7 times with exponential back-off (minutes in total) before a
+# server that went away mid-run is reported; a few retries are enough on a LAN.
+_HTTP_RETRIES = "3"
+
+
+class StoreError(RuntimeError):
+    """The tracking store cannot be used as configured (one line, naming the store)."""
+
+
+@dataclass(frozen=True)
+class Store:
+    """A configured tracking store and experiment.
+
+    Attributes
+    ----------
+    uri : str
+        What MLflow is pointed at (absolute; for a read-only SQLite store, the snapshot).
+    display_uri : str
+        The configured URI with credentials removed: what to print and to record.
+    experiment : str
+        Experiment name (``cfg.tracking.experiment``).
+    experiment_id : str
+    read_only : bool
+        True when the store's files cannot be written: finished runs can be reused, no new
+        run can be started.
+    """
+
+    uri: str
+    display_uri: str
+    experiment: str
+    experiment_id: str
+    read_only: bool = False
+
+    def ui_command(self) -> str:
+        """The shell command that opens this store in MLflow's UI."""
+        if sqlite_path(self.display_uri) is not None:
+            return f"mlflow ui --backend-store-uri {self.display_uri}"
+        return f"open {self.display_uri}"
+
+    def run_url(self, run_id: str, base: str = "http://127.0.0.1:5000") -> str:
+        """URL of a run's page in the UI (``base`` is the ``mlflow ui`` address)."""
+        root = base if sqlite_path(self.display_uri) is not None else self.display_uri
+        return f"{root.rstrip('/')}/#/experiments/{self.experiment_id}/runs/{run_id}"
+
+
+# --------------------------------------------------------------------------------------------
+# URIs and credentials
+
+_USERINFO = re.compile(r"(?P<scheme>\b[A-Za-z][A-Za-z0-9+.\-]*://)[^/@\s'\"]+@")
+_SECRET_QUERY = re.compile(r"(?i)\b(password|passwd|pwd|token|secret|api_key)=([^&\s'\"]+)")
+
+
+def redact_credentials(text: str) -> str:
+    """``text`` with the user:password part of every URI and secret query values masked.
+
+    Applied to everything the project records (params, tags, ``config.yaml``, ``.hydra/``,
+    run names, console lines): credentials belong in the environment
+    (``MLFLOW_TRACKING_USERNAME`` / ``MLFLOW_TRACKING_PASSWORD``), never in a run.
+    """
+    return _SECRET_QUERY.sub(r"\1=***", _USERINFO.sub(r"\g<scheme>***@", text))
+
+
+def resolve_uri(uri: str) -> str:
+    """Make a ``sqlite:///relative/path`` URI absolute against the current directory.
+
+    Hydra 1.3 (``version_base="1.3"``) does not chdir, so the current directory is where the
+    user launched the stage; an absolute URI keeps working if a job changes directory later.
+    Other schemes are returned unchanged.
+    """
+    prefix = "sqlite:///"
+    if uri.startswith(prefix) and not uri.startswith(prefix + "/"):
+        path, sep, query = uri[len(prefix) :].partition("?")
+        return f"{prefix}{Path(path).resolve()}{sep}{query}"
+    return uri
+
+
+def sqlite_path(uri: str) -> Path | None:
+    """The database file of a ``sqlite:///`` URI, None for other stores."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    return Path(uri[len("sqlite:///") :].partition("?")[0])
+
+
+def _marker(db: Path) -> Path:
+    return db.with_name(f".{db.name}.tmaze")
+
+
+@contextlib.contextmanager
+def file_lock(path: Path | None) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` (no-op when ``path`` is None or not POSIX)."""
+    try:
+        import fcntl
+    except ImportError:  # not POSIX
+        fcntl = None  # type: ignore[assignment]
+    if path is None or fcntl is None:
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+# --------------------------------------------------------------------------------------------
+# SQLite integrity
+
+
+def _held_runs(db: Path, artifacts: Path) -> str | None:
+    """Why runs are expected in ``db`` (its marker, or run folders under ``artifacts``)."""
+    if _marker(db).exists():
+        return f"its marker {_marker(db).name} exists"
+    if artifacts.is_dir():
+        for experiment in artifacts.iterdir():
+            if experiment.is_dir():
+                for entry in experiment.iterdir():
+                    if entry.is_dir() and re.fullmatch(r"[0-9a-f]{32}", entry.name):
+                        return f"{artifacts} holds run folders ({experiment.name}/{entry.name})"
+    return None
+
+
+def _writable(db: Path) -> bool:
+    folder = db.parent
+    while (
+        not folder.exists() and folder != folder.parent
+    ):  # a new store: the folder to create it in
+        folder = folder.parent
+    return os.access(folder, os.W_OK) and (not db.exists() or os.access(db, os.W_OK))
+
+
+def check_sqlite(db: Path, artifacts: Path) -> None:
+    """Refuse a corrupt database, or a missing/empty one where runs were expected.
+
+    Parameters
+    ----------
+    db : Path
+        The SQLite file (it may not exist yet: a new store).
+    artifacts : Path
+        The store's artifact root; run folders there mean a database held them.
+
+    Raises
+    ------
+    StoreError
+        One line naming the file, what is wrong and what to do.
+    """
+    fresh = not db.exists() or db.stat().st_size == 0
+    tables: set[str] = set()
+    if not fresh:
+        try:
+            with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as con:
+                problems = [r[0] for r in con.execute("PRAGMA quick_check").fetchall()]
+                tables = {
+                    r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
+                }
+        except sqlite3.DatabaseError as err:
+            raise StoreError(
+                f"{db}: not a readable SQLite database ({err}); refusing to open it -- restore "
+                f"it from a backup or move it aside to start a new store"
+            ) from None
+        if problems != ["ok"]:
+            raise StoreError(
+                f"{db}: the database is corrupt ({problems[0]}); refusing to open it -- restore "
+                f"it from a backup or move it aside to start a new store"
+            )
+    if fresh or not {"experiments", "runs"} <= tables:
+        reason = _held_runs(db, artifacts)
+        if reason is not None:
+            state = "missing" if not db.exists() else "empty"
+            raise StoreError(
+                f"{db}: the database is {state} but {reason}; refusing to start a new store "
+                f"over those runs -- restore the file, or remove {db.parent} to start afresh"
+            )
+
+
+def _snapshot(db: Path) -> Path:
+    """Copy a read-only database (and its write-ahead log) into a private temp folder."""
+    folder = Path(tempfile.mkdtemp(prefix="tmaze-readonly-store-"))
+    for suffix in ("", "-wal"):
+        source = db.with_name(db.name + suffix)
+        if source.exists():
+            shutil.copyfile(source, folder / source.name)
+    return folder / db.name
+
+
+def _enable_wal(db: Path) -> None:
+    """Switch a SQLite store to write-ahead logging (persistent, set once per file).
+
+    In the default rollback-journal mode a reader blocks writers; WAL lets the writers of a
+    parallel sweep and the readers (reuse look-ups, the UI) proceed without
+    "database is locked" beyond MLflow's 20 s busy timeout.
+    """
+    with contextlib.closing(sqlite3.connect(db, timeout=60)) as con:
+        mode = con.execute("PRAGMA journal_mode").fetchone()[0]
+        if mode.lower() != "wal":
+            con.execute("PRAGMA journal_mode=WAL")
+
+
+# --------------------------------------------------------------------------------------------
+# Servers
+
+
+def check_server(uri: str, timeout: float = SERVER_TIMEOUT_S) -> None:
+    """Raise :class:`StoreError` unless an HTTP(S) tracking server answers within ``timeout``."""
+    parts = urllib.parse.urlsplit(uri)
+    netloc = parts.netloc.rpartition("@")[2]  # credentials are MLflow's business, not /health's
+    url = urllib.parse.urlunsplit(
+        (parts.scheme, netloc, parts.path.rstrip("/") + "/health", "", "")
+    )
+    try:
+        with urllib.request.urlopen(url, timeout=timeout):
+            return
+    except urllib.error.HTTPError:
+        return  # something answers (a proxy, an auth layer); MLflow reports the rest
+    except (OSError, ValueError) as err:
+        reason = getattr(err, "reason", err)
+        raise StoreError(
+            f"tracking.uri {redact_credentials(uri)}: no MLflow server answers ({reason}); start "
+            f"one (docs/tracking.md) or choose tracking=sqlite or tracking=off"
+        ) from None
+
+
+# --------------------------------------------------------------------------------------------
+# configure
+
+
+def _quiet_mlflow() -> None:
+    """No MLflow progress bars, schema-migration chatter or minute-long HTTP retries."""
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", _HTTP_RETRIES)
+    for name in ("alembic", "mlflow.store.db.utils"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
+@functools.lru_cache(maxsize=32)
+def _ensure_experiment(uri: str, name: str, artifact_location: str | None, read_only: bool) -> str:
+    """Create (once, under a file lock for SQLite) the store and experiment; return its id."""
+    from mlflow.exceptions import MlflowException
+    from mlflow.tracking import MlflowClient
+
+    db = sqlite_path(uri)
+    lock = db.with_name(db.name + ".lock") if db is not None else None
+    with file_lock(lock):
+        client = MlflowClient(tracking_uri=uri)
+        experiment = client.get_experiment_by_name(name)  # creates/migrates a new store
+        if read_only:
+            if experiment is None or experiment.lifecycle_stage == "deleted":
+                raise StoreError(f"the read-only store {uri} has no experiment {name!r}")
+            return experiment.experiment_id
+        if db is not None:
+            _enable_wal(db)
+            if not _marker(db).exists():
+                stamp = {"database": db.name, "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                _marker(db).write_text(json.dumps(stamp) + "\n")
+        if experiment is None:
+            try:
+                return client.create_experiment(
+                    name,
+                    artifact_location=artifact_location,
+                    tags={NOTE_TAG: EXPERIMENT_DESCRIPTION},
+                )
+            except MlflowException:
+                # Another process (server backends have no file lock) won the race.
+                experiment = client.get_experiment_by_name(name)
+                if experiment is None:
+                    raise
+        if experiment.lifecycle_stage == "deleted":
+            client.restore_experiment(experiment.experiment_id)
+        if NOTE_TAG not in experiment.tags:
+            client.set_experiment_tag(experiment.experiment_id, NOTE_TAG, EXPERIMENT_DESCRIPTION)
+        return experiment.experiment_id
+
+
+def configure(tracking_cfg: Any) -> Store | None:
+    """Check the configured store, point MLflow at it and make sure the experiment exists.
+
+    Safe to call from many processes (see the module docstring); the sweep callback calls it
+    once before any worker starts, so workers only find what exists.
+
+    Parameters
+    ----------
+    tracking_cfg : DictConfig or TrackingConfig
+        ``cfg.tracking``: ``enabled``, ``uri``, ``artifact_root``, ``experiment``.
+        ``artifact_root`` is where a SQLite store keeps artifacts (relative to the launch
+        directory); for a server it applies only as a URI (``s3://...``), else the server
+        decides.
+
+    Returns
+    -------
+    Store or None
+        None when ``tracking_cfg.enabled`` is false.
+
+    Raises
+    ------
+    StoreError
+        Corrupt or unexpectedly empty SQLite store, unreachable server, read-only store
+        without the experiment.
+    """
+    if not tracking_cfg.enabled:
+        return None
+    _quiet_mlflow()
+    configured = resolve_uri(str(tracking_cfg.uri))
+    name = str(tracking_cfg.experiment)
+    root = str(tracking_cfg.artifact_root or "")
+    uri, artifact_location, read_only = configured, None, False
+    db = sqlite_path(configured)
+    if db is not None:
+        artifacts = Path(root or "mlruns/artifacts").resolve()
+        artifact_location = str(artifacts / name)
+        read_only = not _writable(db)
+        if read_only:
+            if not db.exists():
+                raise StoreError(f"{db}: no database, and its folder is read-only")
+            db = _snapshot(db)
+            uri = f"sqlite:///{db}"
+        check_sqlite(db, artifacts)
+        if not read_only:
+            db.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        if configured.startswith(("http://", "https://")):
+            check_server(configured)
+        if "://" in root:
+            artifact_location = f"{root.rstrip('/')}/{name}"
+    import mlflow
+
+    previous = os.environ.get(ENV_URI)
+    mlflow.set_tracking_uri(uri)
+    # MLflow exports the URI in MLFLOW_TRACKING_URI for child processes; that variable is the
+    # user's choice of store (tracking=default reads it), so it keeps what the user set
+    if previous is None:
+        os.environ.pop(ENV_URI, None)
+    else:
+        os.environ[ENV_URI] = previous
+    experiment_id = _ensure_experiment(uri, name, artifact_location, read_only)
+    return Store(uri, redact_credentials(configured), name, experiment_id, read_only)

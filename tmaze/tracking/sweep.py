@@ -1,0 +1,506 @@
+"""Hydra sweep callback: one MLflow parent run per multirun, whose status tells the truth.
+
+The parent (tag ``tmaze.kind=sweep``) nests every job's stage run, logs the swept axes as
+params (lists), and ends with ``sweep_summary.json`` (one row per job: swept values, status,
+run id, metrics), ``sweep_summary.png`` and the metrics ``sweep_jobs``,
+``sweep_jobs_failed``, ``sweep_jobs_reused``. It ends FINISHED only when every job the sweep
+was to run reported success; otherwise FAILED with ``tmaze.failed_jobs`` giving each reason:
+a job that raised, a job whose worker was killed after it started, or jobs that never
+reported (a launcher that could not start them). Ctrl-C / SIGTERM end it KILLED.
+
+A job's run id reaches the parent through the job's output folder (``mlflow_run.json``,
+written by :func:`tmaze.tracking.runs.stage_run`), never through shared process state.
+Launcher workers die with their launcher: a watchdog thread in each worker sends it SIGTERM
+(its run then ends KILLED) as soon as the launching process is gone.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import json
+import logging
+import math
+import os
+import re
+import signal
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from hydra.experimental.callback import Callback
+from omegaconf import DictConfig, OmegaConf
+
+from tmaze.tracking.provenance import (
+    MAX_KEY,
+    MAX_PARAM_VALUE,
+    MAX_TAG_VALUE,
+    TAG_KIND,
+    TAG_OVERRIDES,
+    base_tags,
+    clip,
+)
+from tmaze.tracking.runs import (
+    PARENT_RUN_ENV,
+    TAG_KILLED_REASON,
+    _create_run,
+    _Terminated,
+    log_params,
+    read_run_record,
+    reap_dead_runs,
+)
+from tmaze.tracking.store import NOTE_TAG, StoreError, configure, redact_credentials
+
+if TYPE_CHECKING:
+    from hydra.core.utils import JobReturn
+
+log = logging.getLogger(__name__)
+
+TAG_FAILED_JOBS = "tmaze.failed_jobs"
+TAG_EXPECTED_JOBS = "tmaze.sweep_jobs_expected"
+BLAS_ENV_VARS = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "BLIS_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+)
+WATCHDOG_PERIOD_S = 0.5
+"""[s] how often a launcher worker checks that its launcher is alive."""
+_WATCHDOG_THREAD = "tmaze-launcher-watchdog"
+
+
+def pin_blas_threads(n: int) -> None:
+    """Limit BLAS/OpenMP pools of this process to ``n`` threads (env for children + runtime).
+
+    Environment variables only act on libraries loaded later (the launcher's workers);
+    threadpoolctl also limits the pools already loaded in this process.
+    """
+    for var in BLAS_ENV_VARS:
+        os.environ[var] = str(n)
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(limits=n)
+    except ImportError:
+        pass
+
+
+def die_with_parent() -> None:
+    """Start (once per process) a thread that SIGTERMs this process when its parent exits.
+
+    A SIGKILLed joblib launcher leaves its loky workers running (for minutes, holding the
+    store open); the worker notices it was re-parented and ends its run KILLED.
+    """
+    if any(t.name == _WATCHDOG_THREAD for t in threading.enumerate()):
+        return
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(WATCHDOG_PERIOD_S)
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(10.0)  # the SIGTERM handler ends the run; if nothing exits, do it here
+        os._exit(128 + signal.SIGTERM)
+
+    threading.Thread(target=watch, name=_WATCHDOG_THREAD, daemon=True).start()
+
+
+def _parse_override(override: str) -> tuple[str, str] | None:
+    key, sep, value = override.partition("=")
+    if not sep:
+        return None
+    return key.lstrip("+~"), value
+
+
+def sweep_plan(config: DictConfig) -> tuple[int | None, dict[str, list[str]]]:
+    """Number of jobs the basic sweeper will launch, and the swept keys with their values.
+
+    Returns ``(None, {...})`` when the number cannot be known (another sweeper, a sweep
+    syntax that needs the config loader, such as ``glob``).
+    """
+    params = OmegaConf.select(config, "hydra.sweeper.params") or {}
+    args = [f"{k}={v}" for k, v in params.items()] + list(config.hydra.overrides.task)
+    try:
+        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        overrides = OverridesParser.create().parse_overrides(args)
+        swept = {
+            o.get_key_element(): list(o.sweep_string_iterator())
+            for o in overrides
+            if o.is_sweep_override() and o.is_discrete_sweep()
+        }
+        basic = "BasicSweeper" in str(OmegaConf.select(config, "hydra.sweeper._target_"))
+        count = (
+            sum(len(b) for b in BasicSweeper.split_arguments(overrides, None)) if basic else None
+        )
+    except Exception:  # an exotic override the basic parser cannot expand without the loader
+        return None, {}
+    return count, swept
+
+
+class MLflowSweepCallback(Callback):
+    """Hydra callback: one MLflow parent run per multirun, each job's stage run nested in it.
+
+    ``on_multirun_start`` (launching process, before any worker) opens the store, ends runs
+    of dead processes KILLED, opens the parent run and exports its id in
+    :data:`~tmaze.tracking.runs.PARENT_RUN_ENV`. ``on_job_start`` (in the job's process)
+    re-exports that id (launchers that do not inherit the environment get it through the
+    pickled callback), records the job as started, and in a worker process pins BLAS threads
+    and starts the launcher watchdog. ``on_job_end`` records the job's status, error and run.
+    The parent is finalised by ``on_multirun_end`` or, because Hydra skips that hook when a
+    job or the launcher fails, by an ``atexit`` hook; finalising is idempotent.
+
+    Parameters
+    ----------
+    blas_threads : int or None
+        Threads per worker for BLAS/OpenMP; None leaves them alone.
+    summary_metrics : list of str, optional
+        Metrics to plot; default every metric whose name contains ``"success"``, else the
+        jobs' return values.
+    """
+
+    def __init__(
+        self, blas_threads: int | None = 1, summary_metrics: Sequence[str] | None = None
+    ) -> None:
+        self.blas_threads = blas_threads
+        self.summary_metrics = list(summary_metrics) if summary_metrics else None
+        self.parent_run_id: str | None = None
+        self.tracking_uri: str | None = None
+        self.expected_jobs: int | None = None
+        self._store: Any = None
+        self._launcher_pid: int | None = None
+        self._finalised = False
+        self._interrupted = False
+        self._previous_handlers: dict[int, Any] = {}
+
+    # -- launching process ------------------------------------------------------------------
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        tracking_cfg = config.get("tracking")
+        if tracking_cfg is None or not tracking_cfg.enabled:
+            return
+        import mlflow
+
+        if self.blas_threads:
+            # Before the launcher starts workers, so they inherit the limits from the start.
+            for var in BLAS_ENV_VARS:
+                os.environ.setdefault(var, str(self.blas_threads))
+        try:
+            store = configure(tracking_cfg)
+        except StoreError as err:
+            print(f"tracking error: {err}", file=sys.stderr)
+            sys.exit(2)
+        assert store is not None
+        if store.read_only:
+            print(
+                f"tracking error: {store.display_uri} is read-only; a sweep needs a writable store",
+                file=sys.stderr,
+            )
+            sys.exit(2)
+        reap_dead_runs(store.experiment_id)
+        self._store = store
+        self.tracking_uri = mlflow.get_tracking_uri()
+        stage = str(config.get("stage", ""))
+        overrides = [redact_credentials(o) for o in config.hydra.overrides.task]
+        self.expected_jobs, swept = sweep_plan(config)
+        axes = ", ".join(f"{k} = {', '.join(v)}" for k, v in swept.items()) or "no swept keys"
+        jobs = "an unknown number of" if self.expected_jobs is None else str(self.expected_jobs)
+        self.parent_run_id = _create_run(
+            store.experiment_id,
+            " ".join(["sweep", stage, *overrides]),
+            {
+                TAG_KIND: "sweep",
+                "tmaze.sweep_stage": stage,
+                "tmaze.sweep_dir": str(config.hydra.sweep.dir),
+                TAG_OVERRIDES: clip(" ".join(overrides), MAX_TAG_VALUE),
+                TAG_EXPECTED_JOBS: "" if self.expected_jobs is None else str(self.expected_jobs),
+                "tmaze.launcher": str(config.hydra.launcher.get("_target_", "")),
+                NOTE_TAG: f"sweep of the {stage} stage: {jobs} jobs over {axes}.",
+                **base_tags(),
+            },
+            parent=None,
+        )
+        self._launcher_pid = os.getpid()
+        params = {"hydra.overrides": clip(" ".join(overrides), MAX_PARAM_VALUE)}
+        for override in overrides:
+            parsed = _parse_override(override)
+            if parsed is not None and parsed[0] not in swept:
+                params[parsed[0]] = clip(parsed[1], MAX_PARAM_VALUE)
+        for key, values in swept.items():
+            params[key] = clip(json.dumps(values), MAX_PARAM_VALUE)
+        log_params(self.parent_run_id, {k[:MAX_KEY]: v for k, v in params.items()})
+        os.environ[PARENT_RUN_ENV] = self.parent_run_id
+        atexit.register(self._finalise)
+        self._install_signal_handlers()
+        log.info("MLflow sweep parent run %s (experiment %s)", self.parent_run_id, store.experiment)
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        self._finalise()
+
+    def _install_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+
+        def on_sigint(signum: int, frame: Any) -> None:
+            self._interrupted = True
+            raise KeyboardInterrupt
+
+        def on_sigterm(signum: int, frame: Any) -> None:
+            self._interrupted = True
+            raise _Terminated(128 + signum)
+
+        for sig, handler in ((signal.SIGINT, on_sigint), (signal.SIGTERM, on_sigterm)):
+            self._previous_handlers[sig] = signal.signal(sig, handler)
+
+    def _restore_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig, handler in self._previous_handlers.items():
+            with contextlib.suppress(Exception):
+                signal.signal(sig, handler)
+        self._previous_handlers.clear()
+
+    # -- job process ------------------------------------------------------------------------
+
+    def _in_worker(self) -> bool:
+        return self._launcher_pid is not None and os.getpid() != self._launcher_pid
+
+    def _tag_parent(self, tags: Mapping[str, str]) -> None:
+        import mlflow
+        from mlflow.entities import RunTag
+        from mlflow.tracking import MlflowClient
+
+        if self.tracking_uri:
+            mlflow.set_tracking_uri(self.tracking_uri)
+        MlflowClient().log_batch(
+            self.parent_run_id,  # type: ignore[arg-type]
+            tags=[RunTag(k, clip(redact_credentials(v), MAX_TAG_VALUE)) for k, v in tags.items()],
+        )
+
+    def on_job_start(self, config: DictConfig, **kwargs: Any) -> None:
+        if self.parent_run_id is None:
+            return
+        os.environ[PARENT_RUN_ENV] = self.parent_run_id
+        if self._in_worker():
+            die_with_parent()
+            if self.blas_threads:
+                pin_blas_threads(self.blas_threads)
+        num = OmegaConf.select(config, "hydra.job.num", default=0)
+        overrides = " ".join(OmegaConf.select(config, "hydra.overrides.task", default=[]) or [])
+        with contextlib.suppress(Exception):  # bookkeeping must not fail the job
+            self._tag_parent({f"job.{num}.started": overrides})
+
+    def on_job_end(self, config: DictConfig, job_return: JobReturn, **kwargs: Any) -> None:
+        if self.parent_run_id is None:
+            return
+        from hydra.core.utils import JobStatus
+
+        num = OmegaConf.select(config, "hydra.job.num", default=0)
+        output_dir = OmegaConf.select(config, "hydra.runtime.output_dir", default=None)
+        record = read_run_record(output_dir) if output_dir else {}
+        tags = {
+            "status": job_return.status.name,
+            "overrides": " ".join(job_return.overrides or []),
+            "run_id": str(record.get("run_id", "")),
+            "reused": str(bool(record.get("reused", False))).lower(),
+        }
+        value = job_return._return_value
+        if job_return.status == JobStatus.FAILED:
+            tags["error"] = f"{type(value).__name__}: {value}"
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            tags["return_value"] = repr(float(value))
+        self._tag_parent({f"job.{num}.{k}": v for k, v in tags.items()})
+
+    # -- finalising (launching process) ------------------------------------------------------
+
+    def _finalise(self) -> None:
+        if self._finalised or self.parent_run_id is None or os.getpid() != self._launcher_pid:
+            return
+        self._finalised = True
+        self._restore_signal_handlers()
+        with contextlib.suppress(ValueError):  # atexit: unregister is harmless when absent
+            atexit.unregister(self._finalise)
+        import mlflow
+        from mlflow.tracking import MlflowClient
+
+        if self.tracking_uri:
+            mlflow.set_tracking_uri(self.tracking_uri)
+        client = MlflowClient()
+        parent = self.parent_run_id
+        status = "KILLED" if self._interrupted else "FINISHED"
+        jobs: list[dict[str, str]] = []
+        reasons: list[str] = []
+        try:
+            run = client.get_run(parent)
+            jobs = jobs_from_tags(run.data.tags)
+            for child in client.search_runs(
+                [run.info.experiment_id],
+                filter_string=f"tags.`mlflow.parentRunId` = '{parent}' "
+                "and attributes.status = 'RUNNING'",
+            ):
+                # a worker that died mid-job (its watchdog could not end the run)
+                client.set_tag(child.info.run_id, TAG_KILLED_REASON, "its sweep ended first")
+                client.set_terminated(child.info.run_id, "KILLED")
+            reasons = failure_reasons(jobs, self.expected_jobs)
+            if reasons:
+                client.set_tag(parent, TAG_FAILED_JOBS, clip("\n".join(reasons), MAX_TAG_VALUE))
+                if status == "FINISHED":
+                    status = "FAILED"
+            rows = summary_rows(client, jobs)
+            if rows:
+                import pandas as pd
+
+                client.log_table(parent, pd.DataFrame(rows), "sweep_summary.json")
+                with tempfile.TemporaryDirectory(prefix="tmaze-sweep-") as tmp:
+                    png = Path(tmp) / "sweep_summary.png"
+                    if summary_plot(rows, self.summary_metrics, png):
+                        client.log_artifact(parent, str(png))
+            client.log_batch(parent, metrics=_count_metrics(jobs))
+            client.set_tag(
+                parent, NOTE_TAG, _describe(run.data.tags.get(NOTE_TAG, ""), jobs, status, reasons)
+            )
+        except Exception:
+            log.exception("could not summarise MLflow sweep run %s", parent)
+            if status == "FINISHED":
+                status = "FAILED"
+        client.set_terminated(parent, status)
+        os.environ.pop(PARENT_RUN_ENV, None)
+        self._report(jobs, status, reasons)
+
+    def _report(
+        self, jobs: Sequence[Mapping[str, str]], status: str, reasons: Sequence[str]
+    ) -> None:
+        store = self._store
+        lines = [
+            f"sweep: {len(jobs)} jobs reported, "
+            f"{sum(j.get('status') != 'COMPLETED' for j in jobs)} failed, "
+            f"{sum(j.get('reused') == 'true' for j in jobs)} reused; parent run "
+            f"{self.parent_run_id} ended {status}",
+            *(f"  {r}" for r in reasons),
+        ]
+        if store is not None:
+            lines.append(f"MLflow store: {store.display_uri} (experiment {store.experiment})")
+            lines.append(f"open: {store.ui_command()}  ->  {store.run_url(self.parent_run_id)}")
+        print("\n".join(lines), flush=True)
+
+
+def _describe(
+    header: str, jobs: Sequence[Mapping[str, str]], status: str, reasons: Sequence[str]
+) -> str:
+    ok = sum(j.get("status") == "COMPLETED" for j in jobs)
+    text = f"{header} {ok} of {len(jobs)} reported jobs succeeded; ended {status}."
+    if reasons:
+        text += " " + "; ".join(reasons[:5])
+    return text
+
+
+def jobs_from_tags(tags: Mapping[str, str]) -> list[dict[str, str]]:
+    """The ``job.<n>.<field>`` tags of a sweep parent as one dict per job, by job number."""
+    jobs: dict[int, dict[str, str]] = {}
+    for key, value in tags.items():
+        match = re.fullmatch(r"job\.(\d+)\.(\w+)", key)
+        if match:
+            num = int(match.group(1))
+            jobs.setdefault(num, {"num": str(num)})[match.group(2)] = value
+    return [jobs[n] for n in sorted(jobs)]
+
+
+def failure_reasons(jobs: Sequence[Mapping[str, str]], expected: int | None) -> list[str]:
+    """Why a sweep did not succeed, one line per failed, killed or missing job ([] if it did)."""
+    reasons = []
+    for job in jobs:
+        if "status" not in job:
+            reasons.append(
+                f"{job['num']}: {job.get('started', '')} -> killed: its process ended without "
+                f"reporting"
+            )
+        elif job["status"] != "COMPLETED":
+            reasons.append(f"{job['num']}: {job.get('overrides', '')} -> {job.get('error', '')}")
+    if expected is not None and len(jobs) < expected:
+        reasons.append(
+            f"{expected - len(jobs)} of {expected} jobs never started (the launcher failed or "
+            f"was killed)"
+        )
+    elif expected is None and not jobs:
+        reasons.append("no job reported (the launcher failed or was killed)")
+    return reasons
+
+
+def summary_rows(client: Any, jobs: Sequence[Mapping[str, str]]) -> list[dict[str, Any]]:
+    """One row per job: its override values as columns, status, run id and the run's metrics."""
+    rows = []
+    for job in jobs:
+        row: dict[str, Any] = {"job": int(job["num"])}
+        for override in (job.get("overrides") or job.get("started", "")).split():
+            parsed = _parse_override(override)
+            if parsed is not None:
+                row[parsed[0]] = parsed[1]
+        row["status"] = job.get("status", "KILLED")
+        row["reused"] = job.get("reused", "false") == "true"
+        row["run_id"] = job.get("run_id", "")
+        if "return_value" in job:
+            row["return_value"] = float(job["return_value"])
+        if row["run_id"]:
+            with contextlib.suppress(Exception):
+                row.update(client.get_run(row["run_id"]).data.metrics)
+        rows.append(row)
+    return rows
+
+
+def summary_plot(
+    rows: Sequence[Mapping[str, Any]], metrics: Sequence[str] | None, path: Path
+) -> bool:
+    """Grouped bars of the chosen metrics per job, labelled by the swept values; False if none."""
+    if metrics is None:
+        numeric = {k for r in rows for k in r if _is_number(r[k])}
+        names = sorted(k for k in numeric if k.startswith("success") and "_ci_" not in k)
+        metrics = names or (["return_value"] if "return_value" in numeric else [])
+    metrics = [m for m in metrics if any(_is_number(r.get(m)) for r in rows)][:8]
+    if not metrics:
+        return False
+    # Pyplot-free Agg figure: no global backend switch in the launching process.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fixed = {"job", "status", "reused", "run_id", "return_value"}
+    swept = [k for k in rows[0] if k not in fixed and isinstance(rows[0][k], str)]
+    swept = [k for k in swept if len({str(r.get(k)) for r in rows}) > 1] or swept
+    labels = [" ".join(f"{k}={r.get(k)}" for k in swept) or f"job {r['job']}" for r in rows]
+    fig = Figure(figsize=(max(6.0, 0.9 * len(rows) * max(1, len(metrics)) ** 0.5), 4.5))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    width = 0.8 / len(metrics)
+    for i, name in enumerate(metrics):
+        xs = [j + (i - (len(metrics) - 1) / 2) * width for j in range(len(rows))]
+        ys = [float(r[name]) if _is_number(r.get(name)) else math.nan for r in rows]
+        ax.bar(xs, ys, width=width, label=name)
+    ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("value")
+    ax.set_title("sweep summary")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return True
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _count_metrics(jobs: Sequence[Mapping[str, str]]) -> list[Any]:
+    from mlflow.entities import Metric
+
+    now = int(time.time() * 1000)
+    counts = {
+        "sweep_jobs": len(jobs),
+        "sweep_jobs_failed": sum(j.get("status") != "COMPLETED" for j in jobs),
+        "sweep_jobs_reused": sum(j.get("reused") == "true" for j in jobs),
+    }
+    return [Metric(k, float(v), now, 0) for k, v in counts.items()]
