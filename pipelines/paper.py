@@ -14,7 +14,9 @@ from tmaze.app import progress_enabled, stage_main
 from tmaze.protocol import cell_metrics
 from tmaze.stages import (
     cell_configs,
+    cell_folder,
     cell_name,
+    cell_of,
     describe,
     paper_metrics,
     run_protocol,
@@ -37,21 +39,19 @@ def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
     models: dict[tuple, list] = {}
     nrmse = []
 
-    def log_cell(
-        cell: dict, cell_cfg: DictConfig, trained: list, fresh: bool, folder: Path
-    ) -> None:
-        pair = (cell["env"], cell["sensors"])
+    def log_cell(cell: dict, trained: list, fresh: bool) -> None:
+        cell_cfg, pair = cell_of(run.cells, cell), (cell["env"], cell["sensors"])
         if fresh:  # each controller once, on the stage run, by the cell that trained it
             models[pair] = run.log_controllers(cell_cfg, trained)
             nrmse.extend(t.metrics for t in trained)
-        text = f"{describe('evaluate', cell_cfg)} Success left {cell['left']:.0%}, right {cell['right']:.0%}."
+        text = describe("cell", cell_cfg) + f" Success {cell['left']:.0%} / {cell['right']:.0%}."
         with run.nested(cell_name(cell), cell_cfg, text) as child:
             child.log_model_inputs([m.model_id for m in models.get(pair, [])])
             child.log_metrics(
                 {**cell_metrics(cell), **training_means([t.metrics for t in trained])}
             )
             child.log_table([cell], "tables/success.json")
-            child.log_artifacts(folder)
+            child.log_artifacts(out / cell_folder(cell))
 
     overrides = list(HydraConfig.get().overrides.task)
     cells = run_protocol(cfg, overrides, out, log_cell, progress_enabled(), configs=run.cells)

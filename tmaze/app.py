@@ -132,6 +132,7 @@ def report(stage: str, out: Path, run: Any, result: str) -> str:
         lines.append(f"MLflow run: {run.run_id} ({how}), experiment {store.experiment}")
         lines.append(f"store:      {store.display_uri}")
         lines.append(f"open:       {store.ui_command()}   ->  {store.run_url(run.run_id)}")
+        lines.append(f"all runs:   {store.view_url()}")
     return "\n".join(lines)
 
 

@@ -286,6 +286,15 @@ def cell_folder(cell: dict) -> str:
     return "cells/" + cell_name(cell).replace(" ", "_")
 
 
+def cell_of(configs: list[DictConfig], cell: dict) -> DictConfig:
+    """The composed config of ``cell`` among a run's cell ``configs``."""
+    key = (cell["env"], cell["sensors"], cell["noise"])
+    for c in configs:
+        if (str(c.env.name), int(c.robot.n_sensors), float(c.evaluator.sensor_noise)) == key:
+            return c
+    raise KeyError(f"no config of cell {cell_name(cell)}")
+
+
 def plot_episode_of(
     geometry: MazeGeometry,
     robot: RobotConfig,
@@ -422,14 +431,11 @@ def write_paper_outputs(
     return written
 
 
-CellHook = Callable[[dict, DictConfig, list[TrainedController], bool, Path], None]
-
-
 def run_protocol(
     cfg: DictConfig,
     overrides: list[str],
     out: Path,
-    on_cell: CellHook | None = None,
+    on_cell: Callable[[dict, list[TrainedController], bool], None] | None = None,
     progress: bool = True,
     configs: list[DictConfig] | None = None,
 ) -> list[dict]:
@@ -440,10 +446,9 @@ def run_protocol(
     overrides : list of str
         The user's Hydra overrides, applied to every cell (see :func:`cell_configs`).
     on_cell : callable, optional
-        ``on_cell(cell, cell_cfg, trained, fresh, folder)`` after each cell: its summary,
-        composed config, controllers, whether they were trained for this cell (False when an
-        earlier noise level trained them) and the folder of its outputs
-        (:func:`write_cell_outputs`, under :func:`cell_folder`).
+        Called after each cell with its summary, its controllers and whether they were
+        trained for this cell (False when an earlier noise level trained them); the cell's
+        outputs (:func:`write_cell_outputs`) are in ``out / cell_folder(cell)`` by then.
     configs : list of DictConfig, optional
         The cell configs, if the caller composed them already (``cell_configs(cfg, overrides)``).
 
@@ -463,9 +468,9 @@ def run_protocol(
         controllers = [t.controller for t in trained[pair]]
         res = evaluate_controllers(cell_cfg, controllers, progress=progress)
         cell = cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res)
-        folder = write_cell_outputs(cell, res, cell_cfg, out / cell_folder(cell))
+        write_cell_outputs(cell, res, cell_cfg, out / cell_folder(cell))
         if on_cell is not None:
-            on_cell(cell, cell_cfg, trained[pair], fresh, folder)
+            on_cell(cell, trained[pair], fresh)
         name = cell_name(cell)
         cells.append(cell)
         results[name], demos[name], cfgs[name] = res, trained[pair][0].demos, cell_cfg
@@ -519,8 +524,8 @@ def describe(stage: str, cfg: DictConfig, cells: list[DictConfig] | None = None)
     if stage == "train":
         return f"train: {per_cell}, env {env}, {n} sensors, seed {cfg.seed}."
     runs = f"{cfg.protocol.reservoirs} controllers ({cfg.model.get('name')}) x {cfg.protocol.runs_per_reservoir} runs"
-    if stage == "evaluate":
-        return f"evaluate: cell env {env}, {n} sensors, test noise {cfg.evaluator.sensor_noise:g}; {runs}, seed {cfg.seed}."
+    if stage in ("evaluate", "cell"):
+        return f"{stage}: env {env}, {n} sensors, test noise {cfg.evaluator.sensor_noise:g}; {runs}, seed {cfg.seed}."
     if stage == "paper" and cells:
         names = ", ".join(
             dict.fromkeys(

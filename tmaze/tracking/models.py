@@ -37,6 +37,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from tmaze.tracking.provenance import CONTROLLERS, TAG_SHA256, flatten_config
+from tmaze.tracking.store import NOTE_TAG
 
 log = logging.getLogger(__name__)
 
@@ -93,6 +94,20 @@ def controller_params(cfg: DictConfig, reservoir: int) -> dict[str, str]:
     flat = flatten_config(data)
     flat["reservoir"] = str(reservoir)
     return flat
+
+
+def describe_controller(
+    cfg: DictConfig, reservoir: int, metrics: Mapping[str, float], run_id: str
+) -> str:
+    """A logged controller's description: its cell, seed, model and training NRMSE."""
+    return (
+        f"Controller {reservoir} of env {cfg.env.name}, {cfg.robot.n_sensors} sensors: model "
+        f"{cfg.model.get('name')}, seed {cfg.seed}, {cfg.demonstrator.n_demos} demonstrations; "
+        f"training NRMSE turn {metrics.get('nrmse_turn', float('nan')):.3f}, speed "
+        f"{metrics.get('nrmse_speed', float('nan')):.3f}. Trained by run {run_id}. Load it with "
+        f'`tmaze.tracking.load_model_controller("models:/" + model_id)` (runs no code from '
+        f"the store) or `mlflow.pyfunc.load_model`."
+    )
 
 
 def pyfunc_code_path() -> str:
@@ -226,7 +241,11 @@ def _log_each(
                 name=name,
                 source_run_id=run_id,
                 params=controller_params(cfg, reservoir),
-                tags={TAG_MODEL_SHA: sha, "tmaze.reservoir": str(reservoir)},
+                tags={
+                    TAG_MODEL_SHA: sha,
+                    "tmaze.reservoir": str(reservoir),
+                    NOTE_TAG: describe_controller(cfg, reservoir, item.metrics, run_id),
+                },
                 model_type=MODEL_TYPE,
             )
             local = Path(tmp) / "model"

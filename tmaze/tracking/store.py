@@ -32,7 +32,7 @@ import time
 import urllib.error
 import urllib.parse
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -53,6 +53,38 @@ EXPERIMENT_DESCRIPTION = (
 )
 NOTE_TAG = "mlflow.note.content"
 """MLflow's description tag, shown on run and experiment pages."""
+
+VIEW_TAG = "mlflow.sharedViewState."
+"""Experiment tag prefix of a saved runs-table view of MLflow's UI (its "Share" button)."""
+DEFAULT_VIEW = "tmaze"
+"""The experiment's view: the cell axes and success columns beside every run."""
+CELL_COLUMNS = (
+    "params.`env.name`",
+    "params.`robot.n_sensors`",
+    "params.`evaluator.sensor_noise`",
+    "params.`model.name`",
+    "params.`hydra.overrides`",
+)
+SUCCESS_COLUMNS = (
+    "metrics.`success_left`",
+    "metrics.`success_right`",
+    "metrics.`success_overall`",
+    "metrics.`success_mean`",
+    "metrics.`nrmse_turn`",
+)
+
+
+def view_state(columns: Sequence[str], search: str = "", order_by: str = "") -> str:
+    """A saved runs-table view (JSON, as the UI's Share button stores it)."""
+    state: dict[str, Any] = {
+        "selectedColumns": ["attributes.`Models`", "attributes.`Dataset`", *columns]
+    }
+    if search:
+        state["searchFilter"] = search
+    if order_by:  # sorted by anything but the date, the UI lists nested runs flat
+        state.update(orderByKey=order_by, orderByAsc=True)
+    return json.dumps(state)
+
 
 # MLflow's HTTP client retries 7 times with exponential back-off (minutes in total) before a
 # server that went away mid-run is reported; a few retries are enough on a LAN.
@@ -93,10 +125,17 @@ class Store:
             return f"mlflow ui --backend-store-uri {self.display_uri}"
         return f"open {self.display_uri}"
 
+    def _ui(self, base: str) -> str:
+        root = base if sqlite_path(self.display_uri) is not None else self.display_uri
+        return f"{root.rstrip('/')}/#/experiments/{self.experiment_id}"
+
     def run_url(self, run_id: str, base: str = "http://127.0.0.1:5000") -> str:
         """URL of a run's page in the UI (``base`` is the ``mlflow ui`` address)."""
-        root = base if sqlite_path(self.display_uri) is not None else self.display_uri
-        return f"{root.rstrip('/')}/#/experiments/{self.experiment_id}/runs/{run_id}"
+        return f"{self._ui(base)}/runs/{run_id}"
+
+    def view_url(self, view: str = DEFAULT_VIEW, base: str = "http://127.0.0.1:5000") -> str:
+        """URL of the runs table in a saved view (:data:`DEFAULT_VIEW`, a sweep's)."""
+        return f"{self._ui(base)}/runs?viewStateShareKey={view}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -314,7 +353,10 @@ def _ensure_experiment(uri: str, name: str, artifact_location: str | None, read_
                 return client.create_experiment(
                     name,
                     artifact_location=artifact_location,
-                    tags={NOTE_TAG: EXPERIMENT_DESCRIPTION},
+                    tags={
+                        NOTE_TAG: EXPERIMENT_DESCRIPTION,
+                        VIEW_TAG + DEFAULT_VIEW: view_state([*CELL_COLUMNS, *SUCCESS_COLUMNS]),
+                    },
                 )
             except MlflowException:
                 # Another process (server backends have no file lock) won the race.
@@ -323,8 +365,12 @@ def _ensure_experiment(uri: str, name: str, artifact_location: str | None, read_
                     raise
         if experiment.lifecycle_stage == "deleted":
             client.restore_experiment(experiment.experiment_id)
-        if NOTE_TAG not in experiment.tags:
-            client.set_experiment_tag(experiment.experiment_id, NOTE_TAG, EXPERIMENT_DESCRIPTION)
+        for key, value in (
+            (NOTE_TAG, EXPERIMENT_DESCRIPTION),
+            (VIEW_TAG + DEFAULT_VIEW, view_state([*CELL_COLUMNS, *SUCCESS_COLUMNS])),
+        ):
+            if key not in experiment.tags:
+                client.set_experiment_tag(experiment.experiment_id, key, value)
         return experiment.experiment_id
 
 

@@ -53,7 +53,16 @@ from tmaze.tracking.runs import (
     read_run_record,
     reap_dead_runs,
 )
-from tmaze.tracking.store import NOTE_TAG, StoreError, configure, redact_credentials
+from tmaze.tracking.store import (
+    CELL_COLUMNS,
+    NOTE_TAG,
+    SUCCESS_COLUMNS,
+    VIEW_TAG,
+    StoreError,
+    configure,
+    redact_credentials,
+    view_state,
+)
 
 if TYPE_CHECKING:
     from hydra.core.utils import JobReturn
@@ -363,6 +372,7 @@ class MLflowSweepCallback(Callback):
                     if summary_plot(rows, self.summary_metrics, png):
                         client.log_artifact(parent, str(png))
             client.log_batch(parent, metrics=_count_metrics(jobs))
+            self._save_view(client, run.info.experiment_id, rows)
             client.set_tag(
                 parent, NOTE_TAG, _describe(run.data.tags.get(NOTE_TAG, ""), jobs, status, reasons)
             )
@@ -373,6 +383,26 @@ class MLflowSweepCallback(Callback):
         client.set_terminated(parent, status)
         os.environ.pop(PARENT_RUN_ENV, None)
         self._report(jobs, status, reasons)
+
+    def _save_view(
+        self, client: Any, experiment_id: str, rows: Sequence[Mapping[str, Any]]
+    ) -> None:
+        """A runs-table view of the jobs' runs (reused ones too), swept keys beside success."""
+        ids = [str(r["run_id"]) for r in rows if r.get("run_id")]
+        if not ids or self.parent_run_id is None:
+            return
+        fixed = {"job", "status", "reused", "run_id", "return_value"}
+        swept = [k for k in rows[0] if k not in fixed and isinstance(rows[0][k], str)]
+        leaves = [f"params.`{k}`" for k in swept if "." in k]  # group choices are not params
+        columns = [*dict.fromkeys([*CELL_COLUMNS, *leaves]), *SUCCESS_COLUMNS]
+        quoted = ", ".join(f"'{i}'" for i in ids)
+        state = view_state(columns, f"attributes.run_id IN ({quoted})", "params.`hydra.overrides`")
+        client.set_experiment_tag(experiment_id, VIEW_TAG + self.view_name, state)
+
+    @property
+    def view_name(self) -> str:
+        """The saved view of this sweep's jobs in the UI (``viewStateShareKey``)."""
+        return f"sweep-{(self.parent_run_id or '')[:8]}"
 
     def _report(
         self, jobs: Sequence[Mapping[str, str]], status: str, reasons: Sequence[str]
@@ -387,7 +417,7 @@ class MLflowSweepCallback(Callback):
         ]
         if store is not None:
             lines.append(f"MLflow store: {store.display_uri} (experiment {store.experiment})")
-            lines.append(f"open: {store.ui_command()}  ->  {store.run_url(self.parent_run_id)}")
+            lines.append(f"open: {store.ui_command()}  ->  {store.view_url(self.view_name)}")
         print("\n".join(lines), flush=True)
 
 
