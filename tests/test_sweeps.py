@@ -7,8 +7,10 @@ SQLite store there with MLflow's own client, the way a user would.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -19,16 +21,21 @@ pytestmark = pytest.mark.slow
 QUICK = ("debug=quick",)
 
 
+def stage_env(python: str = sys.executable) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    env["TQDM_DISABLE"] = "1"
+    if python != sys.executable:  # another venv (ray): import this checkout's packages
+        env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
+    return env
+
+
 def run_stage(
     cwd: Path, stage: str, *overrides: str, python: str = sys.executable, check: bool = True
 ) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
-    if python != sys.executable:  # another venv (ray): import this checkout's packages
-        env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
     proc = subprocess.run(
         [python, "-m", f"pipelines.{stage}", "-m", *QUICK, *overrides],
         cwd=cwd,
-        env=env,
+        env=stage_env(python),
         capture_output=True,
         text=True,
         timeout=900,
@@ -63,10 +70,12 @@ def sweep_runs(cwd: Path) -> tuple[list, dict[str, list]]:
 
 def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
     grid = ("hydra/launcher=joblib", "env=A,B", "robot=sensors3,sensors7")
-    run_stage(tmp_path, "demonstrate", *grid)
+    proc = run_stage(tmp_path, "demonstrate", *grid)
     parents, children = sweep_runs(tmp_path)
     assert len(parents) == 1
     parent = parents[0]
+    assert f"parent run {parent.info.run_id} ended FINISHED" in proc.stdout
+    assert "viewStateShareKey=sweep-" in proc.stdout
     kids = children[parent.info.run_id]
     assert len(kids) == 4
     assert {r.info.status for r in kids} == {"FINISHED"}
@@ -85,6 +94,8 @@ def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
         names = {a.path for a in client.list_artifacts(run.info.run_id)}
         assert {"config.yaml", ".hydra", "demos"} <= names
     assert parent.info.status == "FINISHED"
+    assert parent.data.params["env"] == '["A", "B"]'  # the parent lists the axes it covers
+    assert parent.data.tags["tmaze.sweep_jobs_expected"] == "4"
     table = client.load_table(parent.info.experiment_id, "sweep_summary.json", [parent.info.run_id])
     assert sorted(zip(table["env"], table["robot"], strict=True)) == [
         ("A", "sensors3"),
@@ -101,6 +112,7 @@ def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
     assert len(parents) == 2
     assert children[parents[1].info.run_id] == []
     assert parents[1].data.metrics["sweep_jobs_reused"] == 4
+    assert parents[1].info.status == "FINISHED"
     reused = client.load_table(
         parents[1].info.experiment_id, "sweep_summary.json", [parents[1].info.run_id]
     )
@@ -114,44 +126,167 @@ def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
     assert not {r.info.run_id for r in forced} & {r.info.run_id for r in kids}
 
 
-def test_failing_job_is_failed_others_finished_with_models(tmp_path: Path) -> None:
-    import mlflow
-
+def test_a_bad_job_under_joblib_fails_alone(tmp_path: Path) -> None:
+    """One job with a bad value: the others finish, their models load, the parent is FAILED."""
     proc = run_stage(
         tmp_path,
         "train",
+        "hydra/launcher=joblib",
         "model.nodes.reservoir.units=20",
-        "model.nodes.reservoir._target_=reservoirpy.nodes.Reservoir,tmaze.no_such_node",
+        "env.horizon=38,0,40",
         check=False,
     )
     assert proc.returncode != 0  # Hydra reports the failed job
+    assert "BrokenProcessPool" not in proc.stderr and "TypeError" not in proc.stderr
+    assert "config error: env.horizon" in proc.stderr
     parents, children = sweep_runs(tmp_path)
     assert len(parents) == 1
     parent = parents[0]
-    kids = {
-        r.data.params["model.nodes.reservoir._target_"]: r for r in children[parent.info.run_id]
-    }
-    good, bad = kids["reservoirpy.nodes.Reservoir"], kids["tmaze.no_such_node"]
-    assert good.info.status == "FINISHED"
-    assert bad.info.status == "FAILED"
-    assert bad.data.tags["tmaze.exception.type"]
-    client = store_client(tmp_path)
-    traceback_file = client.download_artifacts(
-        bad.info.run_id, "error/traceback.txt", str(tmp_path)
-    )
-    assert "no_such_node" in Path(traceback_file).read_text()
+    kids = {r.data.params["env.horizon"]: r for r in children[parent.info.run_id]}
+    assert set(kids) == {"38", "40"}  # the bad job failed before any run of its own
+    assert {r.info.status for r in kids.values()} == {"FINISHED"}
     assert parent.info.status == "FAILED"
-    assert "tmaze.no_such_node" in parent.data.tags["tmaze.failed_jobs"]
+    assert "env.horizon=0 -> ConfigError: env.horizon" in parent.data.tags["tmaze.failed_jobs"]
     assert parent.info.end_time is not None
 
-    # The finished job's controller is a loadable pyfunc model driving (T, 2) commands.
+    # a finished job's controllers are models of their own, loadable without their code
+    from tmaze.tracking import load_model_controller
+
+    client = store_client(tmp_path)
+    good = kids["38"]
+    models = [
+        m
+        for m in client.search_logged_models(experiment_ids=[good.info.experiment_id])
+        if m.source_run_id == good.info.run_id
+    ]
+    assert sorted(m.params["reservoir"] for m in models) == ["0", "1"]
+    assert all(m.params["env.horizon"] == "38" for m in models)
+    import mlflow
+
     mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
-    model = mlflow.pyfunc.load_model(good.data.tags["tmaze.model_uri.controller_0"])
+    controller = load_model_controller(f"models:/{models[0].model_id}")
     u = np.random.default_rng(0).random((30, 14))  # 7 sensors: 14 inputs
-    out = model.predict(u)
-    assert out.shape == (30, 2)
-    assert np.all(np.isfinite(out))
-    np.testing.assert_allclose(model.predict(u), out)  # reset at the start of every sequence
+    out = controller.run(u)
+    assert out.shape == (30, 2) and np.all(np.isfinite(out))
+    pyfunc = mlflow.pyfunc.load_model(f"models:/{models[0].model_id}")
+    np.testing.assert_allclose(pyfunc.predict(u), out)  # reset at the start of every sequence
+
+
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rpartition(")")[2].split()[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rpartition(")")[2].split()[0] != "Z"
+
+
+def _start_sweep(cwd: Path, *overrides: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "pipelines.demonstrate", "-m", *QUICK, *overrides],
+        cwd=cwd,
+        env=stage_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def _wait_for(predicate, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.3)
+    pytest.fail(f"timed out waiting for {what}")
+
+
+SLOW_JOBS = ("hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "demonstrator.n_demos=6,3000,3001")
+
+
+def _running_children(cwd: Path) -> list:
+    if not (cwd / "mlruns" / ".mlflow.db.tmaze").exists():  # not migrated yet: do not touch
+        return []
+    client = store_client(cwd)
+    experiment = client.get_experiment_by_name("tmaze")
+    if experiment is None:
+        return []
+    runs = client.search_runs([experiment.experiment_id], max_results=100)
+    return [r for r in runs if r.data.tags.get("tmaze.kind") == "stage"]
+
+
+def test_a_killed_worker_ends_the_parent_failed(tmp_path: Path) -> None:
+    launcher = _start_sweep(tmp_path, *SLOW_JOBS)
+    try:
+        running = _wait_for(
+            lambda: [
+                r
+                for r in _running_children(tmp_path)
+                if r.info.status == "RUNNING"
+                and r.data.params.get("demonstrator.n_demos") in ("3000", "3001")
+            ],
+            300,
+            "a slow job to start",
+        )
+        victim = int(running[0].data.tags["tmaze.pid"])
+        os.kill(victim, signal.SIGKILL)
+        launcher.wait(timeout=300)
+    finally:
+        launcher.kill()
+    parents, _ = sweep_runs(tmp_path)
+    parent = parents[0]
+    assert parent.info.status == "FAILED"
+    reasons = parent.data.tags["tmaze.failed_jobs"]
+    assert "killed: its process ended without reporting" in reasons or "never started" in reasons
+    client = store_client(tmp_path)
+    assert client.get_run(running[0].info.run_id).info.status == "KILLED"
+
+
+def test_a_sigkilled_launcher_leaves_no_orphan_and_is_cleaned_up_next_time(tmp_path: Path) -> None:
+    launcher = _start_sweep(tmp_path, *SLOW_JOBS)
+    try:
+        _wait_for(
+            lambda: (
+                any(r.info.status == "FINISHED" for r in _running_children(tmp_path))
+                and any(r.info.status == "RUNNING" for r in _running_children(tmp_path))
+            ),
+            300,
+            "one finished job and one running",
+        )
+        workers = [p for p in _children_of(launcher.pid) if _alive(p)]
+        assert workers, "the joblib launcher has no worker processes"
+        launcher.send_signal(signal.SIGKILL)
+        launcher.wait(timeout=30)
+        time.sleep(10)
+        assert [p for p in workers if _alive(p)] == []  # no orphan after 10 s
+    finally:
+        launcher.kill()
+    finished = {r.info.run_id for r in _running_children(tmp_path) if r.info.status == "FINISHED"}
+    # the same sweep again: the dead launcher's parent and any run it left are ended KILLED,
+    # the finished job is reused
+    run_stage(tmp_path, "demonstrate", *SLOW_JOBS)
+    parents, _ = sweep_runs(tmp_path)
+    assert [p.info.status for p in parents] == ["KILLED", "FINISHED"]
+    assert "ended without closing the run" in parents[0].data.tags["tmaze.killed_reason"]
+    client = store_client(tmp_path)
+    experiment = client.get_experiment_by_name("tmaze").experiment_id
+    assert client.search_runs([experiment], "attributes.status = 'RUNNING'") == []
+    table = client.load_table(experiment, "sweep_summary.json", [parents[1].info.run_id])
+    assert finished <= set(table["run_id"])
+    assert parents[1].data.metrics["sweep_jobs_reused"] >= len(finished)
 
 
 @pytest.mark.skipif(

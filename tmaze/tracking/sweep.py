@@ -81,6 +81,8 @@ BLAS_ENV_VARS = (
 )
 WATCHDOG_PERIOD_S = 0.5
 """[s] how often a launcher worker checks that its launcher is alive."""
+WORKER_GRACE_S = 4.0
+"""[s] a worker whose launcher died gets this long to end its run before it exits."""
 _WATCHDOG_THREAD = "tmaze-launcher-watchdog"
 
 
@@ -113,8 +115,9 @@ def die_with_parent() -> None:
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(WATCHDOG_PERIOD_S)
-        os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(10.0)  # the SIGTERM handler ends the run; if nothing exits, do it here
+        os.kill(os.getpid(), signal.SIGTERM)  # a running job's run ends KILLED
+        # a loky worker survives the job's exception and would wait minutes for more work
+        time.sleep(WORKER_GRACE_S)
         os._exit(128 + signal.SIGTERM)
 
     threading.Thread(target=watch, name=_WATCHDOG_THREAD, daemon=True).start()
