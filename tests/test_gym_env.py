@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import warnings
 from dataclasses import replace
 
@@ -11,7 +13,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from tmaze.sim.batch import BatchSim
-from tmaze.sim.gym_env import ENV_ID, TMazeEnv, register
+from tmaze.sim.gym_env import ENV_ID, TMazeEnv
 
 # check_env's advice to normalise the action box to [-1, 1]: the actions are the paper's
 # physical units on purpose (wrap with gymnasium.wrappers.RescaleAction to get [-1, 1])
@@ -33,7 +35,6 @@ def run(env: TMazeEnv, seed: int | None, actions: np.ndarray, options: dict | No
 
 @pytest.mark.parametrize(("env_name", "robot_name"), [("A", "sensors7"), ("B", "sensors3")])
 def test_check_env_passes(env_name: str, robot_name: str) -> None:
-    register()
     env = gymnasium.make(ENV_ID, env_name=env_name, robot_name=robot_name)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -148,6 +149,30 @@ def test_gym_env_is_a_view_of_batch_sim(env_b, robot3) -> None:
     assert np.linalg.norm(sim.poses[0, :2] - before[:2]) < 3.0  # only actuator noise moved it
 
 
-def test_render_mode_other_than_none_is_refused(env_a, robot7) -> None:
+def test_import_tmaze_registers_the_env_without_importing_the_simulator() -> None:
+    code = (
+        "import sys, gymnasium, tmaze\n"
+        "assert 'tmaze.sim' not in sys.modules, 'the simulator was imported'\n"
+        "env = gymnasium.make('tmaze/TMaze-v0', env_name='B', robot_name='sensors3')\n"
+        "assert env.observation_space.shape == (6,)\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_rgb_array_frames_show_the_maze_the_sign_and_the_robot(env_a, robot7) -> None:
+    env = gymnasium.make(ENV_ID, render_mode="rgb_array")
+    env.reset(seed=0, options={"sign_side": 1})
+    first = env.render()
+    assert first.dtype == np.uint8 and first.ndim == 3 and first.shape[2] == 3
+    red = (first[..., 0] > 200) & (first[..., 1] < 80) & (first[..., 2] < 80)
+    right_half = red[:, first.shape[1] // 2 :].sum()
+    assert right_half > 0 and red[:, : first.shape[1] // 2].sum() == 0  # sign on the right wall
+    dark = (first < 40).all(axis=-1)
+    rows = np.flatnonzero(dark.any(axis=1))
+    for _ in range(env_a.warmup_steps + 5):
+        env.step(np.array([0.0, robot7.max_speed]))
+    later = (env.render() < 40).all(axis=-1)
+    assert np.flatnonzero(later.any(axis=1)).mean() < rows.mean()  # the robot drove up
     with pytest.raises(ValueError, match="render_mode"):
         TMazeEnv(env_a, robot7, render_mode="human")
+    assert TMazeEnv(env_a, robot7).render() is None

@@ -1,0 +1,22 @@
+"""tmaze: reservoir-computing robot control on the road sign problem (Antonelo et al., 2008).
+
+Importing the package registers the gymnasium environment :data:`ENV_ID` by name only: the
+simulator is imported when ``gymnasium.make(ENV_ID, ...)`` builds one
+(:func:`tmaze.sim.gym_env.make_env`).
+"""
+
+ENV_ID = "tmaze/TMaze-v0"
+"""The gymnasium id of the single-robot T-maze (:class:`tmaze.sim.gym_env.TMazeEnv`)."""
+
+
+def register_gymnasium_env() -> None:
+    """Register :data:`ENV_ID` with gymnasium (idempotent; a no-op without gymnasium)."""
+    try:
+        import gymnasium
+    except ImportError:  # e.g. a logged model's copy of this package in a lean environment
+        return
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(id=ENV_ID, entry_point="tmaze.sim.gym_env:make_env")
+
+
+register_gymnasium_env()

@@ -2,8 +2,11 @@
 
 :class:`TMazeEnv` drives a :class:`~tmaze.sim.batch.BatchSim` of batch size 1, so it has the
 same physics, sensors and noise model as the evaluator; nothing here is simulated twice.
-:func:`register` adds it to gymnasium's registry as ``tmaze/TMaze-v0`` on request (never at
-import time).
+``import tmaze`` registers it as ``tmaze/TMaze-v0``::
+
+    import gymnasium, tmaze
+    env = gymnasium.make("tmaze/TMaze-v0", env_name="B", robot_name="sensors3",
+                         render_mode="rgb_array")
 """
 
 from __future__ import annotations
@@ -15,11 +18,15 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
+from tmaze import ENV_ID, register_gymnasium_env
 from tmaze.config import EnvConfig, RobotConfig
 from tmaze.sim.batch import BatchSim
-from tmaze.sim.geometry import OUTCOME_NAMES
+from tmaze.sim.geometry import OUTCOME_NAMES, MazeGeometry
 
-ENV_ID = "tmaze/TMaze-v0"
+__all__ = ["ENV_ID", "TMazeEnv", "load_configs", "make_env", "register", "render_frame"]
+
+FRAME_WIDTH = 480
+"""[px] width of a rendered frame; the height follows the maze's aspect ratio."""
 
 
 def load_configs(
@@ -126,11 +133,12 @@ class TMazeEnv(gymnasium.Env):
     robot : RobotConfig
     sensor_noise : float, optional
         σ of the sensor noise; defaults to ``robot.sensor_noise``.
-    render_mode : None
-        No rendering is implemented; accepted for gymnasium's ``make``.
+    render_mode : {None, "rgb_array"}
+        ``"rgb_array"``: :meth:`render` returns the maze, the sign and the robot as an
+        (H, W, 3) uint8 image (:func:`render_frame`).
     """
 
-    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012 - gymnasium's convention
 
     def __init__(
         self,
@@ -139,8 +147,8 @@ class TMazeEnv(gymnasium.Env):
         sensor_noise: float | None = None,
         render_mode: str | None = None,
     ) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode {render_mode!r} not supported; allowed: None")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode {render_mode!r} not supported; allowed: None, rgb_array")
         self.render_mode = render_mode
         self.sim = BatchSim(env, robot, sensor_noise=sensor_noise)
         self.observation_space = spaces.Box(0.0, 1.0, shape=(robot.n_inputs,), dtype=np.float64)
@@ -215,6 +223,19 @@ class TMazeEnv(gymnasium.Env):
         obs = self.sim.reset(np.array([side]), [np.random.default_rng(robot_seed)])
         return obs[0], self._info()
 
+    def render(self) -> np.ndarray | None:
+        """The current frame as an (H, W, 3) uint8 image (``render_mode="rgb_array"``)."""
+        if self.render_mode is None:
+            return None
+        if self.sim.tape is None:
+            raise RuntimeError("call reset() before render()")
+        return render_frame(
+            self.sim.geometry,
+            self.robot_config.radius,
+            self.sim.poses[0],
+            int(self.sim.sign_side[0]),
+        )
+
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance one step.
 
@@ -243,12 +264,81 @@ class TMazeEnv(gymnasium.Env):
         return obs[0], reward, False, bool(truncated), info
 
 
-def register() -> None:
-    """Register ``tmaze/TMaze-v0`` with gymnasium (idempotent).
+def make_env(
+    env_name: str = "A",
+    robot_name: str = "sensors7",
+    sensor_noise: float | None = None,
+    overrides: Sequence[str] = (),
+    render_mode: str | None = None,
+) -> TMazeEnv:
+    """The entry point of ``gymnasium.make("tmaze/TMaze-v0", ...)``: :meth:`TMazeEnv.from_names`.
 
-    ``gymnasium.make("tmaze/TMaze-v0", env_name="B", robot_name="sensors3")`` then builds a
-    :class:`TMazeEnv` from the project's configs; the env truncates itself, so no
-    ``TimeLimit`` wrapper is added.
+    The env truncates itself, so no ``TimeLimit`` wrapper is needed.
     """
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point=TMazeEnv.from_names)
+    return TMazeEnv.from_names(env_name, robot_name, sensor_noise, overrides, render_mode)
+
+
+register = register_gymnasium_env
+"""Register ``tmaze/TMaze-v0`` (``import tmaze`` already did)."""
+
+
+def render_frame(
+    geometry: MazeGeometry,
+    radius: float,
+    pose: np.ndarray,
+    sign_side: int,
+    width: int = FRAME_WIDTH,
+) -> np.ndarray:
+    """The maze seen from above: free space, walls (blue), the sign (red) and the robot.
+
+    Parameters
+    ----------
+    geometry : MazeGeometry
+    radius : float
+        [d.u.] robot body radius.
+    pose : ndarray, shape (3,)
+        x [d.u.], y [d.u.], heading [deg].
+    sign_side : int
+        0 left, 1 right.
+    width : int
+        [px] image width.
+
+    Returns
+    -------
+    ndarray of uint8, shape (H, W, 3)
+        Row 0 is the top of the maze (largest y).
+    """
+    e = geometry.env
+    margin = 10.0  # [d.u.]
+    x0, x1 = e.arm_left_end_x - margin, e.arm_right_end_x + margin
+    y0, y1 = -margin, e.junction_y + e.arm_width + margin
+    scale = width / (x1 - x0)  # [px per d.u.]
+    height = max(1, round((y1 - y0) * scale))
+    xs = x0 + (np.arange(width) + 0.5) / scale
+    ys = y1 - (np.arange(height) + 0.5) / scale
+    grid = np.stack(np.meshgrid(xs, ys), axis=-1)  # (H, W, 2) world coordinates
+    image = np.full((height, width, 3), 60, dtype=np.uint8)
+    image[geometry.inside(grid)] = (245, 245, 245)
+
+    def paint(points: np.ndarray, colour: tuple[int, int, int], thickness: int) -> None:
+        cols = ((points[:, 0] - x0) * scale).astype(int)
+        rows = ((y1 - points[:, 1]) * scale).astype(int)
+        for dr in range(-thickness, thickness + 1):
+            for dc in range(-thickness, thickness + 1):
+                r, c = rows + dr, cols + dc
+                ok = (r >= 0) & (r < height) & (c >= 0) & (c < width)
+                image[r[ok], c[ok]] = colour
+
+    for k in range(geometry.n_segments):
+        a, b = geometry.starts[k], geometry.ends[k]
+        n = max(2, int(np.hypot(*(b - a)) * scale * 2))
+        line = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+        sign = bool(geometry.is_sign[sign_side, k])
+        paint(line, (220, 30, 30) if sign else (40, 70, 200), 2 if sign else 1)
+    x, y, heading = (float(v) for v in pose)
+    body = np.hypot(grid[..., 0] - x, grid[..., 1] - y) <= radius
+    image[body] = (20, 20, 20)
+    ahead = np.linspace(0.0, 1.6 * radius, 32)[:, None]
+    direction = np.array([np.cos(np.radians(heading)), np.sin(np.radians(heading))])
+    paint(np.array([x, y]) + ahead * direction, (250, 200, 0), 1)
+    return image
