@@ -11,7 +11,7 @@ STAMP := $(VENV)/.installed
 RAY_VENV ?= .venv-ray
 RAY_STAMP := $(RAY_VENV)/.installed
 
-.PHONY: paper best test test-slow test-ray lint benchmark clean
+.PHONY: paper best test test-slow test-ray wheel-check lint benchmark clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -36,7 +36,12 @@ test: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m pytest $(ARGS)
 
 test-slow: $(STAMP)
-	OMP_NUM_THREADS=1 $(PY) -m pytest -m slow $(ARGS)
+	OMP_NUM_THREADS=1 $(PY) -m pytest -m "slow and not wheel" $(ARGS)
+
+# The wheel as a user installs it: `pip install .` (not editable) into a fresh venv, then a
+# quick stage run from a temporary directory outside the checkout.
+wheel-check: $(STAMP)
+	OMP_NUM_THREADS=1 $(PY) -m pytest -m wheel $(ARGS)
 
 test-ray: $(STAMP) $(RAY_STAMP)
 	TMAZE_RAY_PYTHON=$(abspath $(RAY_VENV))/bin/python OMP_NUM_THREADS=1 \
@@ -49,4 +54,4 @@ benchmark: $(STAMP)
 	$(PY) -m benchmarks.closed_loop $(ARGS)
 
 clean:
-	rm -rf $(VENV) $(RAY_VENV) outputs multirun
+	rm -rf $(VENV) $(RAY_VENV) outputs multirun dist build

@@ -7,10 +7,9 @@ python -m pipelines.paper protocol.reservoirs=3 protocol.runs_per_reservoir=10  
 
 from pathlib import Path
 
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from tmaze.app import progress_enabled, stage_main
+from tmaze.app import progress_enabled, stage_main, task_overrides
 from tmaze.protocol import cell_metrics
 from tmaze.stages import (
     cell_configs,
@@ -53,8 +52,7 @@ def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
             child.log_table([cell], "tables/success.json")
             child.log_artifacts(out / cell_folder(cell))
 
-    overrides = list(HydraConfig.get().overrides.task)
-    cells = run_protocol(cfg, overrides, out, log_cell, progress_enabled(), configs=run.cells)
+    cells = run_protocol(cfg, task_overrides(), out, log_cell, progress_enabled(), run.cells)
     for name in ("tables.json", "tables.md", *FIGURES):
         if (out / name).exists():
             run.log_artifacts(out / name)

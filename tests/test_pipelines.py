@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -13,20 +16,49 @@ from matplotlib.image import imread
 
 pytestmark = pytest.mark.slow
 
+ROOT = Path(__file__).resolve().parents[1]
 QUICK = ["protocol.reservoirs=2", "protocol.runs_per_reservoir=4", "demonstrator.n_demos=6"]
 
 
-def run_stage(stage: str, tmp_path: Path, *overrides: str, name: str = "run") -> Path:
-    out = tmp_path / name
-    proc = subprocess.run(
-        [sys.executable, "-m", f"pipelines.{stage}", *overrides, f"hydra.run.dir={out}"],
+def stage(
+    stage: str, cwd: Path, *overrides: str, name: str | None = "run", env: dict | None = None
+) -> subprocess.CompletedProcess:
+    """Run ``python -m pipelines.<stage>`` in ``cwd`` as a user would (no progress bars)."""
+    base = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    args = [*overrides, *([f"hydra.run.dir={cwd / name}"] if name else [])]
+    return subprocess.run(
+        [sys.executable, "-m", f"pipelines.{stage}", *args],
         capture_output=True,
         text=True,
-        cwd=tmp_path,
-        timeout=600,
+        cwd=cwd,
+        timeout=900,
+        env={**base, "TQDM_DISABLE": "1", **(env or {})},
     )
+
+
+def run_stage(stage_name: str, tmp_path: Path, *overrides: str, name: str = "run") -> Path:
+    proc = stage(stage_name, tmp_path, *overrides, name=name)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return out
+    return tmp_path / name
+
+
+def client(tmp_path: Path):
+    import mlflow
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    mlflow.set_tracking_uri(uri)
+    return MlflowClient(uri)
+
+
+def runs_of(tmp_path: Path, stage_name: str) -> list:
+    c = client(tmp_path)
+    experiment = c.get_experiment_by_name("tmaze")
+    return c.search_runs(
+        [experiment.experiment_id],
+        f"tags.`tmaze.stage` = '{stage_name}' and tags.`tmaze.kind` = 'stage'",
+        order_by=["attributes.start_time ASC"],
+    )
 
 
 def test_demonstrate_writes_the_dataset_summary_and_figures(tmp_path):
@@ -69,7 +101,8 @@ def test_paper_stage_writes_tables_and_figures_reproducibly(tmp_path):
 
 def test_stages_chained_through_mlflow_equal_the_paper_cell(tmp_path):
     """demonstrate → train → evaluate, each finding its input in MLflow, reproduces the
-    paper stage's cell exactly (same streams), and a rerun reuses instead of recomputing."""
+    paper stage's cell exactly (same streams); the lineage names every run; a rerun reuses
+    instead of recomputing and still fills its output folder."""
     cell = ["env=A", "robot=sensors7", "evaluator.sensor_noise=0.05", *QUICK]
     run_stage("demonstrate", tmp_path, *cell, name="demo")
     run_stage("train", tmp_path, *cell, name="train")
@@ -80,19 +113,221 @@ def test_stages_chained_through_mlflow_equal_the_paper_cell(tmp_path):
     theirs = next(c for c in cells if (c["env"], c["sensors"], c["noise"]) == ("A", 7, 0.05))
     assert mine == theirs
 
-    import mlflow
+    (demo,), (train,), (evaluate,) = (
+        runs_of(tmp_path, s) for s in ("demonstrate", "train", "evaluate")
+    )
+    assert {r.info.status for r in (demo, train, evaluate)} == {"FINISHED"}
+    assert train.data.tags["tmaze.input.demos"] == demo.info.run_id
+    assert evaluate.data.tags["tmaze.input.controllers"] == train.info.run_id
+    assert [d.dataset.name for d in evaluate.inputs.dataset_inputs] == ["controllers-A-s7"]
+    assert evaluate.data.params["protocol.reservoirs"] == "2"
+    from tmaze.tracking import load_model_controller
 
-    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
-    runs = mlflow.search_runs(search_all_experiments=True)
-    assert sorted(runs["tags.tmaze.stage"].dropna()) == ["demonstrate", "evaluate", "train"]
-    assert (runs["status"] == "FINISHED").all()
-    train_run = runs[runs["tags.tmaze.stage"] == "train"].iloc[0]
-    demo_run = runs[runs["tags.tmaze.stage"] == "demonstrate"].iloc[0]
-    assert train_run["tags.tmaze.demos"] == demo_run["run_id"]  # found the demonstrate run
-    model = mlflow.pyfunc.load_model(train_run["tags.tmaze.model_uri.controller_1"])
-    commands = model.predict(np.random.default_rng(0).random((25, 14)))
-    assert np.asarray(commands).shape == (25, 2) and np.isfinite(commands).all()
+    c = client(tmp_path)
+    models = [
+        m
+        for m in c.search_logged_models(experiment_ids=[train.info.experiment_id])
+        if m.source_run_id == train.info.run_id
+    ]
+    assert len(models) == 2
+    commands = load_model_controller(f"models:/{models[0].model_id}").run(
+        np.random.default_rng(0).random((25, 14))
+    )
+    assert commands.shape == (25, 2) and np.isfinite(commands).all()
 
-    again = run_stage("evaluate", tmp_path, *cell, name="evaluate_again")
-    assert not (again / "tables.json").exists()  # reused, not recomputed
-    assert len(mlflow.search_runs(search_all_experiments=True)) == len(runs)
+    again = stage("evaluate", tmp_path, *cell, name="evaluate_again")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert (tmp_path / "evaluate_again" / "tables.json").read_text() == (
+        evaluated / "tables.json"
+    ).read_text()  # the reused run's results, copied into the new folder
+    record = json.loads((tmp_path / "evaluate_again" / "mlflow_run.json").read_text())
+    assert record["reused"] and record["run_id"] == evaluate.info.run_id
+    assert f"MLflow run: {evaluate.info.run_id} (reused" in again.stdout
+    assert "Table II" in again.stdout
+    assert len(runs_of(tmp_path, "evaluate")) == 1
+
+
+def test_a_paper_run_logs_its_cells_and_each_controller_with_its_own_cell(tmp_path):
+    proc = stage("paper", tmp_path, *QUICK, "protocol.envs=[B]", name="paper")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    # the console: both tables, the folder, the run and how to open it
+    assert "Table I" in proc.stdout and "Table II" in proc.stdout
+    assert f"outputs:    {tmp_path / 'paper'}" in proc.stdout
+    assert "mlflow ui --backend-store-uri sqlite:///" in proc.stdout
+    assert "Downloading artifacts" not in proc.stderr + proc.stdout
+    assert "it/s]" not in proc.stderr  # TQDM_DISABLE=1 honoured
+    (paper,) = runs_of(tmp_path, "paper")
+    assert f"MLflow run: {paper.info.run_id} (new)" in proc.stdout
+    assert paper.data.params["robot.n_sensors"] == "[3, 7]"
+    assert paper.data.params["evaluator.sensor_noise"] == "[0.01, 0.05]"
+    assert paper.data.params["env.name"] == "B"
+    assert set(paper.data.metrics) == {
+        "success_mean",
+        "success_min",
+        "neither_mean",
+        "nrmse_turn",
+        "nrmse_speed",
+        "n_samples",
+    }
+    c = client(tmp_path)
+    cells = c.search_runs(
+        [paper.info.experiment_id], f"tags.`mlflow.parentRunId` = '{paper.info.run_id}'"
+    )
+    assert len(cells) == 4
+    for cell in cells:
+        params = cell.data.params
+        assert cell.info.run_name == (
+            f"B sensors{params['robot.n_sensors']} noise{float(params['evaluator.sensor_noise']):g}"
+        )
+        names = {a.path for a in c.list_artifacts(cell.info.run_id)}
+        assert {"tables.json", "tables.md", "episodes.npz", "final_positions.png"} <= names
+        assert {"success_left", "success_right", "success_overall", "nrmse_turn"} <= set(
+            cell.data.metrics
+        )
+        tested = [m.model_id for m in c.get_run(cell.info.run_id).inputs.model_inputs]
+        assert len(tested) == 2
+        for model_id in tested:  # the controllers it tested carry its (env, sensors)
+            model = c.get_logged_model(model_id)
+            assert model.params["env.name"] == "B"
+            assert model.params["robot.n_sensors"] == params["robot.n_sensors"]
+            assert model.name.startswith(f"B-s{params['robot.n_sensors']}-esn-r")
+    models = c.search_logged_models(experiment_ids=[paper.info.experiment_id])
+    assert len({m.name for m in models}) == len(models) == 4
+
+
+def test_a_three_reservoir_train_is_not_what_a_ten_reservoir_evaluate_tests(tmp_path):
+    small = [a for a in QUICK if not a.startswith("protocol.reservoirs")]
+    run_stage("train", tmp_path, *small, "protocol.reservoirs=3", name="train")
+    run_stage("evaluate", tmp_path, *small, "protocol.reservoirs=2", name="evaluate")
+    (evaluate,) = runs_of(tmp_path, "evaluate")
+    assert evaluate.data.tags["tmaze.input.controllers"] == "none"  # it trained its own
+    assert evaluate.data.params["protocol.reservoirs"] == "2"
+    c = client(tmp_path)
+    own = [
+        m
+        for m in c.search_logged_models(experiment_ids=[evaluate.info.experiment_id])
+        if m.source_run_id == evaluate.info.run_id
+    ]
+    assert len(own) == 2
+
+
+def test_mlflow_tracking_uri_is_used_unless_tracking_is_chosen(tmp_path):
+    elsewhere = tmp_path / "elsewhere" / "store.db"
+    env = {"MLFLOW_TRACKING_URI": f"sqlite:///{elsewhere}"}
+    proc = stage("demonstrate", tmp_path, "demonstrator.n_demos=2", env=env, name="a")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"MLflow store: sqlite:///{elsewhere} (from MLFLOW_TRACKING_URI)" in proc.stderr
+    assert elsewhere.is_file() and not (tmp_path / "mlruns").exists()
+    chosen = stage("demonstrate", tmp_path, "demonstrator.n_demos=2", "tracking=sqlite", env=env)
+    assert chosen.returncode == 0, chosen.stderr[-2000:]
+    assert (tmp_path / "mlruns" / "mlflow.db").is_file()
+
+
+def test_paper_honours_hydra_searchpath(tmp_path):
+    mine = tmp_path / "my_conf" / "model"
+    mine.mkdir(parents=True)
+    esn = (ROOT / "conf" / "model" / "esn.yaml").read_text()
+    (mine / "tiny.yaml").write_text(esn.replace("name: esn", "name: tiny").replace("500", "25"))
+    out = run_stage(
+        "paper",
+        tmp_path,
+        *QUICK,
+        "tracking=off",
+        "protocol.envs=[A]",
+        "protocol.sensors=[3]",
+        f"hydra.searchpath=[file://{tmp_path / 'my_conf'}]",
+        "model=tiny",
+    )
+    # model=tiny exists only on the user's search path, which every cell composes with
+    tables = (out / "cells" / "A_sensors3_noise0.01" / "tables.json").read_text()
+    assert json.loads(tables)["cells"][0]["env"] == "A"
+
+
+def test_help_lists_only_real_choices_and_bad_input_is_one_line(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipelines.paper", "--help"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert proc.returncode == 0
+    assert proc.stdout.startswith("tmaze paper: the paper's Tables I and II")
+    assert (
+        "env: A, B, long" in proc.stdout and "tracking: default, off, server, sqlite" in proc.stdout
+    )
+    assert "_schema" not in proc.stdout
+    for bad in ("+env.horizn=100", "env.horizn=100", "+foo=1", "env=C"):
+        proc = stage("evaluate", tmp_path, bad, "tracking=off", name=None)
+        assert proc.returncode == 2, (bad, proc.stderr)
+        errors = [line for line in proc.stderr.splitlines() if "error" in line]
+        assert len(errors) == 1 and errors[0].startswith("config error: "), proc.stderr
+    assert not (tmp_path / "outputs").exists()
+
+
+def test_a_damaged_input_is_one_line_and_no_run(tmp_path):
+    out = run_stage("demonstrate", tmp_path, "demonstrator.n_demos=4", "tracking=off", name="demo")
+    npz = out / "demos" / "demos.npz"
+    npz.write_bytes(npz.read_bytes()[:2000])  # truncated
+    proc = stage("train", tmp_path, *QUICK, f"inputs.demos={out / 'demos'}", name="train")
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("input error: ")
+    assert "sha256 does not match" in proc.stderr
+    assert not (tmp_path / "train").exists()
+    assert runs_of(tmp_path, "train") == []
+
+
+@pytest.mark.wheel
+def test_a_wheel_install_runs_a_stage_from_a_temporary_directory(tmp_path):
+    """``pip install .`` (not editable) into a fresh venv, then ``tmaze-evaluate`` elsewhere."""
+    dist, venv, work = tmp_path / "dist", tmp_path / "venv", tmp_path / "work"
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(dist), str(ROOT)],
+        check=True,
+        timeout=600,
+        capture_output=True,
+    )
+    (wheel,) = dist.glob("tmaze-*.whl")
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
+    pip = subprocess.run(
+        [str(venv / "bin" / "python"), "-m", "pip", "install", "-q", str(wheel)],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+    )
+    assert pip.returncode == 0, pip.stderr[-3000:]
+    work.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_", "PYTHON"))}
+    proc = subprocess.run(
+        [str(venv / "bin" / "tmaze-evaluate"), *QUICK],
+        cwd=work,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env={**env, "TQDM_DISABLE": "1", "OMP_NUM_THREADS": "1"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Table I" in proc.stdout and "MLflow run:" in proc.stdout
+    assert (work / "mlruns" / "mlflow.db").is_file()
+    check = textwrap.dedent(
+        """
+        import mlflow, tmaze
+        from mlflow.tracking import MlflowClient
+        assert "site-packages" in tmaze.__file__, tmaze.__file__
+        c = MlflowClient("sqlite:///mlruns/mlflow.db")
+        (run,) = c.search_runs([c.get_experiment_by_name("tmaze").experiment_id])
+        assert run.data.tags["tmaze.code_version"].startswith("nogit-"), run.data.tags
+        (model, *_) = c.search_logged_models(experiment_ids=[run.info.experiment_id])
+        print(model.model_id)
+        """
+    )
+    model = subprocess.run(
+        [str(venv / "bin" / "python"), "-c", check],
+        cwd=work,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert model.returncode == 0, model.stderr[-2000:]
+    shutil.rmtree(venv)

@@ -795,3 +795,112 @@ def test_a_sweep_whose_jobs_never_start_fails(store: Path) -> None:
     assert data.data.tags["tmaze.failed_jobs"] == (
         "2 of 2 jobs never started (the launcher failed or was killed)"
     )
+
+
+# --------------------------------------------------------------------------------------------
+# Concurrency and servers
+
+
+def _parallel_worker(args: tuple[str, int]) -> tuple[str, list[str]]:
+    """One process of the parallel test: log a run with many params and metrics."""
+    import logging
+
+    workdir, seed = args
+    os.chdir(workdir)
+    messages: list[str] = []
+
+    class Grab(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            messages.append(record.getMessage())
+
+    logging.getLogger().addHandler(Grab(level=logging.WARNING))
+    cfg = make_cfg(f"seed={seed}", "tracking=sqlite")
+    with tracking.stage_run(cfg, "demonstrate", None) as run:
+        for step in range(10):
+            run.log_metrics({f"m{i}": float(i * step) for i in range(30)}, step=step)
+        run.log_table([{"seed": seed}], "t.json")
+    return run.run_id, [m for m in messages if "locked" in m.lower()]
+
+
+@pytest.mark.slow
+def test_eight_parallel_processes_lose_no_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import multiprocessing
+
+    # A fresh store: the eight processes are also the first to touch the database.
+    monkeypatch.chdir(tmp_path)
+    ctx = multiprocessing.get_context("spawn")
+    with ctx.Pool(8) as pool:
+        results = pool.map(_parallel_worker, [(str(tmp_path), seed) for seed in range(8)])
+    run_ids = {run_id for run_id, _ in results}
+    assert len(run_ids) == 8
+    assert [locked for _, locked in results] == [[]] * 8
+    experiment_id = tracking.configure(make_cfg("tracking=sqlite").tracking).experiment_id
+    runs = all_runs(experiment_id)
+    assert {r.info.run_id for r in runs} == run_ids
+    assert {r.info.status for r in runs} == {"FINISHED"}
+    assert all(len(r.data.metrics) == 30 for r in runs)
+    assert client().search_runs(["0"]) == []  # nothing went to "Default"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_tracking_server(store: Path, tmp_path: Path) -> None:
+    import urllib.request
+
+    port = _free_port()
+    mlflow_bin = Path(sys.executable).with_name("mlflow")
+    server = subprocess.Popen(
+        [
+            str(mlflow_bin),
+            "server",
+            "--backend-store-uri",
+            f"sqlite:///{tmp_path / 'server.db'}",
+            "--artifacts-destination",
+            str(tmp_path / "server-artifacts"),
+            "--workers",
+            "1",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its gunicorn/uvicorn children die with the group
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2):
+                    break
+            except OSError:
+                if time.monotonic() > deadline or server.poll() is not None:
+                    pytest.fail("mlflow server did not come up within 90 s")
+                time.sleep(0.5)
+        cfg = make_cfg("tracking=server", f"tracking.uri=http://127.0.0.1:{port}")
+        with tracking.stage_run(cfg, "demonstrate", None) as run:
+            run.log_metrics({"steps_mean": 25.5})
+            run.log_table([{"a": 1}], "t.json")
+        data = client().get_run(run.run_id)
+        assert data.info.status == "FINISHED"
+        assert data.data.metrics == {"steps_mean": 25.5}
+        assert data.data.params["env.name"] == "A"
+        assert (tmp_path / "server.db").is_file()
+        assert run.artifact_path("config.yaml").read_text().startswith("stage: demonstrate")
+        with tracking.stage_run(cfg, "demonstrate", None) as again:
+            assert again.reused and again.run_id == run.run_id
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait(timeout=20)

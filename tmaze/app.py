@@ -70,10 +70,16 @@ def output_dir() -> Path:
     return Path(HydraConfig.get().runtime.output_dir)
 
 
-def _task_overrides() -> list[str]:
+def task_overrides() -> list[str]:
+    """The running stage's overrides that a config composed for one of its cells needs:
+    the task overrides and ``hydra.searchpath`` (a user's own config folders)."""
     from hydra.core.hydra_config import HydraConfig
 
-    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+    if not HydraConfig.initialized():
+        return []
+    overrides = HydraConfig.get().overrides
+    searchpath = [o for o in overrides.hydra if o.split("=")[0].lstrip("+~") == "hydra.searchpath"]
+    return [*searchpath, *overrides.task]
 
 
 def _in_multirun() -> bool:
@@ -91,6 +97,11 @@ def _discard_output_dir() -> None:
     # Only what Hydra itself wrote is there yet; remove it so a bad config leaves nothing.
     if path.exists() and all(p.name in {".hydra"} or p.suffix == ".log" for p in path.iterdir()):
         shutil.rmtree(path)
+        cwd = Path.cwd().resolve()
+        for parent in path.resolve().parents:  # outputs/<stage>/ made for it alone
+            if parent == cwd or cwd not in parent.parents or any(parent.iterdir()):
+                break
+            parent.rmdir()
 
 
 def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) -> DictConfig:
@@ -230,7 +241,7 @@ def stage_main(
             with contextlib.ExitStack() as stack:
                 try:
                     validate(cfg)
-                    cells = covers(cfg, _task_overrides()) if covers is not None else None
+                    cells = covers(cfg, task_overrides()) if covers is not None else None
                     run = stack.enter_context(
                         tracking.stage_run(
                             cfg,

@@ -359,7 +359,13 @@ def cell_configs(cfg: DictConfig, overrides: list[str]) -> list[DictConfig]:
     pinned_noise = "evaluator.sensor_noise" in chosen
     noises = [cfg.evaluator.sensor_noise] if pinned_noise else list(cfg.protocol.noises)
     cell_axes = {"env", "robot", "evaluator.sensor_noise"}
-    kept = [o for o in overrides if key(o) not in cell_axes and not key(o).startswith("hydra")]
+    # hydra.* overrides belong to the launch, except the search path the cells compose from
+    kept = [
+        o
+        for o in overrides
+        if key(o) not in cell_axes
+        and (not key(o).startswith("hydra") or key(o) == "hydra.searchpath")
+    ]
     configs = []
     for env_name in envs:
         for n in sensors:

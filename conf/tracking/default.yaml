@@ -2,6 +2,6 @@
 # the embedded SQLite store of tracking=sqlite. Choosing tracking=sqlite|server|off wins.
 enabled: true
 uri: ${oc.env:MLFLOW_TRACKING_URI,sqlite:///mlruns/mlflow.db}
-artifact_root: mlruns/artifacts  # where a SQLite store keeps artifacts (ignored by servers)
+artifact_root: ""        # SQLite: artifacts/ beside the database (mlruns/artifacts); servers decide
 experiment: ${study}
 register: false          # also register every logged controller in the Model Registry (alias best)

@@ -385,8 +385,8 @@ def configure(tracking_cfg: Any) -> Store | None:
     tracking_cfg : DictConfig or TrackingConfig
         ``cfg.tracking``: ``enabled``, ``uri``, ``artifact_root``, ``experiment``.
         ``artifact_root`` is where a SQLite store keeps artifacts (relative to the launch
-        directory); for a server it applies only as a URI (``s3://...``), else the server
-        decides.
+        directory; empty: ``artifacts/`` beside the database); for a server it applies only
+        as a URI (``s3://...``), else the server decides.
 
     Returns
     -------
@@ -408,7 +408,7 @@ def configure(tracking_cfg: Any) -> Store | None:
     uri, artifact_location, read_only = configured, None, False
     db = sqlite_path(configured)
     if db is not None:
-        artifacts = Path(root or "mlruns/artifacts").resolve()
+        artifacts = Path(root).resolve() if root else db.parent / "artifacts"
         artifact_location = str(artifacts / name)
         read_only = not _writable(db)
         if read_only:
