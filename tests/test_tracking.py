@@ -412,7 +412,10 @@ def test_code_paths_carry_custom_nodes() -> None:
     from tmaze.tracking.models import code_paths
 
     paths = code_paths(cfg.model)
-    assert paths[0] == str(ROOT / "tmaze")
+    package = Path(paths[0])  # the loader's code: the modules it imports, not the simulator
+    files = {p.relative_to(package).as_posix() for p in package.rglob("*.py")}
+    assert {"__init__.py", "models/store.py", "models/graph.py", "products.py"} <= files
+    assert not [f for f in files if f.startswith("sim/")]
     assert str(ROOT / "tests") in paths
 
 

@@ -223,9 +223,13 @@ CELL_OUTPUTS = ("tables.json", "tables.md", "episodes.npz", "episode.png", "fina
 """What :func:`write_cell_outputs` writes (an evaluate run's and a paper cell run's artifacts)."""
 
 
-def write_cell_outputs(cell: dict, results: EpisodeResults, cfg: DictConfig, out: Path) -> Path:
+def write_cell_outputs(
+    cell: dict, results: EpisodeResults, cfg: DictConfig, out: Path, episode_figure: bool = True
+) -> Path:
     """One cell's outputs: ``tables.json`` / ``tables.md`` (the cell), ``episodes.npz`` and
-    the figures (episode 0 in the Fig. 4 layout, final positions of every run).
+    the figures: final positions of every run and, if ``episode_figure``, episode 0 in the
+    Fig. 4 layout (the paper stage's cells leave it out: Figs. 4-5 show its chosen episodes,
+    and eight more trace figures would cost seconds).
 
     Returns
     -------
@@ -239,7 +243,8 @@ def write_cell_outputs(cell: dict, results: EpisodeResults, cfg: DictConfig, out
     save_episodes(results, out / "episodes.npz")
     geometry = MazeGeometry.from_config(env)
     tag = cell_name(cell)
-    plot_episode_of(geometry, robot, results, 0, out / "episode.png", f"{tag}: episode 0")
+    if episode_figure:
+        plot_episode_of(geometry, robot, results, 0, out / "episode.png", f"{tag}: episode 0")
     plot_final_positions(
         geometry,
         results.trajectory[:, -1, :2],
@@ -474,7 +479,7 @@ def run_protocol(
         controllers = [t.controller for t in trained[pair]]
         res = evaluate_controllers(cell_cfg, controllers, progress=progress)
         cell = cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res)
-        write_cell_outputs(cell, res, cell_cfg, out / cell_folder(cell))
+        write_cell_outputs(cell, res, cell_cfg, out / cell_folder(cell), episode_figure=False)
         if on_cell is not None:
             on_cell(cell, trained[pair], fresh)
         name = cell_name(cell)

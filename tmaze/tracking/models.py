@@ -24,6 +24,7 @@ also a version of the registered model ``<experiment>-<env>-s<sensors>-<model>``
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import logging
 import tempfile
@@ -127,15 +128,79 @@ def _pip_requirements() -> list[str]:
     return out
 
 
+LOADER_MODULES = ("tmaze.models.store", "tmaze.models.graph")
+"""What a logged controller's code needs of the project (and what those import)."""
+
+
+def _module_file(root: Path, name: str) -> Path | None:
+    """The source file of module ``name`` (``tmaze.x.y``) under the package folder ``root``."""
+    parts = name.split(".")[1:]
+    package = root.joinpath(*parts, "__init__.py")
+    if package.is_file():
+        return package
+    module = root.joinpath(*parts).with_suffix(".py") if parts else None
+    return module if module is not None and module.is_file() else None
+
+
+def project_code(modules: Sequence[str] = LOADER_MODULES) -> Path:
+    """A copy of the project's package pruned to ``modules`` and what they import (by their
+    ``import`` statements, including those inside functions), made once per process.
+
+    A logged controller carries this as its code instead of the whole package (a tenth of
+    the files to copy, upload and delete for each of a paper run's forty models).
+
+    Returns
+    -------
+    Path
+        ``<temp>/tmaze``, to pass as a ``code_paths`` entry.
+    """
+    return _project_code(tuple(modules))
+
+
+@functools.lru_cache(maxsize=4)
+def _project_code(modules: tuple[str, ...]) -> Path:
+    import ast
+    import atexit
+    import shutil
+
+    import tmaze
+
+    root = Path(tmaze.__file__).resolve().parent
+    todo, seen = [*modules, "tmaze"], set()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        todo.extend(".".join(name.split(".")[:i]) for i in range(1, name.count(".") + 1))
+        path = _module_file(root, name)
+        if path is None:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                todo.extend(a.name for a in node.names if a.name.split(".")[0] == "tmaze")
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "tmaze":
+                todo.append(str(node.module))
+                todo.extend(f"{node.module}.{a.name}" for a in node.names)  # submodules
+    folder = Path(tempfile.mkdtemp(prefix="tmaze-model-code-")) / "tmaze"
+    atexit.register(shutil.rmtree, folder.parent, True)
+    for name in sorted(seen):
+        path = _module_file(root, name)
+        if path is not None:
+            target = folder / path.relative_to(root)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(path, target)
+    return folder
+
+
 def code_paths(model_cfg: DictConfig | Mapping[str, Any]) -> list[str]:
-    """The project's package and the top-level package (or module) of every custom node.
+    """The project's loader code (:func:`project_code`) and the top-level package (or module)
+    of every custom node.
 
     A node whose ``_target_`` lives outside reservoirpy and tmaze (``mynodes.Doubler``) only
     loads where its module is importable; its source travels with the model.
     """
-    import tmaze
-
-    paths = [str(Path(tmaze.__file__).resolve().parent)]
+    paths = [str(project_code())]
     nodes = model_cfg.get("nodes") or {}
     for node in nodes.values():
         target = str(node.get("_target_", "")) if isinstance(node, Mapping) else ""
