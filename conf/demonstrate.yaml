@@ -9,13 +9,14 @@ defaults:
   - evaluator: default
   - protocol: paper
   - model: esn
-  - tracking: sqlite
+  - tracking: default
   - limits: default
   - experiment: null
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow
+  - override hydra/help: tmaze
   - _self_
 
 stage: demonstrate
@@ -28,6 +29,10 @@ force: false               # recompute even if a finished run with the same conf
 # same second never share a folder. The stage's name comes from the primary config, never
 # from a value the user can override.
 hydra:
+  help:
+    header: |-
+      tmaze demonstrate: drive the scripted expert through the T-maze and record an imitation
+      dataset (demos/: demos.npz + checksummed manifest), its summary and two figures.
   run:
     dir: outputs/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S}_${oc.env:TMAZE_LAUNCH_ID}
   sweep:

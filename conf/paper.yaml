@@ -9,13 +9,14 @@ defaults:
   - evaluator: default
   - protocol: paper
   - model: esn
-  - tracking: sqlite
+  - tracking: default
   - limits: default
   - experiment: null
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow
+  - override hydra/help: tmaze
   - _self_
 
 stage: paper
@@ -28,6 +29,11 @@ force: false               # recompute even if a finished run with the same conf
 # same second never share a folder. The stage's name comes from the primary config, never
 # from a value the user can override.
 hydra:
+  help:
+    header: |-
+      tmaze paper: the paper's Tables I and II -- every (env, sensors, test noise) cell of
+      protocol.*, each protocol.reservoirs controllers x protocol.runs_per_reservoir runs, one
+      nested MLflow run per cell; prints both tables.
   run:
     dir: outputs/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S}_${oc.env:TMAZE_LAUNCH_ID}
   sweep:
