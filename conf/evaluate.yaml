@@ -8,13 +8,14 @@ defaults:
   - evaluator: default
   - protocol: paper
   - model: esn
-  - tracking: sqlite
+  - tracking: default
   - limits: default
   - experiment: null
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow
+  - override hydra/help: tmaze
   - _self_
 
 stage: evaluate
@@ -27,6 +28,11 @@ force: false               # recompute even if a finished run with the same conf
 # same second never share a folder. The stage's name comes from the primary config, never
 # from a value the user can override.
 hydra:
+  help:
+    header: |-
+      tmaze evaluate: one table cell (env x sensors x test noise): closed-loop test of a train
+      run's controllers (inputs.controllers, or the latest matching train run; else it trains
+      them), success per goal side with 95 % intervals.
   run:
     dir: outputs/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S}_${oc.env:TMAZE_LAUNCH_ID}
   sweep:

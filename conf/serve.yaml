@@ -32,7 +32,7 @@ hydra:
     subdir: ${hydra.job.num}
 inputs:
   demos: null              # unused by serve
-  controllers: null        # train run id, models:/… or runs:/… URI, or controllers/ folder; null = latest train run matching seed/env/robot/demonstrator/model/trainer
+  controllers: ???          # what to serve (required): train run id, runs:/<id>/controllers, models:/<model id | name/version | name@alias>, or a controllers/ folder
 
 serve:
   host: 127.0.0.1          # this machine only; 0.0.0.0 listens on every interface (set a token)

@@ -4,8 +4,8 @@
         [inputs.controllers=<train run id | controllers folder>]
     python -m pipelines.evaluate evaluator.engine=remote evaluator.endpoint=tcp://127.0.0.1:5757
 
-By default it tests the latest finished train run with the same seed, env, robot,
-demonstrator, model and trainer, or trains the ``protocol.reservoirs`` controllers itself
+By default it tests the latest finished train run of the experiment with the same seed, env,
+robot, demonstrator, model, trainer and protocol.reservoirs, or trains the controllers itself
 (logging them as MLflow models) if there is none. Its numbers equal the paper stage's cell.
 With ``evaluator.engine=remote`` the controllers are a running ``pipelines.serve``'s and
 only the simulator runs here, step by step over the socket; the tables are the same.
@@ -16,44 +16,57 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from tmaze.app import stage_main
-from tmaze.models.store import load_controllers
+from tmaze.app import progress_enabled, stage_main
 from tmaze.protocol import cell_metrics, train_controllers
 from tmaze.serve.client import connect, remote_tags
-from tmaze.stages import CONTROLLERS_DIR, check_controllers_fit, evaluate, upstream_product
+from tmaze.stages import (
+    CELL_OUTPUTS,
+    CONTROLLERS_DIR,
+    cell_name,
+    check_controllers_fit,
+    describe,
+    evaluate,
+    load_controllers_input,
+    training_means,
+)
 from tmaze.tracking import StageRun
 
 log = logging.getLogger(__name__)
 
 
-@stage_main("evaluate", objective="overall")
+@stage_main(
+    "evaluate",
+    objective="success_overall",
+    consumes={CONTROLLERS_DIR: load_controllers_input},
+    results=["tables.json", "tables.md"],
+)
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
+    progress = progress_enabled()
     remote = cfg.evaluator.engine == "remote"
     if remote:  # the controllers stay on the server; only the simulator runs here
         server = connect(cfg.evaluator.endpoint)
         controllers = server.controllers()
         check_controllers_fit(controllers, cfg, f"{server.endpoint} ({server.source})")
         run.set_tags(remote_tags(server))
-    elif (
-        found := upstream_product(cfg, cfg.inputs.controllers, "train", CONTROLLERS_DIR)
-    ) is not None:
-        controllers = load_controllers(found.path, found.expected_sha256)
-        check_controllers_fit(controllers, cfg, found.source)
-        run.set_tags({"tmaze.controllers": found.source})
     else:
+        controllers = run.inputs.get(CONTROLLERS_DIR)
+    if controllers is None:
         log.info("no matching train run: training the controllers here")
-        trained = train_controllers(cfg)
+        trained = train_controllers(cfg, progress=progress)
         controllers = [t.controller for t in trained]
-        for r, t in enumerate(trained):
-            run.log_metrics({f"train_{k}": v for k, v in t.metrics.items()}, step=r)
-            run.log_controller(t.controller, f"controller_{r}", t.demos.inputs[0])
-    cell, _ = evaluate(cfg, controllers, out)
+        run.log_controllers(cfg, trained)
+        run.log_metrics(training_means([t.metrics for t in trained]))
+    cell, _ = evaluate(cfg, controllers, out, progress=progress)
     if remote:
         server.close()
     run.log_metrics(cell_metrics(cell))
     run.log_table([cell], "tables/success.json")
-    for name in ("tables.json", "episodes.npz", "episode.png", "final_positions.png"):
+    for name in CELL_OUTPUTS:
         run.log_artifacts(out / name)
+    run.describe(
+        f"{describe('evaluate', cfg)} {cell_name(cell)}: success left {cell['left']:.0%}, "
+        f"right {cell['right']:.0%}."
+    )
     return cell["overall"]
 
 

@@ -1,6 +1,6 @@
 """Stage `serve`: trained controllers behind a TCP socket, stepped in real time by robots.
 
-    python -m pipelines.serve inputs.controllers=<train run id | models:/… | controllers folder> \
+    python -m pipelines.serve inputs.controllers=<train run id | models:/… | runs:/… | folder> \
         [serve.host=127.0.0.1] [serve.port=5757]
 
 Each client connection opens sessions (one per robot, reservoir state x = 0) and sends their
@@ -16,16 +16,28 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from tmaze.app import stage_main
-from tmaze.serve.stage import controllers_source, open_server, serve_until_signal, server_tags
+from tmaze.serve.stage import (
+    load_served_controllers,
+    open_server,
+    serve_until_signal,
+    server_tags,
+)
+from tmaze.stages import CONTROLLERS_DIR
 from tmaze.tracking import StageRun
 
 log = logging.getLogger(__name__)
 
 
-@stage_main("serve", objective="robot_steps")
+@stage_main(
+    "serve",
+    objective="robot_steps",
+    consumes={CONTROLLERS_DIR: load_served_controllers},
+    results=["serve_stats.json"],
+)
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
-    server = open_server(cfg, controllers_source(cfg))
+    server = open_server(cfg, run.inputs[CONTROLLERS_DIR])
     run.set_tags(server_tags(server))
+    run.describe(f"serve: {server.info.n_controllers} controllers on {server.endpoint}.")
 
     def report(metrics: dict[str, float]) -> None:
         run.log_metrics(metrics, step=int(metrics["uptime_s"]))
@@ -36,6 +48,10 @@ def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
     run.log_metrics(metrics, step=int(metrics["uptime_s"]))
     (out / "serve_stats.json").write_text(json.dumps(metrics, indent=2))
     run.log_artifacts(out / "serve_stats.json")
+    run.describe(
+        f"serve: {server.info.n_controllers} controllers on {server.endpoint}; "
+        f"{stats.sessions_opened} sessions, {stats.robot_steps} robot-steps."
+    )
     log.info("served %d sessions, %d robot-steps", stats.sessions_opened, stats.robot_steps)
     return metrics["robot_steps"]
 

@@ -25,7 +25,6 @@ from tests.conftest import compose_config
 from tmaze.config import ConfigError, EnvConfig, RobotConfig, ServeConfig, to_object, validate
 from tmaze.evaluate import evaluate_closed_loop
 from tmaze.models.controller import Controller
-from tmaze.products import ProductError
 from tmaze.serve import RemoteError, ServerGone, connect, wire
 from tmaze.serve.engine import ReferenceSessions
 from tmaze.serve.server import ControllerServer
@@ -504,7 +503,10 @@ def test_a_silent_server_times_out_and_a_missing_one_is_refused() -> None:
 
 
 def test_serve_config_composes_and_its_bad_values_name_the_key(monkeypatch) -> None:
-    cfg = compose_config("serve")
+    with pytest.raises(ConfigError, match=r"^inputs\.controllers: "):  # what to serve: required
+        validate(compose_config("serve"))
+    run_id = "inputs.controllers=" + "0" * 32
+    cfg = compose_config("serve", [run_id])
     validate(cfg)
     assert cfg.serve.host == "127.0.0.1" and cfg.force is True
     assert compose_config("evaluate").serve is None
@@ -518,10 +520,10 @@ def test_serve_config_composes_and_its_bad_values_name_the_key(monkeypatch) -> N
         ("evaluator.engine=remote evaluator.endpoint=nohost", "evaluator.endpoint"),
     ]:
         with pytest.raises(ConfigError) as err:
-            validate(compose_config("serve", override.split()))
+            validate(compose_config("serve", [run_id, *override.split()]))
         assert str(err.value).startswith(f"{key}: got ") and "allowed" in str(err.value)
     monkeypatch.setenv("TMAZE_SERVE_TOKEN", "x")
-    validate(compose_config("serve", ["serve.require_token=true"]))
+    validate(compose_config("serve", [run_id, "serve.require_token=true"]))
     remote = ["evaluator.engine=remote", "evaluator.endpoint=tcp://127.0.0.1:5757"]
     validate(compose_config("evaluate", remote))
     with pytest.raises(ConfigError, match="paper stage"):  # it trains its own controllers
@@ -531,39 +533,51 @@ def test_serve_config_composes_and_its_bad_values_name_the_key(monkeypatch) -> N
 # --- MLflow model URIs ------------------------------------------------------------------
 
 
-def test_a_runs_uri_resolves_to_its_verified_controllers(tmp_path, monkeypatch, controllers):
+def test_model_and_run_uris_resolve_to_verified_controllers(tmp_path, monkeypatch, sensors):
+    """``inputs.controllers`` of the serve stage as ``models:/`` (a logged controller:
+    arrays + YAML, no code run) and ``runs:/<id>/controllers``: downloaded, verified
+    against the recorded digest, stepping exactly like the controllers that were logged."""
+    import mlflow
+
     from tmaze import tracking
-    from tmaze.models.store import load_controllers, save_controllers
-    from tmaze.serve.stage import controllers_source
+    from tmaze.models.store import save_controllers
+    from tmaze.protocol import train_controllers
+    from tmaze.serve.stage import load_served_controllers
+    from tmaze.tracking.models import log_controllers
+    from tmaze.tracking.provenance import fetch
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv(tracking.PARENT_RUN_ENV, raising=False)
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    cfg = compose_config("serve", ["tracking=sqlite"])
-    tracking.configure(cfg.tracking)
-    import mlflow
-
-    sha = save_controllers(controllers, compose_config("train", SMALL).model, tmp_path / "c")
-    with mlflow.start_run() as run:
+    train_cfg = compose_config("train", [*SMALL, "tracking=sqlite", "protocol.reservoirs=2"])
+    store = tracking.configure(train_cfg.tracking)
+    trained = train_controllers(train_cfg, progress=False)
+    sha = save_controllers([t.controller for t in trained], train_cfg.model, tmp_path / "c")
+    with mlflow.start_run(experiment_id=store.experiment_id) as run:
         mlflow.log_artifacts(str(tmp_path / "c"), "controllers")
-        mlflow.log_artifacts(str(tmp_path / "c"), "copy")  # no digest recorded for this one
-        mlflow.set_tag("tmaze.sha256.controllers", sha)
-    uri = f"runs:/{run.info.run_id}/controllers"
-    found = controllers_source(
-        compose_config("serve", ["tracking=sqlite", f"inputs.controllers={uri}"])
-    )
-    assert found.expected_sha256 == sha and found.source == uri
-    loaded = load_controllers(found.path, found.expected_sha256)
-    assert [c.name for c in loaded] == [c.name for c in controllers]
-    with pytest.raises(ProductError, match="records no sha256"):
-        tracking.download_model_product(f"runs:/{run.info.run_id}/copy", "controllers")
+        mlflow.set_tags({"tmaze.sha256.controllers": sha, "tmaze.kind": "stage"})
+        mlflow.set_tag("tmaze.stage", "train")
+        logged = log_controllers(run.info.run_id, store.experiment_id, train_cfg, trained)
 
-    # a model that holds a pickle (what log_controller writes today) is refused, not loaded
-    model_uri = tracking.StageRun(run.info.run_id, _live=True).log_controller(
-        controllers[0], "controller_0", np.zeros((3, 14))
-    )
-    with pytest.raises(ProductError, match="no pickles are loaded"):
-        tracking.download_model_product(model_uri, "controllers")
+    def served(spec: str):
+        cfg = compose_config("serve", ["tracking=sqlite", f"inputs.controllers={spec}"])
+        validate(cfg)
+        (found,) = tracking.resolve_inputs(cfg, ["controllers"], store.experiment_id).values()
+        found = fetch(found, tmp_path / "fetched")
+        return load_served_controllers(found.path, found.expected_sha256, cfg, found.source)
+
+    one = served(logged[1].uri)
+    both = served(f"runs:/{run.info.run_id}/controllers")
+    assert len(one.controllers) == 1 and len(both.controllers) == 2
+    assert one.source == logged[1].uri and both.sha256 == sha
+    u = sensors[0, :15]
+    expected = reference_commands(trained[1].controller, u)
+    assert np.array_equal(reference_commands(one.controllers[0], u), expected)
+    assert np.array_equal(reference_commands(both.controllers[1], u), expected)
+    with pytest.raises(ConfigError, match=r"inputs\.controllers"):  # only serve takes models:/
+        validate(
+            compose_config("evaluate", ["tracking=sqlite", f"inputs.controllers={logged[0].uri}"])
+        )
 
 
 # --- the stages, as a user runs them ----------------------------------------------------

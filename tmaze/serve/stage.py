@@ -8,17 +8,18 @@ import os
 import signal
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 from omegaconf import DictConfig
 
 from tmaze.config import ServeConfig, to_object
+from tmaze.models.controller import Controller
 from tmaze.models.store import load_controllers
-from tmaze.products import ProductError, manifest_sha256
+from tmaze.products import manifest_sha256
 from tmaze.serve.engine import make_engine
 from tmaze.serve.server import ControllerServer
 from tmaze.serve.stats import ServerStats
-from tmaze.stages import CONTROLLERS_DIR, Upstream, upstream_product
 
 log = logging.getLogger(__name__)
 
@@ -26,48 +27,34 @@ LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1")
 ENDPOINT_FILE = "endpoint"
 """Written into the stage's output folder while it serves: the server's ``tcp://host:port``."""
 
-_URI_SCHEMES = ("models:/", "runs:/")
+
+@dataclass(frozen=True)
+class ServedControllers:
+    """The controllers a server holds, with where they came from and their manifest digest."""
+
+    controllers: list[Controller]
+    source: str
+    sha256: str
 
 
-def controllers_source(cfg: DictConfig) -> Upstream:
-    """Where ``inputs.controllers`` points: a train run id, a ``models:/`` or ``runs:/``
-    URI, a controllers folder, or (null) the latest train run matching the config.
-
-    Raises
-    ------
-    ProductError
-        Nothing to serve, or a URI without tracking.
-    """
-    spec = cfg.inputs.controllers
-    if spec is not None and str(spec).startswith(_URI_SCHEMES):
-        if not cfg.tracking.enabled:
-            raise ProductError(
-                f"inputs.controllers={spec}: an MLflow URI needs tracking on (tracking=sqlite)"
-            )
-        from tmaze import tracking
-
-        path, recorded = tracking.download_model_product(str(spec), CONTROLLERS_DIR)
-        return Upstream(path, recorded, str(spec))
-    found = upstream_product(cfg, spec, "train", CONTROLLERS_DIR)
-    if found is None:
-        raise ProductError(
-            "no controllers to serve: no finished train run matches this config's seed, env, "
-            "robot, demonstrator, model and trainer; pass inputs.controllers=<train run id | "
-            "models:/… URI | controllers folder>"
-        )
-    return found
+def load_served_controllers(
+    path: Path, expected_sha256: str | None, cfg: DictConfig, source: str
+) -> ServedControllers:
+    """The serve stage's input loader (``stage_main(consumes=...)``): checksums verified
+    against the digest MLflow recorded (or, for a local folder, its own manifest) and the
+    controllers rebuilt. Unlike a table cell's, they are not fitted to the config's robot
+    or ``protocol.reservoirs``: a server serves whatever it is given and says so in HELLO."""
+    controllers = load_controllers(path, expected_sha256)
+    return ServedControllers(controllers, source, manifest_sha256(path))
 
 
-def open_server(cfg: DictConfig, source: Upstream) -> ControllerServer:
-    """Load and verify the controllers of ``source``, build the ``serve.engine`` session
-    engine and bind the server's socket (``serve.host`` / ``serve.port``).
+def open_server(cfg: DictConfig, served: ServedControllers) -> ControllerServer:
+    """Build the ``serve.engine`` session engine over ``served`` and bind the server's
+    socket (``serve.host`` / ``serve.port``).
 
     The token is the value of the environment variable ``serve.token_env`` (none if unset).
     """
     settings = to_object(cfg.serve, ServeConfig)
-    if source.expected_sha256 is None:  # a local folder: no record to hold it against
-        log.warning("%s: no recorded sha256; checked against its own manifest only", source.source)
-    controllers = load_controllers(source.path, source.expected_sha256)
     token = os.environ.get(settings.token_env) or None
     if token is None and settings.host not in LOCAL_HOSTS:
         log.warning(
@@ -78,12 +65,13 @@ def open_server(cfg: DictConfig, source: Upstream) -> ControllerServer:
         )
     details = {
         "controllers": {
-            "source": source.source,
-            "sha256": manifest_sha256(source.path),
-            "names": [str(c.name) for c in controllers],
+            "source": served.source,
+            "sha256": served.sha256,
+            "names": [str(c.name) for c in served.controllers],
         }
     }
-    server = ControllerServer(make_engine(controllers, settings.engine), settings, token, details)
+    engine = make_engine(served.controllers, settings.engine)
+    server = ControllerServer(engine, settings, token, details)
     server.bind()
     return server
 
