@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
 from reservoirpy.nodes import Ridge
 
-from tests.test_models import N_IN, model_config
+from tests.test_models import N_IN, initialised, model_config
 from tmaze.models.batched import compile_batched
 from tmaze.models.graph import build_model
 from tmaze.rng import generator
-from tmaze.train import fit_controller
+from tmaze.train import fit_controller, fit_controllers
 
 SCALE = np.array([15.0, 17.0])
 WARMUP = 5
@@ -123,3 +125,43 @@ def test_bad_shapes_raise() -> None:
         fit_controller(model, x, y, x.shape[1], SCALE)
     with pytest.raises(ValueError, match="must match"):
         fit_controller(model, x, y[:, :-1], WARMUP, SCALE)
+
+
+def test_fitting_several_models_at_once_equals_fitting_each_alone() -> None:
+    x, y = demos()
+    inputs = [x, x[::-1], x * 0.5]
+    targets = [y, y[::-1], y]
+    models = [build_model(model_config("esn", units=20, ridge=RIDGE), seed=k) for k in range(3)]
+    together = fit_controllers(models, inputs, targets, WARMUP, SCALE)
+    for k, (controller, metrics) in enumerate(together):
+        alone = build_model(model_config("esn", units=20, ridge=RIDGE), seed=k)
+        _, m_alone = fit_controller(alone, inputs[k], targets[k], WARMUP, SCALE)
+        np.testing.assert_array_equal(
+            controller.model.named_nodes["readout"].Wout, alone.named_nodes["readout"].Wout
+        )
+        assert metrics == m_alone
+
+
+def test_reservoir_weights_do_not_depend_on_what_the_process_built_before() -> None:
+    """reservoirpy rescales W by ARPACK's spectral radius (eigs with a fixed start vector);
+    a weight drawn after others, or in a fresh process, is the same to the last bit, so
+    controllers can be trained in any order and in worker processes."""
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib, numpy as np\n"
+        "from tests.test_models import initialised, model_config\n"
+        "from tmaze.models.graph import build_model\n"
+        "m = initialised(build_model(model_config('esn', units=200), seed=3))\n"
+        "W = m.named_nodes['reservoir'].W\n"
+        "print(hashlib.sha256(W.data.tobytes() + W.indices.tobytes()).hexdigest())\n"
+    )
+    for k in (5, 4):  # other reservoirs first, in this process
+        initialised(build_model(model_config("esn", units=200), seed=k))
+    w = initialised(build_model(model_config("esn", units=200), seed=3)).named_nodes["reservoir"].W
+    here = hashlib.sha256(w.data.tobytes() + w.indices.tobytes()).hexdigest()
+    fresh = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    ).stdout.strip()
+    assert fresh == here
