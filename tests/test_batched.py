@@ -205,7 +205,9 @@ def test_collect_states_are_the_readout_inputs(layout: str) -> None:
 
 
 def test_collect_states_of_several_controllers_at_once_from_a_start_step() -> None:
-    models = [initialised(build_model(model_config("deep_esn", units=12), seed=k)) for k in range(3)]
+    models = [
+        initialised(build_model(model_config("deep_esn", units=12), seed=k)) for k in range(3)
+    ]
     controllers = [Controller(m, SCALE) for m in models]
     x = generator(8, "test", "u").random((3, 4, 10, N_IN))  # (controllers, episodes, T, I)
     feats = collect_states(controllers, x, start=3)
@@ -322,7 +324,7 @@ def test_the_probe_catches_an_engine_that_disagrees_with_model_step() -> None:
     index = next(o.index for o in engine.ops if o.kind == "reservoir")
     engine._stacked[index].bias[1] += 1e-12  # one controller's bias off by a rounding
     engine._selections.clear()
-    with pytest.raises(UnsupportedGraph, match="differs from Model.step"):
+    with pytest.raises(UnsupportedGraph, match=r"differs from Model\.step"):
         engine.verify(models)
     # the probe left the models as they were: still at x = 0
     np.testing.assert_array_equal(models[0].named_nodes["reservoir"].state["out"], 0)

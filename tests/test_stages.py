@@ -36,3 +36,31 @@ def test_a_sensor_count_without_its_own_file(n):
     cells = cells_for(["protocol.sensors=[5]", "protocol.envs=[A]", "protocol.noises=[0.01]"])
     assert [c[:3] for c in cells] == [("A", n, 0.01)]
     assert cells[0][3].robot.n_sensors == n
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [[], ["experiment=best", "env.horizon=30"], ["evaluator.sensor_noise=0.03", "env=B"]],
+)
+def test_each_cell_equals_composing_it_with_its_own_overrides(overrides):
+    """The cells are composed once per (env, sensors) and the noise set afterwards: the
+    result is exactly what Hydra composes from the cell's full override list."""
+    from hydra import compose
+    from omegaconf import OmegaConf
+
+    cfg = compose_config("paper", overrides)
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        configs = cell_configs(cfg, overrides)
+        kept = [o for o in overrides if o.split("=")[0] not in ("env", "evaluator.sensor_noise")]
+        for c in configs:
+            cell = [
+                *kept,
+                f"env={c.env.name}",
+                f"robot=sensors{c.robot.n_sensors}",
+                f"evaluator.sensor_noise={c.evaluator.sensor_noise}",
+            ]
+            full = compose(config_name="paper", overrides=cell)
+            assert OmegaConf.to_container(c, resolve=True) == OmegaConf.to_container(
+                full, resolve=True
+            )
+            assert OmegaConf.to_yaml(c) == OmegaConf.to_yaml(full)

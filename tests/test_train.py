@@ -165,3 +165,22 @@ def test_reservoir_weights_do_not_depend_on_what_the_process_built_before() -> N
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     ).stdout.strip()
     assert fresh == here
+
+
+def test_demonstrations_of_several_controllers_in_one_batch_equal_one_at_a_time() -> None:
+    from dataclasses import asdict
+
+    from tests.conftest import compose_config
+    from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object
+    from tmaze.demonstrator import collect_demonstration_sets, collect_demonstrations
+
+    cfg = compose_config("paper", ["demonstrator.n_demos=4", "robot=sensors3"])
+    env, robot = to_object(cfg.env, EnvConfig), to_object(cfg.robot, RobotConfig)
+    demo_cfg = to_object(cfg.demonstrator, DemonstratorConfig)
+    keys = [("train", "A", 3, r) for r in range(3)]
+    together = collect_demonstration_sets(env, robot, demo_cfg, 0, keys, progress=False)
+    for key, demos in zip(keys, together, strict=True):
+        alone = collect_demonstrations(env, robot, demo_cfg, 0, key=key, progress=False)
+        for name, value in asdict(alone).items():
+            np.testing.assert_array_equal(getattr(demos, name), value, err_msg=name)
+    assert not np.array_equal(together[0].inputs, together[1].inputs)

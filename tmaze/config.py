@@ -278,6 +278,7 @@ class ProtocolConfig:
     envs: list[str] = MISSING
     sensors: list[int] = MISSING
     noises: list[float] = MISSING
+    workers: int = 0  # [1] processes for the (env, sensors) pairs; 0 = one per core
 
     def validate(self, prefix: str = "protocol") -> None:
         _require(self.reservoirs >= 1, f"{prefix}.reservoirs", self.reservoirs, "an int >= 1")
@@ -291,6 +292,9 @@ class ProtocolConfig:
             _require(n >= 1, f"{prefix}.sensors[{i}]", n, "ints >= 1")
         for i, s in enumerate(self.noises):
             _require(s >= 0, f"{prefix}.noises[{i}]", s, "floats >= 0")
+        _require(
+            self.workers >= 0, f"{prefix}.workers", self.workers, "an int >= 0 (0: one per core)"
+        )
 
 
 @dataclass

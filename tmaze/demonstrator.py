@@ -11,6 +11,7 @@ demonstrations, DART — Laskey et al. 2017), so the dataset shows how to recove
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -175,13 +176,30 @@ def collect_demonstrations(
     -------
     Demonstrations
     """
-    n = cfg.n_demos
+    return collect_demonstration_sets(env, robot, cfg, seed, [key], progress)[0]
+
+
+def collect_demonstration_sets(
+    env: EnvConfig,
+    robot: RobotConfig,
+    cfg: DemonstratorConfig,
+    seed: int,
+    keys: Sequence[tuple],
+    progress: bool = True,
+) -> list[Demonstrations]:
+    """One dataset per stream key, all driven in one batch; dataset ``k`` equals
+    ``collect_demonstrations(..., key=keys[k])`` (every robot's episode depends on its own
+    streams only), at a fraction of the per-step overhead.
+    """
+    n_sets, per_set = len(keys), cfg.n_demos
+    n = n_sets * per_set
     sim = BatchSim(env, robot)
     expert = ScriptedExpert(sim.geometry, robot, cfg)
-    sides = balanced_sides(n)
-    obs = sim.reset(sides, [generator(seed, *key, "demo", i, "sim") for i in range(n)])
+    sides = np.tile(balanced_sides(per_set), n_sets)
+    demo_ids = [(key, i) for key in keys for i in range(per_set)]
+    obs = sim.reset(sides, [generator(seed, *key, "demo", i, "sim") for key, i in demo_ids])
     sigma = np.array([cfg.perturb_turn_deg, cfg.perturb_speed])
-    perturb_rngs = [generator(seed, *key, "demo", i, "perturb") for i in range(n)]
+    perturb_rngs = [generator(seed, *key, "demo", i, "perturb") for key, i in demo_ids]
     perturbation = sigma * np.stack([g.standard_normal((sim.n_steps, 2)) for g in perturb_rngs])
 
     T, w = sim.n_steps, env.warmup_steps
@@ -201,12 +219,16 @@ def collect_demonstrations(
             newly = sim.geometry.reached_goal(sim.poses[:, :2], sides) & ~at_goal
             steps_to_goal[newly] = t - w + 1
             at_goal |= newly
-    return Demonstrations(
-        inputs=inputs,
-        targets=targets,
-        poses=poses,
-        final_poses=sim.poses.copy(),
-        sign_side=sides,
-        steps_to_goal=steps_to_goal,
-        collisions=collisions,
-    )
+    final_poses = sim.poses.copy()
+    return [
+        Demonstrations(
+            inputs=inputs[part],
+            targets=targets[part],
+            poses=poses[part],
+            final_poses=final_poses[part],
+            sign_side=sides[part],
+            steps_to_goal=steps_to_goal[part],
+            collisions=collisions[part],
+        )
+        for part in (slice(k * per_set, (k + 1) * per_set) for k in range(n_sets))
+    ]

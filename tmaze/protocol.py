@@ -14,15 +14,16 @@ from dataclasses import dataclass
 
 import numpy as np
 from omegaconf import DictConfig
+from reservoirpy import Model
 from tqdm.auto import tqdm
 
 from tmaze.config import DemonstratorConfig, EnvConfig, EvaluatorConfig, RobotConfig, to_object
-from tmaze.demonstrator import Demonstrations, collect_demonstrations
+from tmaze.demonstrator import Demonstrations, collect_demonstration_sets
 from tmaze.evaluate import EpisodeResults, evaluate_closed_loop
 from tmaze.models.controller import Controller
 from tmaze.models.graph import build_model
 from tmaze.report import wilson_interval
-from tmaze.train import fit_controller
+from tmaze.train import fit_controllers
 
 # Published success rates (Tables I and II): (env, sensors, test noise) -> (left, right)
 PAPER_TABLES: dict[tuple[str, int, float], tuple[float, float]] = {
@@ -56,6 +57,65 @@ class TrainedController:
     metrics: dict[str, float]
 
 
+@dataclass(frozen=True)
+class _Pair:
+    """The typed configs one (env, sensors) pair's training reads."""
+
+    env: EnvConfig
+    robot: RobotConfig
+    demonstrator: DemonstratorConfig
+
+    @classmethod
+    def of(cls, cfg: DictConfig) -> _Pair:
+        return cls(
+            to_object(cfg.env, EnvConfig),
+            to_object(cfg.robot, RobotConfig),
+            to_object(cfg.demonstrator, DemonstratorConfig),
+        )
+
+
+def _controller_setups(
+    cfg: DictConfig,
+    pair: _Pair,
+    reservoirs: list[int],
+    given: dict[int, Demonstrations],
+    bar: tqdm | None = None,
+) -> list[tuple[Demonstrations, Model]]:
+    """Each controller's demonstrations (``given``, else fresh on its own stream key, all
+    driven in one batch) and its initialised, untrained model."""
+    keys = {r: training_key(pair.env, pair.robot, r) for r in reservoirs}
+    fresh = [r for r in reservoirs if r not in given]
+    drawn = []
+    if fresh:
+        drawn = collect_demonstration_sets(
+            pair.env, pair.robot, pair.demonstrator, cfg.seed, [keys[r] for r in fresh], False
+        )
+    demos = given | dict(zip(fresh, drawn, strict=True))
+    setups = []
+    for r in reservoirs:
+        model = build_model(cfg.model, cfg.seed, key=keys[r])
+        # draws the weights (the spectral radius is most of a controller's set-up)
+        model.initialize(demos[r].inputs[0], demos[r].targets[0])
+        setups.append((demos[r], model))
+        if bar is not None:
+            bar.update()
+    return setups
+
+
+def _fit(
+    cfg: DictConfig, pair: _Pair, setups: list[tuple[Demonstrations, Model]]
+) -> list[TrainedController]:
+    fitted = fit_controllers(
+        [m for _, m in setups],
+        [d.inputs for d, _ in setups],
+        [d.targets for d, _ in setups],
+        pair.env.warmup_steps,
+        output_scale(pair.robot),
+        batched=cfg.trainer.batched,
+    )
+    return [TrainedController(c, d, m) for (c, m), (d, _) in zip(fitted, setups, strict=True)]
+
+
 def train_one(
     cfg: DictConfig, reservoir: int, demos: Demonstrations | None = None
 ) -> TrainedController:
@@ -63,22 +123,9 @@ def train_one(
 
     ``demos`` defaults to a fresh dataset from the demonstrator on the same stream key.
     """
-    env = to_object(cfg.env, EnvConfig)
-    robot = to_object(cfg.robot, RobotConfig)
-    key = training_key(env, robot, reservoir)
-    if demos is None:
-        demo_cfg = to_object(cfg.demonstrator, DemonstratorConfig)
-        demos = collect_demonstrations(env, robot, demo_cfg, cfg.seed, key=key, progress=False)
-    model = build_model(cfg.model, cfg.seed, key=key)
-    controller, metrics = fit_controller(
-        model,
-        demos.inputs,
-        demos.targets,
-        env.warmup_steps,
-        output_scale(robot),
-        batched=cfg.trainer.batched,
-    )
-    return TrainedController(controller, demos, metrics)
+    pair = _Pair.of(cfg)
+    given = {} if demos is None else {reservoir: demos}
+    return _fit(cfg, pair, _controller_setups(cfg, pair, [reservoir], given))[0]
 
 
 def train_controllers(
@@ -86,13 +133,17 @@ def train_controllers(
 ) -> list[TrainedController]:
     """The ``protocol.reservoirs`` controllers of one (env, sensors) pair.
 
+    Controller ``r`` is what :func:`train_one` gives for ``r`` (its own streams, so it does
+    not depend on the others); their readouts are fitted in one batched pass.
     ``first_demos`` (e.g. a demonstrate run's dataset, which uses reservoir 0's stream key)
     trains controller 0; the others collect their own on their own streams.
     """
+    pair = _Pair.of(cfg)
     n = cfg.protocol.reservoirs
+    given = {} if first_demos is None else {0: first_demos}
     desc = f"train env {cfg.env.name}, {cfg.robot.n_sensors} sensors"
-    bar = tqdm(range(n), desc=desc, disable=not progress, leave=False)
-    return [train_one(cfg, r, first_demos if r == 0 else None) for r in bar]
+    with tqdm(total=n, desc=desc, disable=not progress, leave=False) as bar:
+        return _fit(cfg, pair, _controller_setups(cfg, pair, list(range(n)), given, bar))
 
 
 def evaluate_controllers(

@@ -1,7 +1,9 @@
 """Tables and figures: the paper's Tables I–II and Figs. 4–7, for datasets and test results.
 
 Figures use matplotlib's object API (``matplotlib.figure.Figure``), so no display or pyplot
-state is involved and every function writes one PNG.
+state is involved and every function writes one PNG. matplotlib is imported by the first
+figure, not with this module (it costs ~0.5 s and the tables need none of it), and layouts
+are fixed margins rather than constrained layout (which lays out every axis twice).
 """
 
 from __future__ import annotations
@@ -11,9 +13,19 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from tmaze.sim.geometry import LEFT, MazeGeometry
+
+
+def _figure(width: float, height: float, **margins: float):
+    """A fresh ``matplotlib.figure.Figure`` of ``width`` x ``height`` inches; ``margins``
+    (left, right, bottom, top, wspace, hspace) as fractions, like ``subplots_adjust``."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height))
+    fig.subplots_adjust(**margins)
+    return fig
+
 
 SIDE_COLOURS = ("tab:orange", "tab:green")  # left goal, right goal
 SIDE_MARKERS = ("*", "o")  # the paper's Figs. 6-7: asterisk left goal, circle right goal
@@ -71,7 +83,7 @@ def plot_trajectories(
         Positions [d.u.] of each episode.
     sign_side : ndarray of int, shape (N,)
     """
-    fig = Figure(figsize=(7, 5.5), layout="constrained")
+    fig = _figure(7, 5.5, left=0.11, right=0.97, bottom=0.1, top=0.93)
     ax = fig.add_subplot()
     draw_maze(ax, geometry)
     for traj, side in zip(trajectories, sign_side, strict=True):
@@ -114,7 +126,7 @@ def plot_episode(
         Named driving steps (e.g. ``{"cue lost": 9, "turn starts": 14}``) circled on the path
         and drawn as vertical lines on the traces (the paper's Fig. 5).
     """
-    fig = Figure(figsize=(15, 6.5), layout="constrained")
+    fig = _figure(15, 6.5, left=0.05, right=0.99, bottom=0.08, top=0.95, wspace=0.3, hspace=0.15)
     rows = 2 * n_sensors  # even, so the two actuator panels split the height
     grid = fig.add_gridspec(rows, 4, width_ratios=[1.4, 0.8, 0.8, 1])
     ax = fig.add_subplot(grid[:, 0])
@@ -177,7 +189,7 @@ def plot_final_positions(
     final_xy : ndarray, shape (N, 2)  [d.u.]
     sign_side : ndarray of int, shape (N,)
     """
-    fig = Figure(figsize=(7, 5.5), layout="constrained")
+    fig = _figure(7, 5.5, left=0.11, right=0.97, bottom=0.1, top=0.93)
     ax = fig.add_subplot()
     draw_maze(ax, geometry)
     for side, label in ((LEFT, "left goal"), (1 - LEFT, "right goal")):

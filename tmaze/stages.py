@@ -6,6 +6,7 @@ them directly. Each writes its outputs into ``out`` and returns the metrics it m
 
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -15,12 +16,13 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from tmaze.app import CONF_DIR
+from tmaze.app import CONF_DIR, compose_config
 from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object, validate
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
 from tmaze.models.store import save_controllers
+from tmaze.parallel import available_workers, run_unordered
 from tmaze.products import ProductError, read_manifest, write_manifest
 from tmaze.protocol import (
     TrainedController,
@@ -214,9 +216,13 @@ def evaluate(
 
 
 def save_episodes(results: EpisodeResults, path: Path) -> Path:
-    """Write every array of ``results`` (plus the derived cue/turn steps) to ``.npz``."""
+    """Write every array of ``results`` (plus the derived cue/turn steps) to ``.npz``.
+
+    Uncompressed: deflate saves ~14 % of a cell's 2.7 MB (float poses and readings) at
+    ~35x the time (0.1 s a cell).
+    """
     arrays = {k: v for k, v in vars(results).items() if isinstance(v, np.ndarray)}
-    np.savez_compressed(
+    np.savez(
         path,
         **arrays,
         warmup=np.array(results.warmup),
@@ -274,17 +280,42 @@ def plot_episode_of(
     )
 
 
-def cell_configs(cfg: DictConfig, overrides: list[str]) -> list[DictConfig]:
-    """One composed config per (env, sensors, noise) cell.
+@dataclass(frozen=True)
+class PairPlan:
+    """One (env, sensors) pair of a protocol run: what to compose and which noise cells.
+
+    Attributes
+    ----------
+    env : str
+    sensors : int
+    stage : str
+        The primary config (``paper``).
+    overrides : tuple of str
+        The user's overrides that apply to every cell, plus this pair's env and robot.
+    noises : tuple of float
+        The test sensor noise of each of its cells.
+    """
+
+    env: str
+    sensors: int
+    stage: str
+    overrides: tuple[str, ...]
+    noises: tuple[float, ...]
+
+    def cells(self) -> list[tuple[str, int, float]]:
+        """(env, sensors, noise) of each cell."""
+        return [(self.env, self.sensors, n) for n in self.noises]
+
+
+def protocol_plan(cfg: DictConfig, overrides: list[str]) -> list[PairPlan]:
+    """The (env, sensors) pairs and noise cells a protocol run covers (nothing composed).
 
     The cells are ``protocol.envs × protocol.sensors × protocol.noises``, except that an
     explicit ``env=…``, ``robot=…`` / ``robot.n_sensors=…`` or ``evaluator.sensor_noise=…``
     override pins that axis to the chosen value — so ``-m env=A,B robot=sensors3,sensors7``
     sweeps run one cell per job. Each cell is the stage's primary config composed with the
     user's other overrides (a model, demonstrator or ``env.*`` change applies to every cell).
-    Needs an initialised Hydra (inside a stage, or a test's ``initialize_config_dir``).
     """
-    from hydra import compose
 
     def key(override: str) -> str:
         return override.lstrip("+~").split("=")[0]
@@ -297,36 +328,117 @@ def cell_configs(cfg: DictConfig, overrides: list[str]) -> list[DictConfig]:
     noises = [cfg.evaluator.sensor_noise] if pinned_noise else list(cfg.protocol.noises)
     cell_axes = {"env", "robot", "evaluator.sensor_noise"}
     kept = [o for o in overrides if key(o) not in cell_axes and not key(o).startswith("hydra")]
-    configs = []
+    plans = []
     for env_name in envs:
         for n in sensors:
             robot = [f"robot=sensors{n}"]
             if not (CONF_DIR / "robot" / f"sensors{n}.yaml").exists():
                 robot = ["robot=sensors7", f"robot.n_sensors={n}"]
-            for noise in noises:
-                cell = [*kept, f"env={env_name}", *robot, f"evaluator.sensor_noise={noise}"]
-                composed = compose(config_name=str(cfg.stage), overrides=cell)
-                validate(composed)
-                configs.append(composed)
+            plans.append(
+                PairPlan(
+                    str(env_name),
+                    int(n),
+                    str(cfg.stage),
+                    (*kept, f"env={env_name}", *robot),
+                    tuple(float(s) for s in noises),
+                )
+            )
+    return plans
+
+
+def compose_pair(plan: PairPlan) -> list[DictConfig]:
+    """The validated config of each of a pair's cells.
+
+    Composed once: the noise cells differ in one value only, set as a command-line override
+    sets it (over any config file), so each equals composing its own full override list.
+    """
+    pair = compose_config(plan.stage, plan.overrides)
+    configs = []
+    for noise in plan.noises:
+        composed = copy.deepcopy(pair)
+        composed.evaluator.sensor_noise = noise
+        validate(composed)
+        configs.append(composed)
     return configs
 
 
-def write_paper_outputs(
-    cells: list[dict],
-    results: dict[str, EpisodeResults],
-    demos: dict[str, Demonstrations],
-    cfgs: dict[str, DictConfig],
-    out: Path,
-) -> list[Path]:
-    """``tables.json``, ``tables.md`` and the paper's Figs. 4–7 for a finished protocol.
+def cell_configs(cfg: DictConfig, overrides: list[str]) -> list[DictConfig]:
+    """One composed config per (env, sensors, noise) cell of :func:`protocol_plan`, in its
+    order (pair by pair, noise by noise)."""
+    return [c for plan in protocol_plan(cfg, overrides) for c in compose_pair(plan)]
+
+
+FIGURES = {
+    "A": ("fig4_episode_A.png", "fig6_final_positions_A.png"),
+    "B": ("fig5_time_gap_B.png", "fig7_final_positions_B.png"),
+}
+"""The paper's Figs. 4-7: an episode and the final positions of every run, per env."""
+
+
+def figure_cells(cells: list[tuple[str, int, float]]) -> dict[tuple[str, int, float], str]:
+    """Which cell each env's figures show: the paper's (7 sensors at the lowest noise),
+    else the richest cell of that env.
 
     Parameters
     ----------
-    cells : list of dict
-        :func:`tmaze.protocol.cell_summary` of every cell.
-    results, demos, cfgs : dict keyed by :func:`cell_name`
-        Episodes, the first controller's demonstrations and the composed config of each cell.
+    cells : list of (env, sensors, noise)
+
+    Returns
+    -------
+    dict
+        (env, sensors, noise) of the chosen cell -> its env (a key of :data:`FIGURES`).
     """
+    chosen = {}
+    for env in FIGURES:
+        mine = [c for c in cells if c[0] == env]
+        if mine:
+            chosen[max(mine, key=lambda c: (c[1] == 7, -c[2], c[1]))] = env
+    return chosen
+
+
+def write_cell_outputs(
+    cell: dict,
+    results: EpisodeResults,
+    demos: Demonstrations,
+    cfg: DictConfig,
+    out: Path,
+    figures_of: str | None = None,
+) -> list[Path]:
+    """A finished cell's ``episodes_<cell>.npz`` and, if it is the one ``figures_of`` an
+    env shows (:func:`figure_cells`), that env's paper figures.
+
+    ``demos`` are the first controller's demonstrations (the dashed reference of Fig. 4).
+    """
+    name = cell_name(cell)
+    written = [save_episodes(results, out / f"episodes_{name.replace(' ', '_')}.npz")]
+    if figures_of is None:
+        return written
+    episode_png, final_png = FIGURES[figures_of]
+    geometry = MazeGeometry.from_config(to_object(cfg.env, EnvConfig))
+    robot = to_object(cfg.robot, RobotConfig)
+    ok = np.flatnonzero(results.success & (results.sign_side == 0))
+    j = int(ok[0]) if ok.size else 0
+    gap = results.turn_start[j] - results.cue_lost[j]
+    title = f"{name}: run {j}" + (f", time gap {gap:.0f} steps" if np.isfinite(gap) else "")
+    written.append(
+        plot_episode_of(
+            geometry, robot, results, j, out / episode_png, title, demos, figures_of == "B"
+        )
+    )
+    written.append(
+        plot_final_positions(
+            geometry,
+            results.trajectory[:, -1, :2],
+            results.sign_side,
+            out / final_png,
+            f"{name}: final positions of {len(results.outcome)} runs (* left goal, o right goal)",
+        )
+    )
+    return written
+
+
+def write_tables(cells: list[dict], out: Path) -> list[Path]:
+    """``tables.json`` (every cell summary) and ``tables.md`` (the paper's Tables I-II)."""
     out.mkdir(parents=True, exist_ok=True)
     written = [out / "tables.json", out / "tables.md"]
     written[0].write_text(json.dumps({"cells": cells}, indent=2))
@@ -334,44 +446,6 @@ def write_paper_outputs(
     numbers = {0.01: "I", 0.05: "II"}
     md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
     written[1].write_text("\n\n".join(md) + "\n")
-    for name, res in results.items():
-        save_episodes(res, out / f"episodes_{name.replace(' ', '_')}.npz")
-
-    def pick(env: str) -> str | None:
-        # the paper's figures show 7 sensors at 1 % noise; fall back to the richest cell
-        mine = [c for c in cells if c["env"] == env]
-        if not mine:
-            return None
-        best = max(mine, key=lambda c: (c["sensors"] == 7, -c["noise"], c["sensors"]))
-        return cell_name(best)
-
-    figure_of = {"A": ("fig4_episode_A.png", "fig6_final_positions_A.png")}
-    figure_of["B"] = ("fig5_time_gap_B.png", "fig7_final_positions_B.png")
-    for env, (episode_png, final_png) in figure_of.items():
-        name = pick(env)
-        if name is None:
-            continue
-        res, c = results[name], cfgs[name]
-        geometry = MazeGeometry.from_config(to_object(c.env, EnvConfig))
-        robot = to_object(c.robot, RobotConfig)
-        ok = np.flatnonzero(res.success & (res.sign_side == 0))
-        j = int(ok[0]) if ok.size else 0
-        gap = res.turn_start[j] - res.cue_lost[j]
-        title = f"{name}: run {j}" + (f", time gap {gap:.0f} steps" if np.isfinite(gap) else "")
-        written.append(
-            plot_episode_of(
-                geometry, robot, res, j, out / episode_png, title, demos.get(name), env == "B"
-            )
-        )
-        written.append(
-            plot_final_positions(
-                geometry,
-                res.trajectory[:, -1, :2],
-                res.sign_side,
-                out / final_png,
-                f"{name}: final positions of {len(res.outcome)} runs (* left goal, o right goal)",
-            )
-        )
     return written
 
 
@@ -444,6 +518,32 @@ def upstream_product(
     return Upstream(tracking.download_artifact(run_id, product), expected, run_id)
 
 
+@dataclass
+class PairOutcome:
+    """What one (env, sensors) pair of the protocol gives back: its controllers and the
+    summary of each of its cells (every cell's outputs are already written)."""
+
+    trained: list[TrainedController]
+    cells: list[dict]
+
+
+def run_pair(plan: PairPlan, out: Path, figures: dict[float, str]) -> PairOutcome:
+    """Compose one (env, sensors) pair's cells, train its controllers once and test them in
+    each cell; write each cell's episodes, and the figures of the cells in ``figures``
+    (noise -> the env of :data:`FIGURES` they show)."""
+    cfgs = compose_pair(plan)
+    trained = train_controllers(cfgs[0], progress=False)
+    controllers = [t.controller for t in trained]
+    cells = []
+    for cell_cfg in cfgs:
+        res = evaluate_controllers(cell_cfg, controllers, progress=False)
+        noise = cell_cfg.evaluator.sensor_noise
+        cell = cell_summary(str(cell_cfg.env.name), int(cell_cfg.robot.n_sensors), noise, res)
+        write_cell_outputs(cell, res, trained[0].demos, cell_cfg, out, figures.get(noise))
+        cells.append(cell)
+    return PairOutcome(trained, cells)
+
+
 def run_protocol(
     cfg: DictConfig,
     overrides: list[str],
@@ -453,35 +553,48 @@ def run_protocol(
 ) -> list[dict]:
     """The ``paper`` stage: every cell of ``cfg.protocol``, then tables and figures.
 
+    The (env, sensors) pairs run in ``protocol.workers`` processes (0: one per core); each
+    composes its cells, trains its controllers once and tests them at every noise level.
+    Results do not depend on the number of workers.
+
     Parameters
     ----------
     overrides : list of str
-        The user's Hydra overrides, applied to every cell (see :func:`cell_configs`).
+        The user's Hydra overrides, applied to every cell (see :func:`protocol_plan`).
     on_cell : callable, optional
-        Called after each cell with its summary, its controllers and whether they were
-        trained for this cell (False when an earlier noise level trained them).
+        Called in this process for each cell, in the order of :func:`cell_configs`, with its
+        summary, its controllers and whether they were trained for this cell (False for
+        the pair's later noise levels, which test the same controllers).
 
     Returns
     -------
     list of dict
         :func:`tmaze.protocol.cell_summary` of every cell.
     """
-    trained: dict[tuple, list[TrainedController]] = {}
-    cells, results, demos, cfgs = [], {}, {}, {}
-    for cell_cfg in tqdm(cell_configs(cfg, overrides), desc="cells", disable=not progress):
-        pair = (str(cell_cfg.env.name), int(cell_cfg.robot.n_sensors))
-        fresh = pair not in trained
-        if fresh:  # both noise levels test the same controllers
-            trained[pair] = train_controllers(cell_cfg, progress=progress)
-        controllers = [t.controller for t in trained[pair]]
-        res = evaluate_controllers(cell_cfg, controllers, progress=progress)
-        cell = cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res)
-        if on_cell is not None:
-            on_cell(cell, trained[pair], fresh)
-        name = cell_name(cell)
-        cells.append(cell)
-        results[name], demos[name], cfgs[name] = res, trained[pair][0].demos, cell_cfg
-    write_paper_outputs(cells, results, demos, cfgs, out)
+    plans = protocol_plan(cfg, overrides)
+    shown = figure_cells([c for p in plans for c in p.cells()])
+    out.mkdir(parents=True, exist_ok=True)
+    # the 7-sensor pairs cast more rays and draw the figures: start them first
+    order = sorted(range(len(plans)), key=lambda i: -plans[i].sensors)
+    tasks = [
+        (plans[i], out, {c[2]: shown[c] for c in plans[i].cells() if c in shown}) for i in order
+    ]
+    workers = available_workers(int(cfg.protocol.workers), len(tasks))
+    done: dict[int, PairOutcome] = {}
+    cells: list[dict] = []
+    next_pair = 0  # on_cell sees the pairs in plan order
+    with tqdm(total=sum(len(p.noises) for p in plans), desc="cells", disable=not progress) as bar:
+        for t, outcome in run_unordered(run_pair, tasks, workers):
+            done[order[t]] = outcome
+            bar.update(len(outcome.cells))
+            while next_pair in done:
+                finished = done.pop(next_pair)
+                for j, cell in enumerate(finished.cells):
+                    if on_cell is not None:
+                        on_cell(cell, finished.trained, j == 0)
+                    cells.append(cell)
+                next_pair += 1
+    write_tables(cells, out)
     return cells
 
 

@@ -9,7 +9,7 @@ import numpy as np
 from reservoirpy import Model
 from reservoirpy.nodes import Ridge
 
-from tmaze.models.batched import UnsupportedGraph, collect_states
+from tmaze.models.batched import Engine, UnsupportedGraph, collect_states
 from tmaze.models.controller import Controller
 
 logger = logging.getLogger(__name__)
@@ -113,34 +113,85 @@ def fit_controllers(
         if not model.initialized:  # draws the reservoir weights (spectral radius)
             model.initialize(u[0], ys[-1][0])
 
-    feats = None
-    if batched:
-        try:
-            for c, r in zip(controllers, readouts, strict=True):
-                if type(r) is not Ridge:
-                    raise UnsupportedGraph(str(c.name), str(r.name), f"readout {type(r).__name__}")
-            feats = collect_states(controllers, np.stack([u for u, _ in data]), start=warmup)
-        except UnsupportedGraph as err:
-            logger.warning("%s", err)
-
-    results = []
-    for i, (controller, readout, y) in enumerate(zip(controllers, readouts, ys, strict=True)):
-        y_fit = y[:, warmup:].reshape(-1, y.shape[2])
-        # reservoirpy's fit drops timesteps whose target has a NaN; do the same on both paths
-        keep = ~np.isnan(y_fit).any(axis=1)
-        model = controller.model
-        if feats is not None:
-            x_fit = feats[i].reshape(-1, feats.shape[3])[keep]
-            # one series: the sums run over the concatenated samples in episode order
-            readout.fit(x_fit, y_fit[keep])
-            pred = x_fit @ readout.Wout + readout.bias
-        else:
-            model.reset()
-            model.fit(list(data[i][0]), list(y), warmup=warmup)
-            pred = np.concatenate([controller.run(u)[warmup:] / scale for u in data[i][0]])[keep]
-        model.reset()  # leave x = 0 (fit leaves the last episode's state) for the first step
-        results.append((controller, _metrics(pred, y_fit[keep], len(y_fit))))
+    width = _feature_width(controllers, readouts) if batched else None
+    results: list[tuple[Controller, dict[str, float]] | None] = [None] * len(models)
+    chunks = _batches(data, warmup, width) if width else [[i] for i in range(len(models))]
+    for chunk in chunks:
+        feats = None
+        if width:
+            x = np.stack([data[i][0] for i in chunk])
+            feats = collect_states([controllers[i] for i in chunk], x, start=warmup)
+        for j, i in enumerate(chunk):
+            results[i] = _fit_readout(
+                controllers[i],
+                readouts[i],
+                data[i][0],
+                ys[i],
+                warmup,
+                None if feats is None else feats[j],
+            )
     return results
+
+
+#: [bytes] readout features held at once by the batched path (episodes x steps x features
+#: of several models)
+FEATURE_BUDGET = 64 * 2**20
+
+
+def _feature_width(controllers: list[Controller], readouts: list) -> int | None:
+    """The readouts' input size if the batched engine can collect their features, else
+    None (after one log line)."""
+    for c, r in zip(controllers, readouts, strict=True):
+        if type(r) is not Ridge:
+            logger.warning(
+                "%s", UnsupportedGraph(str(c.name), str(r.name), f"readout {type(r).__name__}")
+            )
+            return None
+    first = controllers[0]
+    try:  # compiling the graph checks it; the weights are copied again for each batch
+        return Engine([first.model], [str(first.name)], with_readout=False).out_op.input_dim
+    except UnsupportedGraph as err:
+        logger.warning("%s", err)
+        return None
+
+
+def _batches(data: list[tuple[np.ndarray, np.ndarray]], warmup: int, width: int) -> list[list[int]]:
+    """Models whose inputs have one shape, in groups whose features fit the budget."""
+    out: list[list[int]] = []
+    by_shape: dict[tuple, list[int]] = {}
+    for i, (u, _) in enumerate(data):
+        by_shape.setdefault(u.shape, []).append(i)
+    for (n, t, _), idx in by_shape.items():
+        size = max(1, FEATURE_BUDGET // (n * (t - warmup) * width * 8))
+        out += [idx[k : k + size] for k in range(0, len(idx), size)]
+    return out
+
+
+def _fit_readout(
+    controller: Controller,
+    readout: Ridge,
+    inputs: np.ndarray,
+    y: np.ndarray,
+    warmup: int,
+    feats: np.ndarray | None,
+) -> tuple[Controller, dict[str, float]]:
+    """Fit one readout on batched features (N, T - warmup, F), or by ``Model.fit``."""
+    y_fit = y[:, warmup:].reshape(-1, y.shape[2])
+    # reservoirpy's fit drops timesteps whose target has a NaN; do the same on both paths
+    keep = ~np.isnan(y_fit).any(axis=1)
+    model = controller.model
+    if feats is not None:
+        x_fit = feats.reshape(-1, feats.shape[2])[keep]
+        # one series: the sums run over the concatenated samples in episode order
+        readout.fit(x_fit, y_fit[keep])
+        pred = x_fit @ readout.Wout + readout.bias
+    else:
+        model.reset()
+        model.fit(list(inputs), list(y), warmup=warmup)
+        scale = controller.output_scale
+        pred = np.concatenate([controller.run(u)[warmup:] / scale for u in inputs])[keep]
+    model.reset()  # leave x = 0 (fit leaves the last episode's state) for the first step
+    return controller, _metrics(pred, y_fit[keep], len(y_fit))
 
 
 def fit_controller(

@@ -4,3 +4,4 @@ runs_per_reservoir: 30
 envs: [A, B]
 sensors: [3, 7]
 noises: [0.01, 0.05]
+workers: 0               # processes running the (env, sensors) pairs side by side; 0 = one per core (results do not depend on it)

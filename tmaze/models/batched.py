@@ -488,9 +488,7 @@ class DenseRows(Layout):
         def take(v: np.ndarray | None) -> np.ndarray | None:
             return None if v is None else v[groups]
 
-        return ReservoirWeights(
-            take(w.recurrent), None, take(w.bias), take(w.leak), take(w.keep)
-        )
+        return ReservoirWeights(take(w.recurrent), None, take(w.bias), take(w.leak), take(w.keep))
 
     def reservoir(
         self, op: Op, w: ReservoirWeights, prev: np.ndarray, inputs: list[np.ndarray]

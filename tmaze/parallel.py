@@ -1,0 +1,75 @@
+"""Run independent pieces of a stage in worker processes (the machine's cores).
+
+The paper protocol's (env, sensors) pairs share nothing but the composed config, so they can
+run side by side. Results do not depend on the number of workers: every random stream is
+keyed by what it is for (:mod:`tmaze.rng`), each worker keeps BLAS at one thread like the
+stages do, and reservoirpy draws the same weights in any process (its spectral radius comes
+from ARPACK with a fixed start vector).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, TypeVar
+
+R = TypeVar("R")
+
+
+def available_workers(requested: int, tasks: int) -> int:
+    """Worker processes to use: ``requested`` (0 = one per core), at most one per task."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    wanted = requested if requested > 0 else (cores or 1)
+    return max(1, min(wanted, tasks))
+
+
+def _init_worker() -> None:
+    # Ctrl-C and SIGTERM are the parent's to handle (it ends the MLflow run and terminates
+    # the pool); a handler inherited through fork must not act in a worker.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
+def _call(job: tuple[int, Callable[..., Any], tuple]) -> tuple[int, Any]:
+    index, fn, args = job
+    return index, fn(*args)
+
+
+def run_unordered(
+    fn: Callable[..., R], tasks: Sequence[tuple], workers: int
+) -> Iterator[tuple[int, R]]:
+    """Yield ``(i, fn(*tasks[i]))`` for every task, as each finishes.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level function (it is sent to the workers by reference).
+    tasks : sequence of tuple
+        Arguments of each call, in the order they should start (longest first balances
+        the workers best).
+    workers : int
+        Processes; 1 runs every task here, in order.
+
+    Raises
+    ------
+    Exception
+        The first exception of any task, after the other workers are stopped.
+    """
+    if workers <= 1 or len(tasks) <= 1:
+        for i, args in enumerate(tasks):
+            yield i, fn(*args)
+        return
+    # fork: the workers start with this process's imports and configs, in milliseconds
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    pool = multiprocessing.get_context(method).Pool(workers, initializer=_init_worker)
+    try:
+        yield from pool.imap_unordered(_call, [(i, fn, a) for i, a in enumerate(tasks)])
+        pool.close()
+    finally:
+        pool.terminate()
+        pool.join()
