@@ -1,22 +1,27 @@
-"""Closed-loop throughput: the reference path against the batched engine (issue 5).
+"""Closed-loop throughput and the time to tables (issues 5 and 10).
 
-    python -m benchmarks.closed_loop            # full run, ~2-4 minutes on 2 cores
-    python -m benchmarks.closed_loop --quick    # smoke run, seconds
+    python -m benchmarks.closed_loop            # full run, ~5-8 minutes on 2 cores
+    python -m benchmarks.closed_loop --quick    # smoke run, about a minute
+    python -m benchmarks.closed_loop --baseline ../other-checkout   # compare with that tree
 
-In one process and on the same seeds it
+It
 
 1. trains one paper cell's controllers once (10 reservoirs x 500 units, env A, 7 sensors, the
    composed default ``paper`` config) and runs its 300 test episodes through the reference
    path (per-episode reservoirpy ``Model.step``) and the batched engine (float64, then
    float32); prints robot-steps per second, their ratio, and whether outcomes and commands
    agree;
-2. times the full paper protocol (8 cells x 10 reservoirs: training plus 300 test episodes
-   each, both tables) by calling what ``pipelines/paper.py`` calls, with tracking off;
+2. runs ``python -m pipelines.paper`` as a user does -- whole processes, tracking off and on
+   (SQLite) -- for this tree and for commit 1510f7c (a temporary ``git worktree``, or
+   ``--baseline``) side by side, interleaved, median of 3; checks that both give the same
+   ``tables.json`` byte for byte; and reports where this tree's seconds go
+   (:mod:`benchmarks.phases`: imports, composition, training, closed loop, figures,
+   logging);
 3. measures batched throughput against batch size (robots) and reservoir size (units).
 
 Everything goes to ``benchmarks/results.json`` (with the machine: CPU count, numpy, BLAS) and
 ``benchmarks/scaling.png``. BLAS runs on one thread, as the stages do: the work is spread
-over robots, not over BLAS threads.
+over robots (and the paper stage's pairs over worker processes), not over BLAS threads.
 """
 
 from __future__ import annotations
@@ -27,9 +32,13 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"  # before numpy is imported anywhere
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -169,45 +178,116 @@ def bench_cell(compose, repeats: int, quick: bool) -> dict:
     return out, controllers, cfg
 
 
-def bench_protocol(overrides: list[str]) -> dict:
-    """Section 2: the full paper protocol, what ``pipelines/paper.py`` computes, timed."""
-    from hydra import compose
+BASELINE_COMMIT = "1510f7c"
+"""The commit whole-process times are compared with (issue 10's starting point)."""
 
-    from tmaze.protocol import cell_summary, evaluate_controllers, train_controllers
-    from tmaze.stages import cell_configs
 
+def _tracked(store: Path) -> list[str]:
+    return [
+        "force=true",
+        f"tracking.uri=sqlite:///{store}/mlflow.db",
+        f"tracking.artifact_root={store}/artifacts",
+    ]
+
+
+def _paper_run(tree: Path, overrides: list[str], run_dir: Path) -> float:
+    """Wall seconds of ``python -m pipelines.paper`` in ``tree`` (its own code and conf)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(tree))
+    cmd = [sys.executable, "-m", "pipelines.paper", *overrides, f"hydra.run.dir={run_dir}"]
     t0 = time.perf_counter()
-    cfg = compose(config_name="paper", overrides=overrides)
-    cfgs = cell_configs(cfg, overrides)
-    compose_s = time.perf_counter() - t0
-    trained, cells, train_s, eval_s, steps = {}, [], 0.0, 0.0, 0
-    for cell_cfg in cfgs:
-        pair = (cell_cfg.env.name, cell_cfg.robot.n_sensors)
-        t1 = time.perf_counter()
-        if pair not in trained:  # both noise levels test the same controllers
-            trained[pair] = train_controllers(cell_cfg, progress=False)
-        t2 = time.perf_counter()
-        res = evaluate_controllers(cell_cfg, [t.controller for t in trained[pair]], progress=False)
-        cells.append(cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res))
-        t3 = time.perf_counter()
-        train_s, eval_s, steps = train_s + t2 - t1, eval_s + t3 - t2, steps + robot_steps(res)
+    proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} in {tree} failed:\n{proc.stderr[-3000:]}")
+    return wall
+
+
+@contextlib.contextmanager
+def _baseline_tree(path: Path | None, scratch: Path):
+    """``path``, or a temporary ``git worktree`` of :data:`BASELINE_COMMIT` (removed after)."""
+    if path is not None:
+        yield path.resolve()
+        return
+    tree = scratch / f"baseline-{BASELINE_COMMIT}"
+    git = ["git", "-C", str(REPO)]
+    subprocess.run(
+        [*git, "worktree", "add", "--detach", str(tree), BASELINE_COMMIT],
+        check=True,
+        capture_output=True,
+    )
+    try:
+        yield tree
+    finally:
+        subprocess.run([*git, "worktree", "remove", "--force", str(tree)], capture_output=True)
+
+
+def bench_whole_process(baseline: Path | None, repeats: int, quick: bool) -> dict:
+    """Section 2: ``python -m pipelines.paper`` as a user runs it, whole process, tracking
+    off and on (a SQLite store warmed by one untimed run), this tree and the baseline
+    side by side in one session (interleaved, median of ``repeats``); the tables of the two
+    trees compared byte for byte; and where this tree's seconds go
+    (:mod:`benchmarks.phases`)."""
+    extra = QUICK_PROTOCOL[1:] if quick else []
+    with tempfile.TemporaryDirectory(prefix="tmaze-bench-") as tmp:
+        scratch = Path(tmp)
+        with _baseline_tree(baseline, scratch) as base:
+            trees = {"this": REPO, "baseline": base}
+            walls: dict[str, dict[str, list[float]]] = {k: {"off": [], "on": []} for k in trees}
+            for name, tree in trees.items():  # warm the stores (creation, migrations)
+                store = scratch / name / "mlruns"
+                _paper_run(tree, [*extra, *_tracked(store)], scratch / name / "warm")
+            for r in range(repeats):
+                for name, tree in trees.items():
+                    off = ["tracking=off", *extra]
+                    walls[name]["off"].append(_paper_run(tree, off, scratch / name / f"off{r}"))
+                    on = [*extra, *_tracked(scratch / name / "mlruns")]
+                    walls[name]["on"].append(_paper_run(tree, on, scratch / name / f"on{r}"))
+            tables = {
+                name: (scratch / name / "off0" / "tables.json").read_bytes() for name in trees
+            }
+            same_runs = all(
+                (scratch / "this" / f"{mode}{r}" / "tables.json").read_bytes() == tables["this"]
+                for mode in ("off", "on")
+                for r in range(repeats)
+            )
+            phases = {}
+            for mode, overrides in (
+                ("off", ["tracking=off", *extra]),
+                ("on", [*extra, *_tracked(scratch / "this" / "mlruns")]),
+            ):
+                cmd = [sys.executable, "-m", "benchmarks.phases", *overrides]
+                cmd.append(f"hydra.run.dir={scratch / 'this' / ('phases_' + mode)}")
+                proc = subprocess.run(
+                    cmd,
+                    cwd=REPO,
+                    env=dict(os.environ, OMP_NUM_THREADS="1"),
+                    capture_output=True,
+                    text=True,
+                    check=True,
+                )
+                phases[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
+    med = {k: {m: statistics.median(v) for m, v in w.items()} for k, w in walls.items()}
     return {
-        "overrides": overrides,
-        "cells": len(cells),
-        "reservoirs_per_pair": int(cfg.protocol.reservoirs),
-        "episodes_per_cell": int(cfg.protocol.reservoirs * cfg.protocol.runs_per_reservoir),
-        "wall_s": wall,
-        "compose_s": compose_s,
-        "train_s": train_s,
-        "evaluate_s": eval_s,
-        "evaluate_robot_steps": steps,
-        "evaluate_robot_steps_per_s": steps / eval_s,
-        "tables": [
-            {k: c[k] for k in ("env", "sensors", "noise", "left", "right", "paper_left")}
-            | {"paper_right": c["paper_right"]}
-            for c in cells
-        ],
+        "baseline": {
+            "commit": BASELINE_COMMIT,
+            "path": None if baseline is None else str(baseline),
+        },
+        "commands": {
+            "off": "python -m pipelines.paper tracking=off" + " " + " ".join(extra),
+            "on": "python -m pipelines.paper force=true tracking.uri=sqlite:///<tmp store>"
+            + " "
+            + " ".join(extra),
+        },
+        "repeats": repeats,
+        "wall_s": walls,
+        "median_wall_s": med,
+        "speedup_off": med["baseline"]["off"] / med["this"]["off"],
+        "speedup_on": med["baseline"]["on"] / med["this"]["on"],
+        "tracking_cost_this": med["this"]["on"] / med["this"]["off"] - 1,
+        "tracking_cost_baseline": med["baseline"]["on"] / med["baseline"]["off"] - 1,
+        "tables_identical_to_baseline": tables["this"] == tables["baseline"],
+        "tables_identical_across_runs": same_runs,
+        "phases": phases,
     }
 
 
@@ -315,7 +395,18 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--repeats", type=int, default=None, help="timed runs of each batched case")
     parser.add_argument("--output", type=Path, default=HERE / "results.json")
     parser.add_argument("--plot", type=Path, default=HERE / "scaling.png")
-    parser.add_argument("--skip-protocol", action="store_true", help="leave out the full protocol")
+    parser.add_argument(
+        "--skip-protocol", action="store_true", help="leave out the whole-process runs"
+    )
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        help=f"a checkout to compare with (default: a temporary worktree of {BASELINE_COMMIT})",
+    )
+    parser.add_argument(
+        "--process-repeats", type=int, default=None, help="runs of each whole-process case"
+    )
     args = parser.parse_args(argv)
     repeats = args.repeats or (1 if args.quick else 3)
     sizes = [1, 10, 30] if args.quick else [1, 10, 30, 100, 300, 1000]
@@ -356,14 +447,28 @@ def main(argv: list[str] | None = None) -> dict:
                 f" max |d command| {ag['max_abs_command_diff']:.3g}"
             )
         if not args.skip_protocol:
-            print("full paper protocol (8 cells, tracking off)")
-            proto = results["protocol"] = bench_protocol(
-                QUICK_PROTOCOL if args.quick else ["tracking=off"]
+            print(f"whole process: python -m pipelines.paper, this tree vs {BASELINE_COMMIT}")
+            whole = results["whole_process"] = bench_whole_process(
+                args.baseline, args.process_repeats or (1 if args.quick else 3), args.quick
             )
+            med = whole["median_wall_s"]
+            for mode, label in (("off", "tracking=off"), ("on", "tracking=sqlite")):
+                print(
+                    f"  {label:16s} this {med['this'][mode]:6.2f} s   {BASELINE_COMMIT}"
+                    f" {med['baseline'][mode]:6.2f} s   speed-up"
+                    f" {whole['speedup_' + mode]:4.2f} x"
+                )
             print(
-                f"  wall {proto['wall_s']:.1f} s after imports (train {proto['train_s']:.1f} s,"
-                f" evaluate {proto['evaluate_s']:.1f} s, compose {proto['compose_s']:.1f} s)"
+                f"  tracking costs {whole['tracking_cost_this']:.0%} of the untracked run"
+                f" ({BASELINE_COMMIT}: {whole['tracking_cost_baseline']:.0%}); tables identical"
+                f" to {BASELINE_COMMIT}: {whole['tables_identical_to_baseline']}"
             )
+            for mode in ("off", "on"):
+                ph = whole["phases"][mode]
+                print(f"  where the seconds go, tracking {mode} (one process, CPU s):")
+                for name, sec in ph["phases_cpu_s"].items():
+                    if sec >= 0.005:
+                        print(f"    {name:52s} {sec:6.2f}")
         print("batch size scaling (batched float64)")
         results["batch_size_scaling"] = bench_batch_sizes(controllers, cell_cfg, sizes, repeats)
         print("reservoir size scaling")

@@ -31,7 +31,7 @@ def test_quick_benchmark_writes_results_and_plot(tmp_path: Path) -> None:
         capture_output=True,
         text=True,
         cwd=REPO,
-        timeout=600,
+        timeout=1200,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "ratio batched/reference" in proc.stdout
@@ -40,7 +40,7 @@ def test_quick_benchmark_writes_results_and_plot(tmp_path: Path) -> None:
         "command",
         "machine",
         "cell",
-        "protocol",
+        "whole_process",
         "batch_size_scaling",
         "reservoir_size_scaling",
     } <= results.keys()
@@ -54,8 +54,17 @@ def test_quick_benchmark_writes_results_and_plot(tmp_path: Path) -> None:
     assert {"outcomes_identical", "max_abs_command_diff"} <= cell[
         "agreement_float32_vs_reference"
     ].keys()
-    proto = results["protocol"]
-    assert proto["cells"] == 8 and proto["wall_s"] > 0 and len(proto["tables"]) == 8
+    whole = results["whole_process"]
+    assert whole["baseline"]["commit"] == "1510f7c"
+    for tree in ("this", "baseline"):
+        assert all(w > 0 for mode in ("off", "on") for w in whole["wall_s"][tree][mode])
+    # the same seed gives the same tables in this tree and in the baseline, every run
+    assert whole["tables_identical_to_baseline"] and whole["tables_identical_across_runs"]
+    for mode in ("off", "on"):
+        phases = whole["phases"][mode]["phases_cpu_s"]
+        assert phases["closed loop"] > 0 and phases["reservoir init (spectral radius)"] > 0
+    assert whole["phases"]["on"]["phases_cpu_s"]["logging: controllers as pyfunc models"] > 0
+    assert whole["phases"]["off"]["phases_cpu_s"]["logging: controllers as pyfunc models"] == 0
     assert [r["robots"] for r in results["batch_size_scaling"]] == [1, 10, 30]
     assert all(r["robot_steps_per_s"] > 0 for r in results["batch_size_scaling"])
     assert [r["units"] for r in results["reservoir_size_scaling"]] == [50, 100]

@@ -181,7 +181,9 @@ def _fit_readout(
     keep = ~np.isnan(y_fit).any(axis=1)
     model = controller.model
     if feats is not None:
-        x_fit = feats.reshape(-1, feats.shape[2])[keep]
+        x_fit = feats.reshape(-1, feats.shape[2])
+        if not keep.all():
+            x_fit = x_fit[keep]
         # one series: the sums run over the concatenated samples in episode order
         readout.fit(x_fit, y_fit[keep])
         pred = x_fit @ readout.Wout + readout.bias

@@ -98,6 +98,7 @@ class BatchSim:
         self.sign_side = np.zeros(0, dtype=np.int64)
         self.sees_sign = np.zeros((0, robot.n_sensors), dtype=bool)
         self.tape: NoiseTape | None = None
+        self._clean: np.ndarray | None = None  # noise-free readings at the current poses
 
     @property
     def batch_size(self) -> int:
@@ -142,10 +143,17 @@ class BatchSim:
         self.t = 0
         return self.observe()
 
-    def observe(self) -> np.ndarray:
-        """Noisy readings at the current step, shape (B, 2 n); also updates ``sees_sign``."""
-        clean, self.sees_sign = read_sensors(self.geometry, self.robot, self.poses, self.sign_side)
-        noisy = clean + self.sensor_noise * self.tape.sensor[:, self.t]
+    def observe(self, reread: bool = True) -> np.ndarray:
+        """Noisy readings at the current step, shape (B, 2 n); also updates ``sees_sign``.
+
+        ``reread=False`` reuses the last noise-free readings (only valid while the robots
+        have not moved, e.g. during the stand-still warm-up).
+        """
+        if reread or self._clean is None:
+            self._clean, self.sees_sign = read_sensors(
+                self.geometry, self.robot, self.poses, self.sign_side
+            )
+        noisy = self._clean + self.sensor_noise * self.tape.sensor[:, self.t]
         return np.clip(noisy, 0.0, 1.0)
 
     def execute(self, commands: np.ndarray, perturbation: np.ndarray | None = None) -> np.ndarray:
@@ -189,11 +197,13 @@ class BatchSim:
         if self.t >= self.n_steps:
             raise RuntimeError("episode is over: call reset()")
         collided = np.zeros(self.batch_size, dtype=bool)
-        if self.moving:
+        moved = self.moving
+        if moved:
             executed = self.execute(commands, perturbation)
             self.poses, collided = move(self.geometry, self.robot, self.poses, executed)
         self.t += 1
-        return self.observe(), collided
+        # standing still, the rays see what they saw: only the noise is new
+        return self.observe(reread=moved), collided
 
     def outcome(self) -> np.ndarray:
         """Arm of every robot's current position: 0 left, 1 right, 2 neither; shape (B,)."""

@@ -1,0 +1,164 @@
+"""Where the seconds of one ``python -m pipelines.paper`` go, measured on the real stage.
+
+    python -m benchmarks.phases [overrides ...]      # prints one JSON object
+
+Runs the paper stage exactly as ``python -m pipelines.paper <overrides>`` does, in this one
+process (``protocol.workers=1`` is appended so every phase runs here), with a timer around
+the functions that make up each phase: imports, Hydra and the composition of the cells,
+the parts of training, the closed loop, figures and episode files, and MLflow logging
+(``tmaze.tracking``'s entry points and the stage's logging callback). ``other`` is what no
+timer covers (Hydra's job set-up, opening and closing the MLflow run, Python start-up).
+Each phase gets wall and CPU seconds of this single-threaded process: on a quiet machine
+they agree (but for I/O waits); under load the CPU seconds are the steadier figure. In a
+normal run the middle phases are shared among the workers.
+"""
+
+from __future__ import annotations
+
+import time
+
+START = time.perf_counter()
+
+import functools  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
+from typing import Any  # noqa: E402
+
+PHASES = (
+    "imports",
+    "composition",
+    "demonstrations",
+    "reservoir init (spectral radius)",
+    "training features",
+    "ridge fits",
+    "closed loop",
+    "figures",
+    "episode files and tables",
+    "logging: configure (import mlflow, open the store)",
+    "logging: stage run (open, config params, close)",
+    "logging: nested cell runs",
+    "logging: controllers as pyfunc models",
+    "logging: metrics, params, tags",
+    "logging: artifacts and tables",
+    "other",
+)
+
+
+def _clocks() -> tuple[float, float]:
+    return time.perf_counter(), time.process_time()
+
+
+class Timers:
+    """Exclusive wall and CPU time per phase: a phase entered inside another one stops the
+    outer phase's clocks, so the phases add up to the whole run."""
+
+    def __init__(self) -> None:
+        self.wall = dict.fromkeys(PHASES, 0.0)
+        self.cpu = dict.fromkeys(PHASES, 0.0)
+        self._stack: list[tuple[str, tuple[float, float]]] = []
+
+    def _charge(self, name: str, since: tuple[float, float], now: tuple[float, float]) -> None:
+        self.wall[name] += now[0] - since[0]
+        self.cpu[name] += now[1] - since[1]
+
+    @contextmanager
+    def phase(self, name: str):
+        now = _clocks()
+        if self._stack:
+            self._charge(*self._stack[-1], now)
+        self._stack.append((name, now))
+        try:
+            yield
+        finally:
+            now = _clocks()
+            self._charge(*self._stack.pop(), now)
+            if self._stack:
+                self._stack[-1] = (self._stack[-1][0], now)
+
+    def wrap(self, owner: Any, attribute: str, name: str) -> None:
+        """Time every call of ``owner.attribute`` (a function or method) as ``name``."""
+        original: Callable = getattr(owner, attribute)
+
+        @functools.wraps(original)
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            with self.phase(name):
+                return original(*args, **kwargs)
+
+        setattr(owner, attribute, timed)
+
+    def wrap_context(self, owner: Any, attribute: str, name: str) -> None:
+        """Time entering and leaving the context managers ``owner.attribute`` returns
+        (the body of the ``with`` is the caller's phase)."""
+        original: Callable = getattr(owner, attribute)
+        timers = self
+
+        class Timed:
+            def __init__(self, manager: Any) -> None:
+                self.manager = manager
+
+            def __enter__(self) -> Any:
+                with timers.phase(name):
+                    return self.manager.__enter__()
+
+            def __exit__(self, *exc: Any) -> Any:
+                with timers.phase(name):
+                    return self.manager.__exit__(*exc)
+
+        @functools.wraps(original)
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            return Timed(original(*args, **kwargs))
+
+        setattr(owner, attribute, timed)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    overrides = list(sys.argv[1:] if argv is None else argv)
+    timers = Timers()
+    with timers.phase("imports"):
+        from reservoirpy import Model
+        from reservoirpy.nodes import Ridge
+
+        import pipelines.paper
+        from tmaze import protocol, stages, tracking, train
+    t = timers.wrap
+    t(stages, "compose_pair", "composition")
+    t(protocol, "collect_demonstration_sets", "demonstrations")
+    t(Model, "initialize", "reservoir init (spectral radius)")
+    t(train, "collect_states", "training features")
+    t(Ridge, "fit", "ridge fits")
+    t(stages, "evaluate_controllers", "closed loop")
+    t(stages, "plot_episode_of", "figures")
+    t(stages, "plot_final_positions", "figures")
+    t(stages, "save_episodes", "episode files and tables")
+    t(stages, "write_tables", "episode files and tables")
+    t(tracking, "configure", "logging: configure (import mlflow, open the store)")
+    timers.wrap_context(tracking, "stage_run", "logging: stage run (open, config params, close)")
+    timers.wrap_context(tracking.StageRun, "nested", "logging: nested cell runs")
+    t(tracking.StageRun, "log_controller", "logging: controllers as pyfunc models")
+    for name in ("log_metrics", "log_params", "set_tags"):
+        t(tracking.StageRun, name, "logging: metrics, params, tags")
+    for name in ("log_artifacts", "log_table"):
+        t(tracking.StageRun, name, "logging: artifacts and tables")
+    sys.argv = ["pipelines.paper", *overrides, "protocol.workers=1"]
+    with timers.phase("other"):
+        try:
+            pipelines.paper.main()
+        except SystemExit as stop:
+            if stop.code not in (0, None):
+                raise
+    result = {
+        "command": "python -m benchmarks.phases " + " ".join(overrides),
+        "overrides": overrides,
+        "wall_s": time.perf_counter() - START,
+        "cpu_s": time.process_time(),
+        "phases_wall_s": timers.wall,
+        "phases_cpu_s": timers.cpu,
+    }
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
