@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from hydra import initialize_config_dir
 
@@ -64,3 +65,51 @@ def test_each_cell_equals_composing_it_with_its_own_overrides(overrides):
                 full, resolve=True
             )
             assert OmegaConf.to_yaml(c) == OmegaConf.to_yaml(full)
+
+
+def test_run_protocol_gives_the_same_outputs_in_any_number_of_worker_processes(tmp_path):
+    from hydra import initialize_config_dir
+
+    from tmaze.stages import run_protocol
+
+    small = [
+        "protocol.reservoirs=2",
+        "protocol.runs_per_reservoir=4",
+        "demonstrator.n_demos=6",
+        "model.nodes.reservoir.units=30",
+        "tracking=off",
+    ]
+    seen: dict[int, list] = {}
+    for workers in (1, 2):
+        overrides = [*small, f"protocol.workers={workers}"]
+        cfg = compose_config("paper", overrides)
+        calls = seen[workers] = []
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cells = run_protocol(
+                cfg,
+                overrides,
+                tmp_path / str(workers),
+                on_cell=lambda cell, trained, fresh, calls=calls: calls.append(
+                    (cell["env"], cell["sensors"], cell["noise"], fresh, len(trained))
+                ),
+                progress=False,
+            )
+        assert len(cells) == 8
+    # on_cell sees the cells in plan order, each pair's controllers once fresh
+    assert seen[1] == seen[2]
+    assert [c[:3] for c in seen[1]] == [
+        (e, n, s) for e in ("A", "B") for n in (3, 7) for s in (0.01, 0.05)
+    ]
+    assert [c[3] for c in seen[1]] == [True, False] * 4 and all(c[4] == 2 for c in seen[1])
+    one, two = tmp_path / "1", tmp_path / "2"
+    assert (one / "tables.json").read_bytes() == (two / "tables.json").read_bytes()
+    assert (one / "tables.md").read_bytes() == (two / "tables.md").read_bytes()
+    episodes = sorted(p.name for p in one.glob("episodes_*.npz"))
+    assert len(episodes) == 8 and episodes == sorted(p.name for p in two.glob("episodes_*.npz"))
+    for name in episodes:
+        with np.load(one / name) as a, np.load(two / name) as b:
+            assert a.files == b.files
+            for key in a.files:
+                np.testing.assert_array_equal(a[key], b[key])
+    figures = {"fig4_episode_A.png", "fig5_time_gap_B.png", "fig6_final_positions_A.png"}
+    assert figures | {"fig7_final_positions_B.png"} <= {p.name for p in two.glob("*.png")}
