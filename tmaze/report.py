@@ -155,6 +155,10 @@ def plot_episode(
         lo, hi = float(np.min(trace)), float(np.max(trace))
         pad = max(0.05, 0.15 * (hi - lo))
         a.set_ylim(max(-0.02, lo - pad), min(1.02, hi + pad))
+        # ticks at the trace's own range, given outright: automatic tick placement and
+        # formatting of 14 small panels is most of this figure's drawing time
+        ticks = sorted({round(lo, 2), round(hi, 2)})
+        a.set_yticks(ticks, labels=[f"{v:.2f}" for v in ticks])
         a.tick_params(labelsize=6)
         a.set_ylabel(f"{'d' if col == 0 else 'c'}{k}", rotation=0, fontsize=7, labelpad=8)
         if k == 0:
@@ -162,6 +166,8 @@ def plot_episode(
         if k < n_sensors - 1:
             a.set_xticks([])
         else:
+            every = range(0, len(steps), 10)
+            a.set_xticks(list(every), labels=[str(v) for v in every])
             a.set_xlabel("step")
         for step in (marks or {}).values():
             a.axvline(step, color="tab:red", lw=0.5)
