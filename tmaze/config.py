@@ -30,6 +30,10 @@ class ConfigError(ValueError):
     def __init__(self, key: str, problem: str, allowed: str) -> None:
         super().__init__(f"{key}: {problem}; allowed: {allowed}")
         self.key = key
+        self._args = (key, problem, allowed)
+
+    def __reduce__(self) -> tuple:  # picklable: it may be raised in a worker process
+        return (type(self), self._args)
 
 
 def _require(ok: bool, key: str, value: Any, allowed: str) -> None:

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import pickle
 import signal
+import traceback
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
@@ -35,9 +37,21 @@ def _init_worker() -> None:
     threadpool_limits(1)
 
 
-def _call(job: tuple[int, Callable[..., Any], tuple]) -> tuple[int, Any]:
+class WorkerError(RuntimeError):
+    """An exception of a worker process that could not be sent back as itself."""
+
+
+def _call(job: tuple[int, Callable[..., Any], tuple]) -> tuple[int, Any, Exception | None, str]:
     index, fn, args = job
-    return index, fn(*args)
+    try:
+        return index, fn(*args), None, ""
+    except Exception as exc:
+        trace = traceback.format_exc()
+        try:  # an exception that does not survive pickling would hang or garble the pool
+            pickle.loads(pickle.dumps(exc))
+        except Exception:
+            exc = WorkerError(f"{type(exc).__name__}: {exc}")
+        return index, None, exc, trace
 
 
 def run_unordered(
@@ -68,7 +82,12 @@ def run_unordered(
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     pool = multiprocessing.get_context(method).Pool(workers, initializer=_init_worker)
     try:
-        yield from pool.imap_unordered(_call, [(i, fn, a) for i, a in enumerate(tasks)])
+        for i, result, error, trace in pool.imap_unordered(
+            _call, [(i, fn, a) for i, a in enumerate(tasks)]
+        ):
+            if error is not None:
+                raise error from WorkerError(f"in a worker process:\n{trace}")
+            yield i, result
         pool.close()
     finally:
         pool.terminate()

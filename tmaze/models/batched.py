@@ -117,6 +117,10 @@ class UnsupportedGraph(ValueError):
             f"({why}); using the reference path"
         )
         self.node = node
+        self._args = (model_name, node, why)
+
+    def __reduce__(self) -> tuple:  # picklable across worker processes
+        return (type(self), self._args)
 
 
 # --- the compiled graph -------------------------------------------------------------------
