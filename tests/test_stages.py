@@ -94,11 +94,15 @@ def test_run_protocol_gives_the_same_outputs_in_any_number_of_worker_processes(t
                 ),
                 progress=False,
             )
-        assert len(cells) == 8
-    # on_cell sees the cells in plan order, each pair's controllers once fresh
+        # the cells come back in plan order
+        assert [(c["env"], c["sensors"], c["noise"]) for c in cells] == [
+            (e, n, s) for e in ("A", "B") for n in (3, 7) for s in (0.01, 0.05)
+        ]
+    # on_cell sees them in a fixed order (7-sensor pairs start first), each pair's
+    # controllers once fresh, whatever the number of workers
     assert seen[1] == seen[2]
     assert [c[:3] for c in seen[1]] == [
-        (e, n, s) for e in ("A", "B") for n in (3, 7) for s in (0.01, 0.05)
+        (e, n, s) for n in (7, 3) for e in ("A", "B") for s in (0.01, 0.05)
     ]
     assert [c[3] for c in seen[1]] == [True, False] * 4 and all(c[4] == 2 for c in seen[1])
     one, two = tmp_path / "1", tmp_path / "2"

@@ -562,14 +562,16 @@ def run_protocol(
     overrides : list of str
         The user's Hydra overrides, applied to every cell (see :func:`protocol_plan`).
     on_cell : callable, optional
-        Called in this process for each cell, in the order of :func:`cell_configs`, with its
-        summary, its controllers and whether they were trained for this cell (False for
-        the pair's later noise levels, which test the same controllers).
+        Called in this process for each cell with its summary, its controllers and whether
+        they were trained for this cell (False for the pair's later noise levels, which
+        test the same controllers); pair by pair in the order they start (7-sensor pairs
+        first), each pair's cells by noise.
 
     Returns
     -------
     list of dict
-        :func:`tmaze.protocol.cell_summary` of every cell.
+        :func:`tmaze.protocol.cell_summary` of every cell, in the order of
+        :func:`cell_configs`.
     """
     plans = protocol_plan(cfg, overrides)
     shown = figure_cells([c for p in plans for c in p.cells()])
@@ -581,19 +583,22 @@ def run_protocol(
     ]
     workers = available_workers(int(cfg.protocol.workers), len(tasks))
     done: dict[int, PairOutcome] = {}
-    cells: list[dict] = []
-    next_pair = 0  # on_cell sees the pairs in plan order
+    reported = 0  # on_cell sees the pairs in the order they start: the first ones finish
+    # first, so their logging overlaps the others' work
     with tqdm(total=sum(len(p.noises) for p in plans), desc="cells", disable=not progress) as bar:
         for t, outcome in run_unordered(run_pair, tasks, workers):
-            done[order[t]] = outcome
+            done[t] = outcome
             bar.update(len(outcome.cells))
-            while next_pair in done:
-                finished = done.pop(next_pair)
+            while reported in done:
+                finished = done[reported]
                 for j, cell in enumerate(finished.cells):
                     if on_cell is not None:
                         on_cell(cell, finished.trained, j == 0)
-                    cells.append(cell)
-                next_pair += 1
+                finished.trained = []  # logged: the parent need not keep the models
+                reported += 1
+    cells = [
+        cell for t in sorted(range(len(order)), key=order.__getitem__) for cell in done[t].cells
+    ]
     write_tables(cells, out)
     return cells
 

@@ -579,13 +579,12 @@ class Engine:
         self.rings = sorted({(p.source, p.delay) for o in ops for p in o.inputs if p.delay > 0})
         self._dims = {o.index: o.dim for o in ops}
         reservoirs = [m.nodes[o.index] for o in ops if o.kind == "reservoir" for m in models]
+        self._sparse_weights = all(
+            scipy.sparse.issparse(r.W) and scipy.sparse.issparse(r.Win) for r in reservoirs
+        )
         if layout == "auto":
-            sparse = bool(reservoirs) and all(
-                scipy.sparse.issparse(r.W)
-                and scipy.sparse.issparse(r.Win)
-                and r.activation is not act.softmax
-                for r in reservoirs
-            )
+            sparse = bool(reservoirs) and self._sparse_weights
+            sparse = sparse and all(r.activation is not act.softmax for r in reservoirs)
             layout = "sparse" if sparse else "dense"
         if layout == "sparse" and any(r.activation is act.softmax for r in reservoirs):
             raise UnsupportedGraph(self.names[0], "*", "softmax needs the dense layout")
@@ -606,8 +605,9 @@ class Engine:
 
     @property
     def exact(self) -> bool:
-        """Whether outputs equal reservoirpy's ``Model.step`` bit for bit (sparse, float64)."""
-        return self.layout.name == "sparse" and self.dtype == np.float64
+        """Whether outputs equal reservoirpy's ``Model.step`` bit for bit: the sparse layout
+        on sparse weights (reservoirpy's dense ``W @ x`` is a BLAS call), in float64."""
+        return self.layout.name == "sparse" and self._sparse_weights and self.dtype == np.float64
 
     def weights(self, groups: np.ndarray) -> Weights:
         """Per-op weights for a batch of the controllers ``groups`` (sorted, unique)."""
