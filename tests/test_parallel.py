@@ -34,7 +34,7 @@ def test_every_result_comes_back_once_whatever_the_workers(workers: int) -> None
 
 
 def test_a_worker_error_is_raised_here_as_itself_or_as_a_worker_error() -> None:
-    with pytest.raises(ConfigError, match="env.horizon: got -1") as err:
+    with pytest.raises(ConfigError, match=r"env\.horizon: got -1") as err:
         list(run_unordered(fail_with, [("config",), ("config",)], 2))
     assert err.value.key == "env.horizon"
     assert "in a worker process" in str(err.value.__cause__)
