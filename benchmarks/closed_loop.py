@@ -35,6 +35,7 @@ import argparse  # noqa: E402
 import contextlib  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
+import resource  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -190,16 +191,20 @@ def _tracked(store: Path) -> list[str]:
     ]
 
 
-def _paper_run(tree: Path, overrides: list[str], run_dir: Path) -> float:
-    """Wall seconds of ``python -m pipelines.paper`` in ``tree`` (its own code and conf)."""
+def _paper_run(tree: Path, overrides: list[str], run_dir: Path) -> tuple[float, float]:
+    """Wall and CPU seconds (user + system, its worker processes included) of
+    ``python -m pipelines.paper`` in ``tree`` (its own code and conf)."""
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(tree))
     cmd = [sys.executable, "-m", "pipelines.paper", *overrides, f"hydra.run.dir={run_dir}"]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=tree, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} in {tree} failed:\n{proc.stderr[-3000:]}")
-    return wall
+    cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+    return wall, cpu
 
 
 @contextlib.contextmanager
@@ -233,15 +238,19 @@ def bench_whole_process(baseline: Path | None, repeats: int, quick: bool) -> dic
         with _baseline_tree(baseline, scratch) as base:
             trees = {"this": REPO, "baseline": base}
             walls: dict[str, dict[str, list[float]]] = {k: {"off": [], "on": []} for k in trees}
+            cpus: dict[str, dict[str, list[float]]] = {k: {"off": [], "on": []} for k in trees}
             for name, tree in trees.items():  # warm the stores (creation, migrations)
                 store = scratch / name / "mlruns"
                 _paper_run(tree, [*extra, *_tracked(store)], scratch / name / "warm")
             for r in range(repeats):
                 for name, tree in trees.items():
-                    off = ["tracking=off", *extra]
-                    walls[name]["off"].append(_paper_run(tree, off, scratch / name / f"off{r}"))
-                    on = [*extra, *_tracked(scratch / name / "mlruns")]
-                    walls[name]["on"].append(_paper_run(tree, on, scratch / name / f"on{r}"))
+                    for mode, overrides in (
+                        ("off", ["tracking=off", *extra]),
+                        ("on", [*extra, *_tracked(scratch / name / "mlruns")]),
+                    ):
+                        wall, cpu = _paper_run(tree, overrides, scratch / name / f"{mode}{r}")
+                        walls[name][mode].append(wall)
+                        cpus[name][mode].append(cpu)
             tables = {
                 name: (scratch / name / "off0" / "tables.json").read_bytes() for name in trees
             }
@@ -267,6 +276,7 @@ def bench_whole_process(baseline: Path | None, repeats: int, quick: bool) -> dic
                 )
                 phases[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
     med = {k: {m: statistics.median(v) for m, v in w.items()} for k, w in walls.items()}
+    med_cpu = {k: {m: statistics.median(v) for m, v in w.items()} for k, w in cpus.items()}
     return {
         "baseline": {
             "commit": BASELINE_COMMIT,
@@ -281,6 +291,9 @@ def bench_whole_process(baseline: Path | None, repeats: int, quick: bool) -> dic
         "repeats": repeats,
         "wall_s": walls,
         "median_wall_s": med,
+        "cpu_s": cpus,
+        "median_cpu_s": med_cpu,
+        "load_average_after": list(os.getloadavg()),
         "speedup_off": med["baseline"]["off"] / med["this"]["off"],
         "speedup_on": med["baseline"]["on"] / med["this"]["on"],
         "tracking_cost_this": med["this"]["on"] / med["this"]["off"] - 1,
@@ -456,7 +469,9 @@ def main(argv: list[str] | None = None) -> dict:
                 print(
                     f"  {label:16s} this {med['this'][mode]:6.2f} s   {BASELINE_COMMIT}"
                     f" {med['baseline'][mode]:6.2f} s   speed-up"
-                    f" {whole['speedup_' + mode]:4.2f} x"
+                    f" {whole['speedup_' + mode]:4.2f} x   (CPU s: this"
+                    f" {whole['median_cpu_s']['this'][mode]:.1f}, {BASELINE_COMMIT}"
+                    f" {whole['median_cpu_s']['baseline'][mode]:.1f})"
                 )
             print(
                 f"  tracking costs {whole['tracking_cost_this']:.0%} of the untracked run"
