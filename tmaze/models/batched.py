@@ -334,6 +334,8 @@ def _block_diag(mats: Sequence[scipy.sparse.csr_array]) -> scipy.sparse.csr_arra
     indices = np.concatenate([m.indices + c for m, c in zip(mats, cols[:-1], strict=True)])
     data = np.concatenate([m.data for m in mats])
     shape = (sum(m.shape[0] for m in mats), int(cols[-1]))
+    if max(shape[1], int(nnz[-1])) < 2**31:  # 32-bit indices: less to read per entry
+        indices, indptr = indices.astype(np.int32), indptr.astype(np.int32)
     return scipy.sparse.csr_array((data, indices, indptr), shape=shape)
 
 
