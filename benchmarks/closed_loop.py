@@ -402,6 +402,47 @@ def plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def report_whole_process(whole: dict) -> None:
+    med = whole["median_wall_s"]
+    for mode, label in (("off", "tracking=off"), ("on", "tracking=sqlite")):
+        print(
+            f"  {label:16s} this {med['this'][mode]:6.2f} s   {BASELINE_COMMIT}"
+            f" {med['baseline'][mode]:6.2f} s   speed-up"
+            f" {whole['speedup_' + mode]:4.2f} x   (CPU s: this"
+            f" {whole['median_cpu_s']['this'][mode]:.1f}, {BASELINE_COMMIT}"
+            f" {whole['median_cpu_s']['baseline'][mode]:.1f})"
+        )
+    print(
+        f"  tracking costs {whole['tracking_cost_this']:.0%} of the untracked run"
+        f" ({BASELINE_COMMIT}: {whole['tracking_cost_baseline']:.0%}); tables identical"
+        f" to {BASELINE_COMMIT}: {whole['tables_identical_to_baseline']}"
+    )
+    for mode in ("off", "on"):
+        ph = whole["phases"][mode]
+        print(f"  where the seconds go, tracking {mode} (one process, CPU s):")
+        for name, sec in ph["phases_cpu_s"].items():
+            if sec >= 0.005:
+                print(f"    {name:52s} {sec:6.2f}")
+
+
+def rerun_whole_process(args: argparse.Namespace) -> dict:
+    """``--only-whole-process``: section 2 again, written over its part of ``--output``."""
+    results = json.loads(args.output.read_text()) if args.output.exists() else {}
+    print(f"whole process: python -m pipelines.paper, this tree vs {BASELINE_COMMIT}")
+    whole = bench_whole_process(
+        args.baseline, args.process_repeats or (1 if args.quick else 3), args.quick
+    )
+    whole["command"] = "python -m benchmarks.closed_loop --only-whole-process" + (
+        " --quick" if args.quick else ""
+    )
+    whole["machine"] = machine_info()
+    results["whole_process"] = whole
+    report_whole_process(whole)
+    args.output.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {args.output}")
+    return results
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny smoke run (seconds)")
@@ -420,7 +461,14 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--process-repeats", type=int, default=None, help="runs of each whole-process case"
     )
+    parser.add_argument(
+        "--only-whole-process",
+        action="store_true",
+        help="run section 2 only and replace it in --output (the other sections are kept)",
+    )
     args = parser.parse_args(argv)
+    if args.only_whole_process:
+        return rerun_whole_process(args)
     repeats = args.repeats or (1 if args.quick else 3)
     sizes = [1, 10, 30] if args.quick else [1, 10, 30, 100, 300, 1000]
     units = [50, 100] if args.quick else [100, 200, 500, 1000, 2000]
@@ -464,26 +512,7 @@ def main(argv: list[str] | None = None) -> dict:
             whole = results["whole_process"] = bench_whole_process(
                 args.baseline, args.process_repeats or (1 if args.quick else 3), args.quick
             )
-            med = whole["median_wall_s"]
-            for mode, label in (("off", "tracking=off"), ("on", "tracking=sqlite")):
-                print(
-                    f"  {label:16s} this {med['this'][mode]:6.2f} s   {BASELINE_COMMIT}"
-                    f" {med['baseline'][mode]:6.2f} s   speed-up"
-                    f" {whole['speedup_' + mode]:4.2f} x   (CPU s: this"
-                    f" {whole['median_cpu_s']['this'][mode]:.1f}, {BASELINE_COMMIT}"
-                    f" {whole['median_cpu_s']['baseline'][mode]:.1f})"
-                )
-            print(
-                f"  tracking costs {whole['tracking_cost_this']:.0%} of the untracked run"
-                f" ({BASELINE_COMMIT}: {whole['tracking_cost_baseline']:.0%}); tables identical"
-                f" to {BASELINE_COMMIT}: {whole['tables_identical_to_baseline']}"
-            )
-            for mode in ("off", "on"):
-                ph = whole["phases"][mode]
-                print(f"  where the seconds go, tracking {mode} (one process, CPU s):")
-                for name, sec in ph["phases_cpu_s"].items():
-                    if sec >= 0.005:
-                        print(f"    {name:52s} {sec:6.2f}")
+            report_whole_process(whole)
         print("batch size scaling (batched float64)")
         results["batch_size_scaling"] = bench_batch_sizes(controllers, cell_cfg, sizes, repeats)
         print("reservoir size scaling")
