@@ -259,22 +259,23 @@ def bench_whole_process(baseline: Path | None, repeats: int, quick: bool) -> dic
                 for mode in ("off", "on")
                 for r in range(repeats)
             )
-            phases = {}
+            phases, critical = {}, {}
             for mode, overrides in (
                 ("off", ["tracking=off", *extra]),
                 ("on", [*extra, *_tracked(scratch / "this" / "mlruns")]),
             ):
-                cmd = [sys.executable, "-m", "benchmarks.phases", *overrides]
-                cmd.append(f"hydra.run.dir={scratch / 'this' / ('phases_' + mode)}")
-                proc = subprocess.run(
-                    cmd,
-                    cwd=REPO,
-                    env=dict(os.environ, OMP_NUM_THREADS="1"),
-                    capture_output=True,
-                    text=True,
-                    check=True,
-                )
-                phases[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
+                for flag, into in (([], phases), (["--critical-path"], critical)):
+                    run_dir = scratch / "this" / f"phases_{mode}{'_cp' if flag else ''}"
+                    cmd = [sys.executable, "-m", "benchmarks.phases", *flag, *overrides]
+                    proc = subprocess.run(
+                        [*cmd, f"hydra.run.dir={run_dir}"],
+                        cwd=REPO,
+                        env=dict(os.environ, OMP_NUM_THREADS="1"),
+                        capture_output=True,
+                        text=True,
+                        check=True,
+                    )
+                    into[mode] = json.loads(proc.stdout.strip().splitlines()[-1])
     med = {k: {m: statistics.median(v) for m, v in w.items()} for k, w in walls.items()}
     med_cpu = {k: {m: statistics.median(v) for m, v in w.items()} for k, w in cpus.items()}
     return {
@@ -301,6 +302,16 @@ def bench_whole_process(baseline: Path | None, repeats: int, quick: bool) -> dic
         "tables_identical_to_baseline": tables["this"] == tables["baseline"],
         "tables_identical_across_runs": same_runs,
         "phases": phases,
+        # on free cores a run takes about its critical path; the baseline is one process
+        "critical_path_cpu_s": {
+            "this": {m: critical[m]["critical_path_cpu_s"] for m in critical},
+            "baseline": med_cpu["baseline"],
+        },
+        "critical_path": critical,
+        "speedup_critical_path_off": med_cpu["baseline"]["off"]
+        / critical["off"]["critical_path_cpu_s"],
+        "speedup_critical_path_on": med_cpu["baseline"]["on"]
+        / critical["on"]["critical_path_cpu_s"],
     }
 
 
@@ -411,6 +422,13 @@ def report_whole_process(whole: dict) -> None:
             f" {whole['speedup_' + mode]:4.2f} x   (CPU s: this"
             f" {whole['median_cpu_s']['this'][mode]:.1f}, {BASELINE_COMMIT}"
             f" {whole['median_cpu_s']['baseline'][mode]:.1f})"
+        )
+    cp = whole["critical_path_cpu_s"]
+    for mode in ("off", "on"):
+        print(
+            f"  critical path, tracking {mode}: this {cp['this'][mode]:.2f} CPU s"
+            f" (serial + slowest worker + tail), {BASELINE_COMMIT} {cp['baseline'][mode]:.2f}"
+            f" (one process): {whole['speedup_critical_path_' + mode]:.2f} x"
         )
     print(
         f"  tracking costs {whole['tracking_cost_this']:.0%} of the untracked run"

@@ -1,6 +1,7 @@
 """Where the seconds of one ``python -m pipelines.paper`` go, measured on the real stage.
 
-    python -m benchmarks.phases [overrides ...]      # prints one JSON object
+    python -m benchmarks.phases [overrides ...]                # prints one JSON object
+    python -m benchmarks.phases --critical-path [overrides ...]
 
 Runs the paper stage exactly as ``python -m pipelines.paper <overrides>`` does, in this one
 process (``protocol.workers=1`` is appended so every phase runs here), with a timer around
@@ -11,6 +12,12 @@ timer covers (Hydra's job set-up, opening and closing the MLflow run, Python sta
 Each phase gets wall and CPU seconds of this single-threaded process: on a quiet machine
 they agree (but for I/O waits); under load the CPU seconds are the steadier figure. In a
 normal run the middle phases are shared among the workers.
+
+``--critical-path`` instead runs the stage as it is normally run (its worker processes) and
+measures CPU seconds per process: this process before and after the pool, and every
+worker's share of the (env, sensors) pairs. On a machine whose cores are free, the wall of
+the run is about ``serial + max(worker) + tail``: a figure that does not depend on what else
+the machine is doing, unlike the wall measured under load.
 """
 
 from __future__ import annotations
@@ -113,8 +120,73 @@ class Timers:
         setattr(owner, attribute, timed)
 
 
+def _cpu() -> float:
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+_RUN_PAIR: Callable | None = None  # the stage's own run_pair, while critical_path times it
+
+
+def _timed_pair(*args: Any) -> Any:
+    """``tmaze.stages.run_pair`` and the CPU seconds it took in its worker (module-level:
+    the pool sends it to the workers by name)."""
+    import os
+
+    before = _cpu()
+    outcome = _RUN_PAIR(*args)
+    # travels back with the pair's result (cells are plain dicts), removed before the tables
+    outcome.cells[0]["_benchmark_cpu"] = (os.getpid(), _cpu() - before)
+    return outcome
+
+
+def critical_path(overrides: list[str]) -> dict:
+    """CPU seconds of the paper stage per process, run with its workers."""
+    import pipelines.paper
+    from tmaze import stages
+
+    global _RUN_PAIR
+    _RUN_PAIR = stages.run_pair
+    run_unordered = stages.run_unordered
+    marks: dict[str, float] = {}
+
+    def timed_pool(*args: Any) -> Any:
+        marks["serial_s"] = _cpu()
+        yield from run_unordered(*args)
+        marks["pool_done_s"] = _cpu()
+
+    workers: dict[int, float] = {}
+    write_tables = stages.write_tables
+
+    def untagged(cells: list[dict], out: Any) -> Any:
+        for cell in cells:
+            if "_benchmark_cpu" in cell:
+                pid, seconds = cell.pop("_benchmark_cpu")
+                workers[pid] = workers.get(pid, 0.0) + seconds
+        return write_tables(cells, out)
+
+    stages.run_pair, stages.run_unordered, stages.write_tables = _timed_pair, timed_pool, untagged
+    sys.argv = ["pipelines.paper", *overrides]
+    pipelines.paper.main()
+    tail = _cpu() - marks["pool_done_s"]
+    return {
+        "command": "python -m benchmarks.phases --critical-path " + " ".join(overrides),
+        "serial_cpu_s": marks["serial_s"],
+        "worker_cpu_s": sorted(workers.values(), reverse=True),
+        "tail_cpu_s": tail,
+        "critical_path_cpu_s": marks["serial_s"] + max(workers.values(), default=0.0) + tail,
+        "wall_s": time.perf_counter() - START,
+    }
+
+
 def main(argv: list[str] | None = None) -> dict:
     overrides = list(sys.argv[1:] if argv is None else argv)
+    if overrides[:1] == ["--critical-path"]:
+        result = critical_path(overrides[1:])
+        print(json.dumps(result))
+        return result
     timers = Timers()
     with timers.phase("imports"):
         from reservoirpy import Model

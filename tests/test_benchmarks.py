@@ -64,6 +64,9 @@ def test_quick_benchmark_writes_results_and_plot(tmp_path: Path) -> None:
         phases = whole["phases"][mode]["phases_cpu_s"]
         assert phases["closed loop"] > 0 and phases["reservoir init (spectral radius)"] > 0
     assert whole["phases"]["on"]["phases_cpu_s"]["logging: controllers as pyfunc models"] > 0
+    for mode in ("off", "on"):
+        assert whole["critical_path_cpu_s"]["this"][mode] > 0
+        assert len(whole["critical_path"][mode]["worker_cpu_s"]) >= 1
     # tracking off: the logging calls return at once
     assert whole["phases"]["off"]["phases_cpu_s"]["logging: controllers as pyfunc models"] < 0.05
     assert [r["robots"] for r in results["batch_size_scaling"]] == [1, 10, 30]
