@@ -427,7 +427,7 @@ def report_whole_process(whole: dict) -> None:
     for mode in ("off", "on"):
         print(
             f"  critical path, tracking {mode}: this {cp['this'][mode]:.2f} CPU s"
-            f" (serial + slowest worker + tail), {BASELINE_COMMIT} {cp['baseline'][mode]:.2f}"
+            f" (serial + pool + tail), {BASELINE_COMMIT} {cp['baseline'][mode]:.2f}"
             f" (one process): {whole['speedup_critical_path_' + mode]:.2f} x"
         )
     print(

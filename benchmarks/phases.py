@@ -14,10 +14,11 @@ they agree (but for I/O waits); under load the CPU seconds are the steadier figu
 normal run the middle phases are shared among the workers.
 
 ``--critical-path`` instead runs the stage as it is normally run (its worker processes) and
-measures CPU seconds per process: this process before and after the pool, and every
-worker's share of the (env, sensors) pairs. On a machine whose cores are free, the wall of
-the run is about ``serial + max(worker) + tail``: a figure that does not depend on what else
-the machine is doing, unlike the wall measured under load.
+measures CPU seconds per process: this process before, during (MLflow logging of finished
+pairs) and after the pool, and every worker's share of the (env, sensors) pairs. On a
+machine whose cores are free, the wall of the run is about ``serial + pool + tail`` with
+``pool = max(slowest worker, (workers + during) / cores)``: a figure that does not depend
+on what else the machine is doing, unlike the wall measured under load.
 """
 
 from __future__ import annotations
@@ -170,13 +171,22 @@ def critical_path(overrides: list[str]) -> dict:
     stages.run_pair, stages.run_unordered, stages.write_tables = _timed_pair, timed_pool, untagged
     sys.argv = ["pipelines.paper", *overrides]
     pipelines.paper.main()
+    from tmaze.parallel import available_workers
+
     tail = _cpu() - marks["pool_done_s"]
+    during = marks["pool_done_s"] - marks["serial_s"]  # e.g. MLflow logging of finished pairs
+    cores = available_workers(0, 1 << 10)
+    # the pool lasts as long as its slowest worker, or longer when this process's own work
+    # during it (logging) and the workers' together exceed the cores
+    pool = max(max(workers.values(), default=0.0), (sum(workers.values()) + during) / cores)
     return {
         "command": "python -m benchmarks.phases --critical-path " + " ".join(overrides),
         "serial_cpu_s": marks["serial_s"],
         "worker_cpu_s": sorted(workers.values(), reverse=True),
+        "parent_during_pool_cpu_s": during,
         "tail_cpu_s": tail,
-        "critical_path_cpu_s": marks["serial_s"] + max(workers.values(), default=0.0) + tail,
+        "cores": cores,
+        "critical_path_cpu_s": marks["serial_s"] + pool + tail,
         "wall_s": time.perf_counter() - START,
     }
 
