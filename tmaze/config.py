@@ -5,9 +5,22 @@ dimension or default is written once.
 
 Every YAML file under ``conf/`` is merged onto one of these dataclasses (registered in Hydra's
 ``ConfigStore`` by :func:`register_configs`), so a mistyped value fails at composition time.
-Range checks that types cannot express live in each dataclass's ``validate`` method and raise
-:class:`ConfigError` with the dotted key and what is allowed; :func:`validate` runs them all
-before a stage does any work.
+:func:`validate` then checks everything a type cannot express, before a stage does any work,
+and raises :class:`ConfigError` (one line, naming the dotted key and what is allowed):
+
+* every key is one of its schema's fields (a ``+``-added typo is rejected);
+* every float, anywhere (model arguments included), is finite and of magnitude at most
+  :data:`MAX_MAGNITUDE`;
+* names that end up in paths or MLflow names (``study``, ``env.name``, ``protocol.envs``,
+  ``experiment``, model and node names) match :data:`NAME_PATTERN`; ``stage`` is a stage;
+  ``seed`` is an int >= 0;
+* each group's ranges (its dataclass's ``validate``); protocol lists are non-empty, without
+  repeats;
+* the model graph (:func:`tmaze.models.graph.validate_model`: allowed node classes, checked
+  arguments, structure), without drawing a weight;
+* ``inputs.*`` name a product folder that verifies and fits the config, an MLflow run id
+  or a ``runs:/<run id>/<product>`` URI;
+* the work the stage will do fits ``limits.*`` (:mod:`tmaze.budget`).
 
 Units are given in brackets: [d.u.] distance units of the paper's simulator, [deg] degrees,
 [steps] simulation timesteps, [1] dimensionless.
@@ -15,30 +28,83 @@ Units are given in brackets: [d.u.] distance units of the paper's simulator, [de
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import re
+import typing
+from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 
 class ConfigError(ValueError):
     """A configuration value outside what the framework accepts.
 
-    The message is one line: ``<dotted.key>: <problem>; allowed: <what is allowed>``.
+    The message is one line: ``<dotted.key>: <problem>; allowed: <what is allowed>``. The
+    exception pickles (its ``args`` are the constructor's), so a sweep worker can send it back.
     """
 
     def __init__(self, key: str, problem: str, allowed: str) -> None:
-        super().__init__(f"{key}: {problem}; allowed: {allowed}")
+        super().__init__(key, problem, allowed)
         self.key = key
-        self._args = (key, problem, allowed)
+        self.problem = problem
+        self.allowed = allowed
 
-    def __reduce__(self) -> tuple:  # picklable: it may be raised in a worker process
-        return (type(self), self._args)
+    def __str__(self) -> str:
+        return f"{self.key}: {self.problem}; allowed: {self.allowed}"
+
+
+def shown(value: Any, limit: int = 80) -> str:
+    """``repr(value)``, clipped to ``limit`` characters so an error stays one short line."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[: limit - 5]}...{text[-2:]}"
 
 
 def _require(ok: bool, key: str, value: Any, allowed: str) -> None:
     if not ok:
-        raise ConfigError(key, f"got {value!r}", allowed)
+        raise ConfigError(key, f"got {shown(value)}", allowed)
+
+
+#: Names used in paths, MLflow experiment/run/model names and cell keys.
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_.-]+")
+NAME_ALLOWED = "a name of letters, digits, '_', '.' and '-' (not '.' or '..')"
+
+#: The stages, each a primary config ``conf/<stage>.yaml`` and a ``pipelines.<stage>`` module.
+STAGES = ("demonstrate", "train", "evaluate", "paper")
+
+#: Largest magnitude of any float leaf. No quantity of this simulator (lengths [d.u.], angles
+#: [deg], noise, hyperparameters) is meaningful beyond it, and squares of larger lengths
+#: start to lose the precision the ray caster needs.
+MAX_MAGNITUDE = 1e9
+
+#: An MLflow run id, and the URI forms ``inputs.*`` accept besides a path and a run id.
+RUN_ID_PATTERN = re.compile(r"[0-9a-f]{32}")
+RUNS_URI_PATTERN = re.compile(r"runs:/([0-9a-f]{32})/(\S+)")
+INPUT_SPEC_ALLOWED = (
+    "null (the latest matching run), a product folder (or a file in it), a 32-hex MLflow "
+    "run id, or runs:/<run id>/<product>"
+)
+
+
+#: A tracking URI names its scheme (MLflow 3 refuses a bare path as a file store).
+TRACKING_URI_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*:\S+")
+
+
+def is_safe_name(value: Any) -> bool:
+    """Whether ``value`` is a string matching :data:`NAME_PATTERN`, other than ``.``/``..``."""
+    return (
+        isinstance(value, str)
+        and NAME_PATTERN.fullmatch(value) is not None
+        and value not in (".", "..")
+    )
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 @dataclass
@@ -239,6 +305,18 @@ class TrackingConfig:
     artifact_root: str = MISSING
     experiment: str = MISSING
 
+    def validate(self, prefix: str = "tracking") -> None:
+        if self.enabled:
+            _require(
+                TRACKING_URI_PATTERN.match(self.uri) is not None,
+                f"{prefix}.uri",
+                self.uri,
+                "a URI with a scheme (sqlite:///path, http://host:port, postgresql://...)",
+            )
+        _require(
+            is_safe_name(self.experiment), f"{prefix}.experiment", self.experiment, NAME_ALLOWED
+        )
+
 
 @dataclass
 class TrainerConfig:
@@ -285,6 +363,20 @@ class ProtocolConfig:
     workers: int = 0  # [1] processes for the (env, sensors) pairs; 0 = one per core
 
     def validate(self, prefix: str = "protocol") -> None:
+        for key, allowed in (
+            ("envs", "a non-empty list of env names without repeats"),
+            ("sensors", "a non-empty list of ints >= 1 without repeats"),
+            ("noises", "a non-empty list of floats >= 0 without repeats"),
+        ):
+            values = list(getattr(self, key))
+            _require(
+                len(values) > 0 and len(set(values)) == len(values),
+                f"{prefix}.{key}",
+                values,
+                allowed,
+            )
+        for i, name in enumerate(self.envs):
+            _require(is_safe_name(name), f"{prefix}.envs[{i}]", name, NAME_ALLOWED)
         _require(self.reservoirs >= 1, f"{prefix}.reservoirs", self.reservoirs, "an int >= 1")
         _require(
             self.runs_per_reservoir >= 2 and self.runs_per_reservoir % 2 == 0,
@@ -299,6 +391,21 @@ class ProtocolConfig:
         _require(
             self.workers >= 0, f"{prefix}.workers", self.workers, "an int >= 0 (0: one per core)"
         )
+
+
+@dataclass
+class LimitsConfig:
+    """The work budget (``conf/limits/*.yaml``): a stage whose estimated work exceeds a limit
+    is refused before it starts (:mod:`tmaze.budget`); raise a limit to run it anyway."""
+
+    max_robot_steps: float = MISSING  # [robot-steps] simulated + network steps of the stage
+    max_operations: float = MISSING  # [1] ray-segment tests + multiply-adds, all phases
+    max_memory_gb: float = MISSING  # [GB] estimated peak of the largest arrays alive at once
+
+    def validate(self, prefix: str = "limits") -> None:
+        for key in ("max_robot_steps", "max_operations", "max_memory_gb"):
+            value = getattr(self, key)
+            _require(value > 0, f"{prefix}.{key}", value, "> 0")
 
 
 @dataclass
@@ -317,6 +424,7 @@ class Config:
     evaluator: EvaluatorConfig = MISSING
     protocol: ProtocolConfig = MISSING
     tracking: TrackingConfig = MISSING
+    limits: LimitsConfig = MISSING
     inputs: Any = None  # upstream run ids / paths for stages that chain (train, evaluate)
     experiment: Any = None
     sweep: Any = None
@@ -336,15 +444,19 @@ def register_configs() -> None:
     cs.store(group="evaluator", name="evaluator_schema", node=EvaluatorConfig)
     cs.store(group="protocol", name="protocol_schema", node=ProtocolConfig)
     cs.store(group="tracking", name="tracking_schema", node=TrackingConfig)
+    cs.store(group="limits", name="limits_schema", node=LimitsConfig)
 
 
 def to_object(cfg: Any, schema: type) -> Any:
     """Convert a config node (``DictConfig`` or dataclass) to an instance of ``schema``."""
     if isinstance(cfg, schema):
         return cfg
+    if isinstance(cfg, DictConfig) and OmegaConf.get_type(cfg) is schema:
+        return OmegaConf.to_object(cfg)  # composed onto the schema already: fields checked
     if isinstance(cfg, DictConfig):
         base = OmegaConf.structured(schema)
-        merged = OmegaConf.merge(base, cfg)
+        # resolved in place first: an interpolation such as ${study} refers to the root
+        merged = OmegaConf.merge(base, OmegaConf.to_container(cfg, resolve=True))
         return OmegaConf.to_object(merged)
     if isinstance(cfg, dict):
         return to_object(OmegaConf.create(cfg), schema)
@@ -358,12 +470,225 @@ _VALIDATED_GROUPS: dict[str, type] = {
     "trainer": TrainerConfig,
     "evaluator": EvaluatorConfig,
     "protocol": ProtocolConfig,
+    "tracking": TrackingConfig,
+    "limits": LimitsConfig,
 }
+
+#: Keys of ``inputs`` (upstream products of chained stages).
+INPUT_KEYS = ("demos", "controllers")
+
+
+def _join(prefix: str, key: Any) -> str:
+    return f"{prefix}.{key}" if prefix else str(key)
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def _dataclass_fields(schema: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(schema)
+    return {f.name: hints[f.name] for f in dataclasses.fields(schema)}
+
+
+#: Subtrees whose floats may exceed :data:`MAX_MAGNITUDE` (they count work, not the world).
+UNBOUNDED_KEYS = ("limits",)
+
+
+def check_leaves(
+    node: Any, schema: type | None = None, prefix: str = "", bounded: bool = True
+) -> None:
+    """Generic checks of a config tree: keys against the dataclass ``schema`` (nested
+    dataclass fields recursively), and every float leaf finite, with magnitude at most
+    :data:`MAX_MAGNITUDE` unless under :data:`UNBOUNDED_KEYS` (or ``bounded`` is false).
+
+    Raises
+    ------
+    ConfigError
+        For an unknown key, a missing (``???``) or unresolvable value, or a bad float.
+    """
+    if isinstance(node, DictConfig):
+        fields = _dataclass_fields(schema) if schema is not None else {}
+        for key in node.keys():
+            dotted = _join(prefix, key)
+            if schema is not None and key not in fields:
+                if key == "hydra" and not prefix:
+                    continue
+                raise ConfigError(dotted, "unknown key", f"one of {', '.join(fields)}")
+            try:
+                value = node[key]
+            except OmegaConfBaseException as err:
+                raise ConfigError(
+                    dotted, f"cannot be resolved ({_first_line(err)})", "a value"
+                ) from err
+            sub = fields.get(key)
+            sub = sub if dataclasses.is_dataclass(sub) else None
+            check_leaves(value, sub, dotted, bounded and dotted not in UNBOUNDED_KEYS)
+    elif isinstance(node, ListConfig):
+        for i in range(len(node)):
+            try:
+                value = node[i]
+            except OmegaConfBaseException as err:
+                raise ConfigError(f"{prefix}[{i}]", _first_line(err), "a value") from err
+            check_leaves(value, None, f"{prefix}[{i}]", bounded)
+    elif isinstance(node, float) and not math.isfinite(node):
+        raise ConfigError(prefix, f"got {shown(node)}", "a finite number")
+    elif isinstance(node, float) and bounded and abs(node) > MAX_MAGNITUDE:
+        raise ConfigError(
+            prefix, f"got {shown(node)}", f"a number of magnitude <= {MAX_MAGNITUDE:g}"
+        )
+
+
+def _check_run_keys(cfg: DictConfig) -> None:
+    stage = cfg.get("stage")
+    _require(stage in STAGES, "stage", stage, ", ".join(STAGES))
+    seed = cfg.get("seed")
+    _require(_is_int(seed) and seed >= 0, "seed", seed, "an int >= 0")
+    _require(is_safe_name(cfg.get("study")), "study", cfg.get("study"), NAME_ALLOWED)
+    env = cfg.get("env")
+    if env is not None:  # cells, files and model names are keyed by it
+        _require(is_safe_name(env.get("name")), "env.name", env.get("name"), NAME_ALLOWED)
+    experiment = cfg.get("experiment")  # a tag on every run
+    _require(
+        experiment is None or is_safe_name(experiment),
+        "experiment",
+        experiment,
+        f"null or {NAME_ALLOWED}",
+    )
+
+
+def check_input_spec(spec: Any, key: str) -> None:
+    """``spec`` is None, an existing path, a 32-hex MLflow run id or ``runs:/<id>/<path>``."""
+    if spec is None:
+        return
+    if not isinstance(spec, str) or not spec:
+        raise ConfigError(key, f"got {shown(spec)}", INPUT_SPEC_ALLOWED)
+    if RUN_ID_PATTERN.fullmatch(spec) or RUNS_URI_PATTERN.fullmatch(spec):
+        return
+    if spec.startswith("runs:/"):
+        raise ConfigError(
+            key, f"got {shown(spec)}: not runs:/<32-hex run id>/<path>", INPUT_SPEC_ALLOWED
+        )
+    if "://" in spec or spec.startswith("models:/"):
+        raise ConfigError(key, f"got {shown(spec)}: URI scheme not supported", INPUT_SPEC_ALLOWED)
+    if not Path(spec).exists():
+        raise ConfigError(key, f"got {shown(spec)}: no such file or folder", INPUT_SPEC_ALLOWED)
+
+
+def _check_local_product(path: Path, key: str, cfg: DictConfig) -> None:
+    """A local ``inputs.*`` product must verify (manifest checksums) and fit this config."""
+    from tmaze.models import store
+    from tmaze.products import ProductError, read_manifest
+    from tmaze.stages import check_dataset_fits, load_dataset
+
+    directory = path if path.is_dir() else path.parent
+    try:
+        if key == "inputs.demos":
+            check_dataset_fits(load_dataset(path), cfg, str(path))
+            return
+        meta = read_manifest(directory, store.KIND, (store.FORMAT,))["metadata"]
+    except ProductError as err:
+        raise ConfigError(key, str(err), "a product folder a tmaze stage wrote") from err
+    sensors, count = meta.get("sensors"), meta.get("n_controllers")
+    if sensors is not None and sensors != cfg.robot.n_sensors:
+        raise ConfigError(
+            key,
+            f"{shown(str(path))} holds controllers of {sensors} sensors",
+            f"controllers of robot.n_sensors ({cfg.robot.n_sensors}) sensors",
+        )
+    if count is not None and count != cfg.protocol.reservoirs:
+        raise ConfigError(
+            key,
+            f"{shown(str(path))} holds {count} controllers",
+            f"protocol.reservoirs ({cfg.protocol.reservoirs}) of them",
+        )
+
+
+def _check_output_scale(cfg: DictConfig) -> None:
+    # the readout is fitted to commands / [max_turn_deg, max_speed] (tmaze.protocol)
+    if cfg.get("stage") in ("train", "evaluate", "paper") and cfg.get("robot") is not None:
+        for key in ("max_turn_deg", "max_speed"):
+            value = cfg.robot[key]
+            _require(value > 0, f"robot.{key}", value, "> 0 (it scales the readout's targets)")
+
+
+def _check_inputs(cfg: DictConfig) -> None:
+    inputs = cfg.get("inputs")
+    if inputs is None:
+        return
+    if not isinstance(inputs, Mapping):
+        raise ConfigError(
+            "inputs", f"got {shown(inputs)}", f"a mapping with keys {', '.join(INPUT_KEYS)}"
+        )
+    tracking = cfg.get("tracking")
+    for name, spec in inputs.items():
+        key = f"inputs.{name}"
+        if name not in INPUT_KEYS:
+            raise ConfigError(key, "unknown key", f"one of {', '.join(INPUT_KEYS)}")
+        check_input_spec(spec, key)
+        if spec is None:
+            continue
+        if Path(spec).exists():
+            _check_local_product(Path(spec), key, cfg)
+            continue
+        if tracking is None or not tracking.get("enabled", False):
+            raise ConfigError(
+                key,
+                f"run {shown(spec)} named while tracking is off",
+                "a local path, or a run id with tracking=sqlite|server",
+            )
+        uri = RUNS_URI_PATTERN.fullmatch(spec)
+        if uri is not None:
+            from tmaze.stages import CONTROLLERS_DIR, DATASET_DIR
+
+            product = DATASET_DIR if name == "demos" else CONTROLLERS_DIR
+            _require(uri.group(2) == product, key, spec, f"runs:/<run id>/{product}")
 
 
 def validate(cfg: DictConfig) -> None:
-    """Run every group's range checks on a composed config; raise :class:`ConfigError`."""
+    """Check every value of a composed stage config before any work; raise :class:`ConfigError`.
+
+    In order: :func:`check_leaves` (unknown keys, finite floats), the run keys (``stage``,
+    ``seed``, ``study``, ``env.name``, ``experiment``), each group's ``validate``, the model
+    graph (:func:`tmaze.models.graph.validate_model`), the readout's target scale, the
+    ``inputs`` (a local product is verified against its manifest and must fit the config) and
+    the work budget (:func:`tmaze.budget.check_budget`). Imports reservoirpy (for the model's
+    node classes) but draws no weight; the only data it reads is a local ``inputs.*`` product.
+    """
+    check_leaves(cfg, Config)
+    _check_run_keys(cfg)
     for key, schema in _VALIDATED_GROUPS.items():
         node = cfg.get(key)
         if node is not None:
             to_object(node, schema).validate(key)
+    if cfg.get("model") is not None:
+        from tmaze.models.graph import validate_model
+
+        validate_model(cfg.model)
+    _check_output_scale(cfg)
+    _check_inputs(cfg)
+    if cfg.get("limits") is not None:
+        from tmaze.budget import check_budget
+
+        check_budget(cfg)
+
+
+def validate_choices(cfg: DictConfig, choices: Mapping[str, Any]) -> None:
+    """Checks that need Hydra's runtime group choices (``HydraConfig.get().runtime.choices``).
+
+    The paper stage composes each cell as ``env=<env.name>`` and keys its controllers by
+    ``env.name``, so there ``env.name`` must be the name of the env config it came from: an
+    ``env.name=X`` override would give every env the name X and let env-B cells reuse the
+    env-A controllers.
+    """
+    if cfg.get("stage") == "paper":
+        choice = choices.get("env")
+        name = cfg.env.name
+        _require(
+            choice is None or name == choice,
+            "env.name",
+            name,
+            f"{shown(choice)} in a paper run, the name of env={choice} (cells are keyed by it); "
+            "choose another env config instead",
+        )

@@ -17,7 +17,14 @@ from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from tmaze.app import CONF_DIR, compose_config
-from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object, validate
+from tmaze.config import (
+    RUNS_URI_PATTERN,
+    DemonstratorConfig,
+    EnvConfig,
+    RobotConfig,
+    to_object,
+    validate,
+)
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
@@ -490,8 +497,9 @@ def upstream_product(
     Parameters
     ----------
     spec : str or None
-        A local path (the product folder or a file in it), an MLflow run id, or None for the
-        latest finished ``stage`` run whose product hash matches ``cfg``.
+        A local path (the product folder or a file in it), an MLflow run id,
+        ``runs:/<run id>/<product>``, or None for the latest finished ``stage`` run whose
+        product hash matches ``cfg``.
 
     Returns
     -------
@@ -508,8 +516,9 @@ def upstream_product(
         run_id = tracking.find_latest_finished(stage, tags=product_tags(cfg, stage))
         if run_id is None:
             return None
-    else:
-        run_id = str(spec)
+    else:  # a run id, or runs:/<run id>/<product> (checked by tmaze.config.validate)
+        uri = RUNS_URI_PATTERN.fullmatch(str(spec))
+        run_id = uri.group(1) if uri else str(spec)
     expected = tracking.run_tags(run_id).get(PRODUCT_SHA_TAG + product)
     if expected is None:
         raise ProductError(
