@@ -8,13 +8,14 @@ defaults:
   - evaluator: default
   - protocol: paper
   - model: esn
-  - tracking: sqlite
+  - tracking: default
   - limits: default
   - experiment: null
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow
+  - override hydra/help: tmaze
   - _self_
 
 stage: train
@@ -27,6 +28,11 @@ force: false               # recompute even if a finished run with the same conf
 # same second never share a folder. The stage's name comes from the primary config, never
 # from a value the user can override.
 hydra:
+  help:
+    header: |-
+      tmaze train: fit the readouts of the protocol.reservoirs controllers of one (env, sensors)
+      pair on demonstrations (inputs.demos, or the latest matching demonstrate run) and log
+      each controller as an MLflow model.
   run:
     dir: outputs/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S}_${oc.env:TMAZE_LAUNCH_ID}
   sweep:

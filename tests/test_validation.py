@@ -164,10 +164,6 @@ def test_input_specs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         validate(compose_config("train", overrides))
     bad = [
         ("tracking=off", "inputs.demos=nothing.npz", "no such file"),
-        ("tracking=off", "inputs.demos=empty", "no manifest.json"),
-        ("tracking=off", "inputs.demos=short", "dataset has 14 inputs x 57 steps"),
-        ("tracking=off", "inputs.demos=tampered", "sha256 does not match"),
-        ("tracking=off", "inputs.controllers=demos", "expected 'controllers'"),
         ("tracking=off", f"inputs.demos={run_id}", "tracking is off"),
         ("tracking=sqlite", "inputs.demos=runs:/abc/demos", "not runs:/"),
         ("tracking=sqlite", f"inputs.controllers=runs:/{run_id}/demos", "got 'runs:/"),
@@ -180,6 +176,19 @@ def test_input_specs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
             validate(compose_config("train", [tracking, override]))
     with pytest.raises(ConfigError, match=r"^inputs\.demo: unknown key"):
         validate(compose_config("train", ["+inputs.demo=x"]))
+    # what a named local product holds is verified by the stage's input loaders, which
+    # tmaze.app.stage_main runs before any run or folder exists
+    from tmaze.products import ProductError
+    from tmaze.stages import load_controllers_input, load_demos_input
+
+    for folder, loader, problem in [
+        ("empty", load_demos_input, "no manifest.json"),
+        ("short", load_demos_input, "dataset has 14 inputs x 57 steps"),
+        ("tampered", load_demos_input, "sha256 does not match"),
+        ("demos", load_controllers_input, "expected 'controllers'"),
+    ]:
+        with pytest.raises(ProductError, match=re.escape(problem)):
+            loader(tmp_path / folder, None, cfg, folder)
 
 
 @pytest.mark.parametrize(

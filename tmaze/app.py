@@ -1,11 +1,13 @@
 """Entry-point plumbing shared by the stage scripts in ``pipelines/``.
 
 :func:`stage_main` wraps ``hydra.main``: it registers the config schemas, checks every value
-before the stage does any work (a :class:`~tmaze.config.ConfigError`, and any error Hydra
-raises while composing, becomes one line on stderr, exit status 2 and no output directory
-left behind; in a multirun only that job fails), opens the stage's MLflow run and short-cuts a
-stage whose finished run can be reused. :func:`compose_config` composes the same configs
-outside a running stage (tests, notebooks, the gymnasium view).
+and every input before the stage does any work (a :class:`~tmaze.config.ConfigError`, any
+error Hydra raises while composing, an unusable store or a bad upstream product becomes one
+line on stderr, exit status 2 and no output directory left behind; in a multirun only that
+job fails), opens the stage's MLflow run, short-cuts a stage whose finished run can be
+reused, and ends by printing the result, the output folder, the run and the command that
+opens it in the UI. :func:`compose_config` composes the same configs outside a running stage
+(tests, notebooks, the gymnasium view).
 
 Each launching process gets its own output folder: ``hydra.run.dir`` / ``hydra.sweep.dir``
 end in the launch id :data:`LAUNCH_ENV` that :func:`stage_main` exports before Hydra composes
@@ -14,11 +16,13 @@ end in the launch id :data:`LAUNCH_ENV` that :func:`stage_main` exports before H
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import logging
 import os
 import shutil
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +30,18 @@ from omegaconf import DictConfig
 
 from tmaze.config import ConfigError, register_configs, shown, validate, validate_choices
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+def _conf_dir() -> Path:
+    # An installed wheel ships the configs as tmaze/conf; a checkout keeps them top-level.
+    packaged = Path(__file__).resolve().parent / "conf"
+    return packaged if packaged.is_dir() else Path(__file__).resolve().parents[1] / "conf"
+
+
+CONF_DIR = _conf_dir()
+"""The primary config directory (``conf/`` of the checkout, or ``tmaze/conf`` installed)."""
+
+log = logging.getLogger(__name__)
+
 
 #: Environment variable holding the launching process's id, the last part of its output
 #: folder (``conf/<stage>.yaml``: ``hydra.run.dir``, ``hydra.sweep.dir``).
@@ -39,11 +54,42 @@ def _pin_blas_threads() -> None:
         os.environ.setdefault(var, "1")
 
 
+def progress_enabled() -> bool:
+    """Whether stages show progress bars: not when ``TQDM_DISABLE`` is set to a true value."""
+    value = os.environ.get("TQDM_DISABLE", "").strip().lower()
+    return value in ("", "0", "false", "no", "off")
+
+
+@contextlib.contextmanager
+def console() -> Iterator[None]:
+    """Log lines and warnings are written above the progress bars, never glued onto them."""
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    logging.captureWarnings(True)
+    try:
+        with logging_redirect_tqdm():
+            yield
+    finally:
+        logging.captureWarnings(False)
+
+
 def output_dir() -> Path:
     """The Hydra run (or sweep job) directory of the running stage."""
     from hydra.core.hydra_config import HydraConfig
 
     return Path(HydraConfig.get().runtime.output_dir)
+
+
+def task_overrides() -> list[str]:
+    """The running stage's overrides that a config composed for one of its cells needs:
+    the task overrides and ``hydra.searchpath`` (a user's own config folders)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return []
+    overrides = HydraConfig.get().overrides
+    searchpath = [o for o in overrides.hydra if o.split("=")[0].lstrip("+~") == "hydra.searchpath"]
+    return [*searchpath, *overrides.task]
 
 
 def _in_multirun() -> bool:
@@ -164,6 +210,11 @@ def _discard_output_dir() -> None:
     # Only what Hydra itself wrote is there yet; remove it so a bad config leaves nothing.
     if path.exists() and all(p.name in {".hydra"} or p.suffix == ".log" for p in path.iterdir()):
         shutil.rmtree(path)
+        cwd = Path.cwd().resolve()
+        for parent in path.resolve().parents:  # outputs/<stage>/ made for it alone
+            if parent == cwd or cwd not in parent.parents or any(parent.iterdir()):
+                break
+            parent.rmdir()
 
 
 def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) -> DictConfig:
@@ -193,8 +244,35 @@ def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) ->
         return compose(stage, overrides=list(overrides))
 
 
+def report(stage: str, out: Path, run: Any, result: str) -> str:
+    """What a stage prints when it ends: its result, where the files are, which run holds it."""
+    lines = [result, ""] if result else []
+    lines.append(f"outputs:    {out}")
+    if run is None or run.run_id is None:
+        lines.append("MLflow:     tracking off (tracking=off): no run recorded")
+    else:
+        store = run.store
+        how = "reused (force=true recomputes)" if run.reused else "new"
+        lines.append(f"MLflow run: {run.run_id} ({how}), experiment {store.experiment}")
+        lines.append(f"store:      {store.display_uri}")
+        lines.append(f"open:       {store.ui_command()}   ->  {store.run_url(run.run_id)}")
+        lines.append(f"all runs:   {store.view_url()}")
+    return "\n".join(lines)
+
+
+def _store_line(cfg: DictConfig) -> str:
+    from tmaze.tracking import redact_credentials
+
+    if not cfg.tracking.enabled:
+        return "MLflow store: none (tracking=off)"
+    uri = str(cfg.tracking.uri)
+    source = " (from MLFLOW_TRACKING_URI)" if os.environ.get("MLFLOW_TRACKING_URI") == uri else ""
+    return f"MLflow store: {redact_credentials(uri)}{source}, experiment {cfg.tracking.experiment}"
+
+
 StageTask = Callable[[DictConfig, Any, Path], float]
 Precheck = Callable[[DictConfig, list[str]], None]
+Covers = Callable[[DictConfig, list[str]], list[DictConfig]]
 
 
 def check_stage(
@@ -241,13 +319,18 @@ def check_stage(
 
 
 def check_paper_cells(cfg: DictConfig, overrides: list[str]) -> None:
-    """The paper stage's precheck: compose and validate every cell
-    (:func:`tmaze.stages.cell_configs`) before the run, and refuse two cells of one name
-    (cells, their controllers and outputs are keyed by env name, sensors and noise)."""
+    """The paper stage's checks of its cells, for callers outside a stage: compose and
+    validate every cell (:func:`tmaze.stages.cell_configs`), then :func:`check_cells`."""
     from tmaze.stages import cell_configs
 
+    check_cells(cell_configs(cfg, overrides))
+
+
+def check_cells(cells: Sequence[DictConfig]) -> None:
+    """Refuse two cells of one name (cells, their controllers and outputs are keyed by env
+    name, sensors and noise)."""
     seen: set[tuple[str, int, float]] = set()
-    for cell in cell_configs(cfg, overrides):
+    for cell in cells:
         name = (str(cell.env.name), int(cell.robot.n_sensors), float(cell.evaluator.sensor_noise))
         if name in seen:
             raise ConfigError(
@@ -259,14 +342,20 @@ def check_paper_cells(cfg: DictConfig, overrides: list[str]) -> None:
 
 
 def stage_main(
-    config_name: str, objective: str, precheck: Precheck | None = None
+    config_name: str,
+    objective: str,
+    consumes: Mapping[str, Callable[..., Any]] | None = None,
+    produces: str | None = None,
+    covers: Covers | None = None,
+    results: Sequence[str] = (),
 ) -> Callable[[StageTask], Callable[[], Any]]:
     """Decorate a stage ``task(cfg, run, out) -> metric`` into a Hydra application.
 
-    The wrapper validates ``cfg``, configures MLflow from ``cfg.tracking`` and opens the
-    stage's run (:func:`tmaze.tracking.stage_run`); ``task`` gets that run and the Hydra output
-    directory. A reusable finished run returns its ``objective`` metric without calling
-    ``task``. The returned value is what a Hydra sweeper optimises.
+    The wrapper validates ``cfg`` and opens the stage's run (:func:`tmaze.tracking.stage_run`)
+    with the products it consumes already verified (``run.inputs``); ``task`` gets that run
+    and the Hydra output directory. A reusable finished run returns its ``objective`` metric
+    without calling ``task`` and copies ``results`` into the new output folder. The returned
+    value is what a Hydra sweeper optimises.
 
     Parameters
     ----------
@@ -274,41 +363,68 @@ def stage_main(
         Primary config in ``conf/`` and the stage's name.
     objective : str
         Metric the stage returns (read back from a reused run).
-    precheck : callable, optional
-        ``precheck(cfg, overrides)``: further checks before any work (see :func:`check_stage`).
+    consumes : mapping, optional
+        Product name -> loader ``(folder, expected_sha256, cfg, source) -> value``.
+    produces : str, optional
+        The product the stage writes.
+    covers : callable, optional
+        ``covers(cfg, overrides) -> cell configs`` for a stage that covers several cells.
+    results : sequence of str
+        Output files that hold the stage's result (copied from a reused run; printed).
     """
 
     def decorate(task: StageTask) -> Callable[[], Any]:
         import hydra
+
+        from tmaze import stages, tracking
+        from tmaze.products import ProductError
 
         @functools.wraps(task)
         def checked(cfg: DictConfig) -> Any:
             from hydra.core.hydra_config import HydraConfig
 
             hydra_cfg = HydraConfig.get()
-            try:
-                check_stage(
-                    cfg,
-                    config_name,
-                    dict(hydra_cfg.runtime.choices),
-                    list(hydra_cfg.overrides.task),
-                    precheck,
-                )
-            except ConfigError as err:
-                _discard_output_dir()
-                print(f"config error: {err}", file=sys.stderr)
-                err.printed = True  # pickled with it from a sweep worker
-                if _in_multirun():
-                    raise  # a failed job: Hydra runs the rest of the sweep, then reports it
-                sys.exit(2)
-            from tmaze import tracking
-
             out = output_dir()
-            tracking.configure(cfg.tracking)
-            with tracking.stage_run(cfg, config_name, out) as run:
-                if run.reused:
-                    return run.metrics()[objective]
-                return task(cfg, run, out)
+            with contextlib.ExitStack() as stack:
+                try:
+                    check_stage(cfg, config_name, dict(hydra_cfg.runtime.choices), task_overrides())
+                    cells = None
+                    if covers is not None:
+                        try:
+                            cells = covers(cfg, task_overrides())
+                        except ConfigError:
+                            raise
+                        except Exception as err:  # a cell's composition error is bad input
+                            bad_input = as_config_error(err)
+                            if bad_input is None:
+                                raise
+                            raise bad_input from err
+                        check_cells(cells)
+                    log.info("%s", _store_line(cfg))
+                    run = stack.enter_context(
+                        tracking.stage_run(
+                            cfg,
+                            config_name,
+                            out,
+                            consumes=consumes,
+                            produces=produces,
+                            covers=cells,
+                            results=results,
+                            description=stages.describe(config_name, cfg, cells),
+                        )
+                    )
+                except (ConfigError, ProductError, tracking.StoreError) as err:
+                    _discard_output_dir()
+                    kind = {ConfigError: "config", ProductError: "input"}.get(type(err), "tracking")
+                    print(f"{kind} error: {err}", file=sys.stderr)
+                    err.printed = True  # pickled with it from a sweep worker
+                    if _in_multirun():
+                        raise  # a failed job: Hydra runs the rest of the sweep, then reports it
+                    sys.exit(2)
+                with console():
+                    value = run.metrics()[objective] if run.reused else task(cfg, run, out)
+            print(report(config_name, out, run, stages.result_text(config_name, out)), flush=True)
+            return value
 
         app = hydra.main(config_path=str(CONF_DIR), config_name=config_name, version_base="1.3")(
             checked

@@ -40,38 +40,13 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-
-class ConfigError(ValueError):
-    """A configuration value outside what the framework accepts.
-
-    The message is one line: ``<dotted.key>: <problem>; allowed: <what is allowed>``. The
-    exception pickles (its ``args`` are the constructor's), so a sweep worker can send it back.
-    """
-
-    def __init__(self, key: str, problem: str, allowed: str) -> None:
-        super().__init__(key, problem, allowed)
-        self.key = key
-        self.problem = problem
-        self.allowed = allowed
-
-    def __str__(self) -> str:
-        return f"{self.key}: {self.problem}; allowed: {self.allowed}"
-
-
-def shown(value: Any, limit: int = 80) -> str:
-    """``repr(value)``, clipped to ``limit`` characters so an error stays one short line."""
-    text = repr(value)
-    return text if len(text) <= limit else f"{text[: limit - 5]}...{text[-2:]}"
+from tmaze.errors import NAME_ALLOWED, ConfigError, is_safe_name, shown
 
 
 def _require(ok: bool, key: str, value: Any, allowed: str) -> None:
     if not ok:
         raise ConfigError(key, f"got {shown(value)}", allowed)
 
-
-#: Names used in paths, MLflow experiment/run/model names and cell keys.
-NAME_PATTERN = re.compile(r"[A-Za-z0-9_.-]+")
-NAME_ALLOWED = "a name of letters, digits, '_', '.' and '-' (not '.' or '..')"
 
 #: The stages, each a primary config ``conf/<stage>.yaml`` and a ``pipelines.<stage>`` module.
 STAGES = ("demonstrate", "train", "evaluate", "paper")
@@ -92,15 +67,6 @@ INPUT_SPEC_ALLOWED = (
 
 #: A tracking URI names its scheme (MLflow 3 refuses a bare path as a file store).
 TRACKING_URI_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*:\S+")
-
-
-def is_safe_name(value: Any) -> bool:
-    """Whether ``value`` is a string matching :data:`NAME_PATTERN`, other than ``.``/``..``."""
-    return (
-        isinstance(value, str)
-        and NAME_PATTERN.fullmatch(value) is not None
-        and value not in (".", "..")
-    )
 
 
 def _is_int(value: Any) -> bool:
@@ -301,9 +267,10 @@ class TrackingConfig:
     """Where results go (``conf/tracking/*.yaml``); ``enabled: false`` turns MLflow off."""
 
     enabled: bool = MISSING
-    uri: str = MISSING  # relative paths resolve against the project root
+    uri: str = MISSING  # relative paths resolve against the launch directory
     artifact_root: str = MISSING
     experiment: str = MISSING
+    register: bool = MISSING  # also register every logged controller in the Model Registry
 
     def validate(self, prefix: str = "tracking") -> None:
         if self.enabled:
@@ -435,16 +402,9 @@ def register_configs() -> None:
     """Register the schemas in Hydra's ``ConfigStore``; called by the pipelines, never on import."""
     from hydra.core.config_store import ConfigStore
 
-    cs = ConfigStore.instance()
-    cs.store(name="config_schema", node=Config)
-    cs.store(group="env", name="env_schema", node=EnvConfig)
-    cs.store(group="robot", name="robot_schema", node=RobotConfig)
-    cs.store(group="demonstrator", name="demonstrator_schema", node=DemonstratorConfig)
-    cs.store(group="trainer", name="trainer_schema", node=TrainerConfig)
-    cs.store(group="evaluator", name="evaluator_schema", node=EvaluatorConfig)
-    cs.store(group="protocol", name="protocol_schema", node=ProtocolConfig)
-    cs.store(group="tracking", name="tracking_schema", node=TrackingConfig)
-    cs.store(group="limits", name="limits_schema", node=LimitsConfig)
+    # Only the root schema: it types every group through its fields. Group schemas stored as
+    # group options would be listed by --help as choices (env=env_schema crashes).
+    ConfigStore.instance().store(name="config_schema", node=Config)
 
 
 def to_object(cfg: Any, schema: type) -> Any:
@@ -576,35 +536,6 @@ def check_input_spec(spec: Any, key: str) -> None:
         raise ConfigError(key, f"got {shown(spec)}: no such file or folder", INPUT_SPEC_ALLOWED)
 
 
-def _check_local_product(path: Path, key: str, cfg: DictConfig) -> None:
-    """A local ``inputs.*`` product must verify (manifest checksums) and fit this config."""
-    from tmaze.models import store
-    from tmaze.products import ProductError, read_manifest
-    from tmaze.stages import check_dataset_fits, load_dataset
-
-    directory = path if path.is_dir() else path.parent
-    try:
-        if key == "inputs.demos":
-            check_dataset_fits(load_dataset(path), cfg, str(path))
-            return
-        meta = read_manifest(directory, store.KIND, (store.FORMAT,))["metadata"]
-    except ProductError as err:
-        raise ConfigError(key, str(err), "a product folder a tmaze stage wrote") from err
-    sensors, count = meta.get("sensors"), meta.get("n_controllers")
-    if sensors is not None and sensors != cfg.robot.n_sensors:
-        raise ConfigError(
-            key,
-            f"{shown(str(path))} holds controllers of {sensors} sensors",
-            f"controllers of robot.n_sensors ({cfg.robot.n_sensors}) sensors",
-        )
-    if count is not None and count != cfg.protocol.reservoirs:
-        raise ConfigError(
-            key,
-            f"{shown(str(path))} holds {count} controllers",
-            f"protocol.reservoirs ({cfg.protocol.reservoirs}) of them",
-        )
-
-
 def _check_output_scale(cfg: DictConfig) -> None:
     # the readout is fitted to commands / [max_turn_deg, max_speed] (tmaze.protocol)
     if cfg.get("stage") in ("train", "evaluate", "paper") and cfg.get("robot") is not None:
@@ -630,8 +561,7 @@ def _check_inputs(cfg: DictConfig) -> None:
         if spec is None:
             continue
         if Path(spec).exists():
-            _check_local_product(Path(spec), key, cfg)
-            continue
+            continue  # what it holds is verified by the stage's input loaders
         if tracking is None or not tracking.get("enabled", False):
             raise ConfigError(
                 key,
@@ -640,10 +570,8 @@ def _check_inputs(cfg: DictConfig) -> None:
             )
         uri = RUNS_URI_PATTERN.fullmatch(spec)
         if uri is not None:
-            from tmaze.stages import CONTROLLERS_DIR, DATASET_DIR
-
-            product = DATASET_DIR if name == "demos" else CONTROLLERS_DIR
-            _require(uri.group(2) == product, key, spec, f"runs:/<run id>/{product}")
+            # inputs.<product> names the product folder a run holds (demos, controllers)
+            _require(uri.group(2) == name, key, spec, f"runs:/<run id>/{name}")
 
 
 def validate(cfg: DictConfig) -> None:

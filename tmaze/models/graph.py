@@ -41,7 +41,7 @@ from reservoirpy import Model
 from reservoirpy.node import Node, TrainableNode
 from reservoirpy.nodes import Input
 
-from tmaze.config import NAME_ALLOWED, ConfigError, is_safe_name, shown
+from tmaze.errors import NAME_ALLOWED, ConfigError, is_safe_name, shown
 
 #: Reserved source name for the sensor vector in ``edges``.
 INPUT = "input"
