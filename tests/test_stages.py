@@ -108,8 +108,9 @@ def test_run_protocol_gives_the_same_outputs_in_any_number_of_worker_processes(t
     one, two = tmp_path / "1", tmp_path / "2"
     assert (one / "tables.json").read_bytes() == (two / "tables.json").read_bytes()
     assert (one / "tables.md").read_bytes() == (two / "tables.md").read_bytes()
-    episodes = sorted(p.name for p in one.glob("episodes_*.npz"))
-    assert len(episodes) == 8 and episodes == sorted(p.name for p in two.glob("episodes_*.npz"))
+    episodes = sorted(str(p.relative_to(one)) for p in one.glob("cells/*/episodes.npz"))
+    assert len(episodes) == 8
+    assert episodes == sorted(str(p.relative_to(two)) for p in two.glob("cells/*/episodes.npz"))
     for name in episodes:
         with np.load(one / name) as a, np.load(two / name) as b:
             assert a.files == b.files
