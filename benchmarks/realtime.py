@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="small smoke run")
     parser.add_argument("--repeats", type=int, default=None)
-    parser.add_argument("--engine", default="reference", help="the server's serve.engine")
+    parser.add_argument("--engine", default="batched", help="the server's serve.engine")
     parser.add_argument("--output", type=Path, default=HERE / "realtime.json")
     args = parser.parse_args(argv)
     repeats = args.repeats or (1 if args.quick else 3)

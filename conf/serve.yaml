@@ -37,7 +37,7 @@ inputs:
 serve:
   host: 127.0.0.1          # this machine only; 0.0.0.0 listens on every interface (set a token)
   port: 5757               # 0 = any free port; the address is written to <output dir>/endpoint
-  engine: reference        # reference (per-session reservoirpy Model.step)
+  engine: batched          # batched (one vectorised step for all waiting sessions) | reference (per-session reservoirpy Model.step)
   max_sessions: 10000      # [1] open sessions across all connections
   max_connections: 64      # [1] open client connections
   idle_timeout_s: 600      # [s] a session unused this long is closed (and a silent connection without sessions)

@@ -26,7 +26,7 @@ from tmaze.config import ConfigError, EnvConfig, RobotConfig, ServeConfig, to_ob
 from tmaze.evaluate import evaluate_closed_loop
 from tmaze.models.controller import Controller
 from tmaze.serve import RemoteError, ServerGone, connect, wire
-from tmaze.serve.engine import ReferenceSessions
+from tmaze.serve.engine import ENGINES, make_engine
 from tmaze.serve.server import ControllerServer
 from tmaze.serve.stats import LatencyHistogram
 from tmaze.serve.wire import ErrorCode, MessageType
@@ -64,9 +64,9 @@ class Served:
 
     def __init__(self, controllers, *overrides: str, token: str | None = None) -> None:
         details = {"controllers": {"source": "test", "sha256": "0" * 64, "names": ["a", "b"]}}
-        self.server = ControllerServer(
-            ReferenceSessions(controllers), settings(*overrides), token, details
-        )
+        config = settings(*overrides)
+        engine = make_engine(controllers, config.engine)
+        self.server = ControllerServer(engine, config, token, details)
         self.endpoint = self.server.bind()
         self.thread = threading.Thread(target=self.server.serve, daemon=True)
         self.thread.start()
@@ -209,10 +209,12 @@ def test_latency_percentiles_never_understate_and_stay_within_a_bin() -> None:
 # --- sessions ---------------------------------------------------------------------------
 
 
-def test_interleaved_sessions_step_exactly_like_model_step(controllers, sensors) -> None:
+@pytest.mark.parametrize("kind", ENGINES)
+def test_interleaved_sessions_step_exactly_like_model_step(controllers, sensors, kind) -> None:
     """Each session's commands equal reservoirpy's Model.step on that robot alone, whatever
-    subset of sessions is stepped with it."""
-    engine = ReferenceSessions(controllers)
+    subset of sessions is stepped with it, with either session engine."""
+    engine = make_engine(controllers, kind)
+    assert engine.name == kind
     plan = [0, 1, 0, 1]  # controller of each session; sessions 0 and 2 share a model
     handles = np.array([engine.open(c) for c in plan])
     T = 30
@@ -239,10 +241,12 @@ def test_interleaved_sessions_step_exactly_like_model_step(controllers, sensors)
 # --- remote closed loop == in process ---------------------------------------------------
 
 
-def test_remote_closed_loop_equals_both_in_process_engines(serve, controllers) -> None:
+@pytest.mark.parametrize("kind", ENGINES)
+def test_remote_closed_loop_equals_both_in_process_engines(serve, controllers, kind) -> None:
     cfg = compose_config("evaluate", SMALL)
     env, robot = to_object(cfg.env, EnvConfig), to_object(cfg.robot, RobotConfig)
-    served = serve()
+    served = serve(f"serve.engine={kind}")
+    assert served.server.engine.name == kind
     args = (env, robot, 0.05, 6, 3)
     with connect(served.endpoint) as server:
         remote = evaluate_closed_loop(server.controllers(), *args, engine="remote", progress=False)

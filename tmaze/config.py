@@ -344,7 +344,7 @@ class ServeConfig:
 
     host: str = MISSING  # interface to listen on; 127.0.0.1 = this machine only
     port: int = MISSING  # TCP port; 0 = any free port (written to <output dir>/endpoint)
-    engine: str = MISSING  # session engine: reference (per-session reservoirpy Model.step)
+    engine: str = MISSING  # session engine: batched | reference (per-session Model.step)
     max_sessions: int = MISSING  # [1] open sessions across all connections
     max_connections: int = MISSING  # [1] open client connections
     idle_timeout_s: float = MISSING  # [s] a session unused this long is closed

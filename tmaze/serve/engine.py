@@ -8,18 +8,22 @@ it — so a robot driven through the server behaves exactly as in process.
 
 :class:`ReferenceSessions` meets that by construction: one reservoirpy ``Model`` per
 controller, and each session's node states and delay buffers are put into the model around
-its own ``Model.step`` call.
+its own ``Model.step`` call. :class:`BatchedSessions` keeps every session's state in the
+batched engine's session pool and steps all the sessions of a call at once.
 """
 
 from __future__ import annotations
 
 import itertools
+import logging
 from collections.abc import Sequence
 from typing import Any, Protocol
 
 import numpy as np
 
 from tmaze.models.controller import Controller
+
+log = logging.getLogger(__name__)
 
 
 class SessionEngine(Protocol):
@@ -131,12 +135,64 @@ class ReferenceSessions:
         return out
 
 
-ENGINES = ("reference",)
+class BatchedSessions:
+    """Sessions in the batched engine's :class:`~tmaze.models.batched.SessionPool`: every
+    session stepped together is one vectorised step (one block-diagonal sparse product per
+    reservoir), float64.
+
+    Only the sparse layout (reservoirpy's default scipy-sparse ``W`` / ``Win``) sums each
+    robot's terms in reservoirpy's order, so only it is accepted: see :func:`make_engine`.
+    """
+
+    name = "batched"
+
+    def __init__(self, controllers: Sequence[Controller]) -> None:
+        from tmaze.models.batched import UnsupportedGraph, compile_sessions
+
+        self._pool = compile_sessions(controllers, dtype=np.float64)
+        if self._pool.layout != "sparse":
+            raise UnsupportedGraph(
+                str(controllers[0].name),
+                "*",
+                f"{self._pool.layout} weights agree with Model.step to rounding only",
+            )
+        self.n_controllers = self._pool.n_controllers
+        self.n_inputs = self._pool.n_inputs
+
+    def open(self, controller: int) -> int:
+        return self._pool.open(int(controller))
+
+    def reset(self, session: int) -> None:
+        self._pool.reset(session)
+
+    def close(self, session: int) -> None:
+        self._pool.close(session)
+
+    def __len__(self) -> int:
+        return len(self._pool)
+
+    def step(self, sessions: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self._pool.step(sessions, u)
+
+
+ENGINES = ("batched", "reference")
 """Values of ``serve.engine``."""
 
 
 def make_engine(controllers: Sequence[Controller], kind: str) -> SessionEngine:
-    """The session engine ``kind`` (one of :data:`ENGINES`) over ``controllers``."""
+    """The session engine ``kind`` (one of :data:`ENGINES`) over ``controllers``.
+
+    ``batched`` falls back to ``reference`` (with one log line) for a graph it cannot step
+    exactly, as the closed-loop evaluator does; the engine's ``name`` says which one runs.
+    """
+    if kind == "batched":
+        from tmaze.models.batched import UnsupportedGraph
+
+        try:
+            return BatchedSessions(controllers)
+        except UnsupportedGraph as err:
+            log.warning("%s", err)
+            return ReferenceSessions(controllers)
     if kind == "reference":
         return ReferenceSessions(controllers)
     raise ValueError(f"serve.engine: got {kind!r}; allowed: {', '.join(ENGINES)}")
