@@ -172,12 +172,14 @@ def bench_one_robot(endpoint: str, controllers, cfg, episodes: int, repeats: int
     }
 
 
-def bench_many_robots(endpoint: str, controllers, cfg, repeats: int) -> dict:
+def bench_many_robots(endpoint: str, controllers, cfg, repeats: int, engine_kind: str) -> dict:
     """The cell's episodes, remote against in-process batched; then a replay without the
-    simulator, remote against the in-process batched engine's step alone."""
+    simulator, remote against the in-process batched engine's step and the server's session
+    engine's step alone."""
     from tmaze.models.batched import compile_batched
     from tmaze.protocol import evaluate_controllers
     from tmaze.serve import connect
+    from tmaze.serve.engine import make_engine
 
     def run(engine: str, those):
         cfg.evaluator.engine = engine
@@ -224,6 +226,18 @@ def bench_many_robots(endpoint: str, controllers, cfg, repeats: int) -> dict:
             t0 = time.perf_counter()
             fast.step(inputs[:, t])
             local_steps.append(time.perf_counter() - t0)
+    # the server's own engine in process: the same session engine, sessions opened one by
+    # one in the same order as the server's (so the same state layout), no sockets
+    engine = make_engine(controllers, engine_kind)
+    sessions = np.array([engine.open(int(c)) for c in index])
+    pool_steps = []
+    for _ in range(repeats):
+        for s in sessions.tolist():
+            engine.reset(s)
+        for t in range(inputs.shape[1]):
+            t0 = time.perf_counter()
+            engine.step(sessions, inputs[:, t])
+            pool_steps.append(time.perf_counter() - t0)
     n = inputs.shape[0]
     out["replay"] = {
         "robots": int(n),
@@ -231,6 +245,8 @@ def bench_many_robots(endpoint: str, controllers, cfg, repeats: int) -> dict:
         "remote_robot_steps_per_s": n / float(np.median(trips)),
         "batched_in_process_step": percentiles(local_steps),
         "batched_in_process_robot_steps_per_s": n / float(np.median(local_steps)),
+        "session_engine_in_process_step": percentiles(pool_steps),
+        "session_engine": engine.name,
     }
     return out
 
@@ -284,7 +300,7 @@ def main(argv: list[str] | None = None) -> dict:
         )
         print(f"{len(controllers)} controllers x {cfg.protocol.runs_per_reservoir} robots")
         with served(product, Path(tmp) / "serve-many", args.engine) as (endpoint, stats):
-            many = bench_many_robots(endpoint, controllers, cfg, repeats)
+            many = bench_many_robots(endpoint, controllers, cfg, repeats, args.engine)
         many["server"] = stats
         results["many_robots"] = many
     cl, rp = many["closed_loop"], many["replay"]
@@ -294,6 +310,7 @@ def main(argv: list[str] | None = None) -> dict:
         "server_latency_p50_ms": server.get("latency_p50_ms"),
         "server_engine_mean_ms": server.get("engine_mean_ms"),
         "server_engine_per_robot_step_us": server.get("engine_per_robot_step_us"),
+        "session_engine_in_process_step_p50_ms": rp["session_engine_in_process_step"]["p50_ms"],
         "batched_in_process_step_p50_ms": rp["batched_in_process_step"]["p50_ms"],
         "batched_in_process_per_robot_step_us": 1e6 / rp["batched_in_process_robot_steps_per_s"],
         "client_round_trip_p50_ms": rp["remote_round_trip"]["p50_ms"],
@@ -306,8 +323,9 @@ def main(argv: list[str] | None = None) -> dict:
     sc = many["server_cost_per_step"]
     print(
         f"  per step of {rp['robots']} robots: server engine {sc['server_engine_mean_ms']:.2f} ms"
-        f" (request p50 {sc['server_latency_p50_ms']:.2f} ms), in-process batched"
-        f" {sc['batched_in_process_step_p50_ms']:.2f} ms, client round trip"
+        f" (request p50 {sc['server_latency_p50_ms']:.2f} ms); in process: the same session"
+        f" engine {sc['session_engine_in_process_step_p50_ms']:.2f} ms, batched policy"
+        f" {sc['batched_in_process_step_p50_ms']:.2f} ms; client round trip"
         f" {sc['client_round_trip_p50_ms']:.2f} ms"
     )
     results["targets"] = {

@@ -261,9 +261,10 @@ def test_remote_closed_loop_equals_both_in_process_engines(serve, controllers, k
     assert served.server.stats.sessions_opened == 12  # reset re-used the sessions
 
 
-def test_one_robot_session_matches_its_controller(serve, controllers, sensors) -> None:
-    served = serve()
-    with connect(served.endpoint) as server:
+@pytest.mark.parametrize("busy_poll_s", [0.0, 0.001], ids=["sleeping", "polling"])
+def test_one_robot_session_matches_its_controller(serve, controllers, sensors, busy_poll_s):
+    served = serve(f"serve.busy_poll_s={busy_poll_s}")
+    with connect(served.endpoint, busy_poll_s=busy_poll_s) as server:
         assert (server.n_controllers, server.n_inputs) == (2, 14)
         robot = server.open(controller=1)
         first = np.array([robot.step(u) for u in sensors[0, :20]])

@@ -352,6 +352,7 @@ class ServeConfig:
     token_env: str = MISSING  # environment variable holding the token clients must send
     require_token: bool = MISSING  # refuse to start when that variable is unset or empty
     report_interval_s: float = MISSING  # [s] log the counters to MLflow this often; 0 = at stop
+    busy_poll_s: float = MISSING  # [s] keep polling this long after a request before sleeping
 
     def validate(self, prefix: str = "serve") -> None:
         import os
@@ -372,6 +373,7 @@ class ServeConfig:
             self.max_message_bytes,
             "1024 .. 2**32 - 1",
         )
+        _require(0 <= self.busy_poll_s <= 1, f"{prefix}.busy_poll_s", self.busy_poll_s, "[0, 1]")
         _require(
             self.report_interval_s >= 0,
             f"{prefix}.report_interval_s",

@@ -25,7 +25,10 @@ from __future__ import annotations
 
 import itertools
 import os
+import select
+import selectors
 import socket
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -40,6 +43,7 @@ TOKEN_ENV = "TMAZE_SERVE_TOKEN"
 default ``serve.token_env``)."""
 
 DEFAULT_TIMEOUT_S = 30.0
+DEFAULT_BUSY_POLL_S = 0.001  # [s] (see Client)
 RECV_BYTES = 1 << 16  # [bytes] read per recv call
 
 
@@ -86,6 +90,10 @@ class Client:
         Sent in the HELLO; default the environment variable :data:`TOKEN_ENV` (if set).
     timeout : float
         [s] longest wait for the connection and for any reply before :class:`ServerGone`.
+    busy_poll_s : float
+        [s] how long to poll for a reply before sleeping. Waking a sleeping CPU costs tens of
+        µs, more than a small step; polling burns this CPU time at most per request. 0: sleep
+        at once.
 
     Attributes
     ----------
@@ -95,13 +103,19 @@ class Client:
     """
 
     def __init__(
-        self, endpoint: str, token: str | None = None, timeout: float = DEFAULT_TIMEOUT_S
+        self,
+        endpoint: str,
+        token: str | None = None,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        busy_poll_s: float = DEFAULT_BUSY_POLL_S,
     ) -> None:
         self._sock: socket.socket | None = None
+        self._readable: selectors.BaseSelector | None = None
         self._policy: RemotePolicy | None = None
         host, port = wire.parse_endpoint(endpoint)
         self.endpoint = wire.format_endpoint(host, port)
         self.timeout = float(timeout)
+        self.busy_poll_s = float(busy_poll_s)
         self._ids = itertools.count(1)
         self._inbox = bytearray()
         try:
@@ -109,7 +123,10 @@ class Client:
         except OSError as err:
             raise ServerGone(f"cannot connect to {self.endpoint}: {_reason(err)}") from None
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._sock.settimeout(self.timeout)
+        # non-blocking: waits are a bounded spin, then a selector with the timeout
+        self._sock.setblocking(False)
+        self._readable = selectors.DefaultSelector()
+        self._readable.register(self._sock, selectors.EVENT_READ)
         if token is None:
             token = os.environ.get(TOKEN_ENV, "")
         msg = self._call(MessageType.HELLO, 0, token.encode())
@@ -121,10 +138,38 @@ class Client:
         self.close()
         return ServerGone(f"controller server {self.endpoint} {why}")
 
+    def _wait(self, deadline: float, writing: bool = False) -> None:
+        """Sleep until the socket is readable (writable), or :class:`ServerGone` at
+        ``deadline`` (``time.monotonic()``)."""
+        assert self._sock is not None
+        remaining = deadline - time.monotonic()
+        if writing:
+            ready = remaining > 0 and select.select([], [self._sock], [], remaining)[1]
+        else:
+            assert self._readable is not None
+            ready = remaining > 0 and self._readable.select(remaining)
+        if not ready:
+            what = "accepted no data" if writing else "sent no reply"
+            raise self._gone(f"{what} within {self.timeout:g} s")
+
+    def _send_all(self, data: bytes) -> None:
+        assert self._sock is not None
+        view, deadline = memoryview(data), time.monotonic() + self.timeout
+        while view:
+            try:
+                view = view[self._sock.send(view) :]
+            except BlockingIOError:
+                self._wait(deadline, writing=True)
+            except OSError as err:
+                raise self._gone(f"dropped the connection ({_reason(err)})") from None
+
     def _recv_frame(self) -> bytes:
-        """The next reply message (without its length prefix); usually one ``recv``."""
+        """The next reply message (without its length prefix). Polls for ``busy_poll_s``
+        before sleeping: waking a sleeping CPU costs more than a small step."""
         assert self._sock is not None
         buf = self._inbox
+        spin_until = time.perf_counter() + self.busy_poll_s
+        deadline = time.monotonic() + self.timeout
         while True:
             if len(buf) >= wire.LENGTH.size:
                 end = wire.LENGTH.size + wire.LENGTH.unpack_from(buf)[0]
@@ -134,8 +179,12 @@ class Client:
                     return data
             try:
                 chunk = self._sock.recv(RECV_BYTES)
-            except TimeoutError:
-                raise self._gone(f"sent no reply within {self.timeout:g} s") from None
+            except BlockingIOError:
+                if time.perf_counter() >= spin_until:
+                    self._wait(deadline)
+                else:
+                    _yield()  # polite: a busy machine runs the server meanwhile
+                continue
             except OSError as err:
                 raise self._gone(f"dropped the connection ({_reason(err)})") from None
             if not chunk:
@@ -147,12 +196,7 @@ class Client:
         if self._sock is None:
             raise ServerGone(f"the connection to {self.endpoint} is closed")
         request_id = next(self._ids) & 0xFFFFFFFF
-        try:
-            self._sock.sendall(wire.frame(msg_type, request_id, count, *body))
-        except TimeoutError:
-            raise self._gone(f"accepted no data within {self.timeout:g} s") from None
-        except OSError as err:
-            raise self._gone(f"dropped the connection ({_reason(err)})") from None
+        self._send_all(wire.frame(msg_type, request_id, count, *body))
         data = self._recv_frame()
         try:
             reply = wire.decode(data)
@@ -173,6 +217,9 @@ class Client:
     def close(self) -> None:
         """Close the connection; the server frees every session opened on it."""
         sock, self._sock = self._sock, None
+        if self._readable is not None:
+            self._readable.close()
+            self._readable = None
         if sock is not None:
             sock.close()
 
@@ -361,9 +408,20 @@ class RemoteController:
         return self.client.open(self.index)
 
 
-def connect(endpoint: str, token: str | None = None, timeout: float = DEFAULT_TIMEOUT_S) -> Client:
+def connect(
+    endpoint: str,
+    token: str | None = None,
+    timeout: float = DEFAULT_TIMEOUT_S,
+    busy_poll_s: float = DEFAULT_BUSY_POLL_S,
+) -> Client:
     """Connect to a controller server (see :class:`Client`)."""
-    return Client(endpoint, token=token, timeout=timeout)
+    return Client(endpoint, token=token, timeout=timeout, busy_poll_s=busy_poll_s)
+
+
+def _yield() -> None:
+    """Give the CPU to any other runnable process (the server, on a busy machine)."""
+    if hasattr(os, "sched_yield"):
+        os.sched_yield()
 
 
 def _reason(err: OSError) -> str:

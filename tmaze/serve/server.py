@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hmac
 import logging
+import os
 import selectors
 import socket
 import time
@@ -41,6 +42,11 @@ log = logging.getLogger(__name__)
 
 RECV_BYTES = 1 << 18  # [bytes] read per recv call
 _BACKLOG = 64
+
+
+def _yield() -> None:
+    if hasattr(os, "sched_yield"):
+        os.sched_yield()
 
 
 class _Session:
@@ -90,7 +96,7 @@ class ControllerServer:
         Holds every session's reservoir state and steps them.
     settings : ServeConfig
         ``host``, ``port`` (0: any free port), ``max_sessions``, ``max_connections``,
-        ``idle_timeout_s``, ``max_message_bytes``, ``report_interval_s``.
+        ``idle_timeout_s``, ``max_message_bytes``, ``report_interval_s``, ``busy_poll_s``.
     token : str, optional
         If given, a client's HELLO must carry exactly this token.
     details : dict, optional
@@ -205,13 +211,25 @@ class ControllerServer:
         idle = float(self.settings.idle_timeout_s)
         tick = min(1.0, idle / 4)
         interval = float(self.settings.report_interval_s)
+        busy_poll = float(self.settings.busy_poll_s)
         next_tick = time.monotonic() + tick
         next_report = time.monotonic() + interval
+        last_event = time.perf_counter()
         log.info("serving %d controllers on %s", self.engine.n_controllers, self.endpoint)
         try:
             while not self._stopping:
-                timeout = max(0.0, next_tick - time.monotonic())
-                for key, mask in sel.select(timeout):
+                # Keep polling for busy_poll_s after the last event before sleeping: a
+                # sleeping CPU takes tens of µs to wake, more than a small step costs.
+                if time.perf_counter() - last_event < busy_poll:
+                    timeout = 0.0
+                else:
+                    timeout = max(0.0, next_tick - time.monotonic())
+                events = sel.select(timeout)
+                if events:
+                    last_event = time.perf_counter()
+                elif timeout == 0.0:
+                    _yield()  # polite polling: a busy machine runs the clients meanwhile
+                for key, mask in events:
                     if key.data == "listener":
                         self._accept()
                     elif key.data == "wake":
