@@ -63,9 +63,12 @@ TARGETS = {
 
 
 @contextlib.contextmanager
-def served(controllers_dir: Path, out: Path, engine: str) -> Iterator[tuple[str, dict]]:
-    """``python -m pipelines.serve`` on ``controllers_dir`` (port 0, tracking off); yields its
-    endpoint and, after SIGTERM on exit, a dict filled with its final counters."""
+def served(
+    controllers_dir: Path, out: Path, engine: str, *overrides: str
+) -> Iterator[tuple[str, dict]]:
+    """``python -m pipelines.serve`` on ``controllers_dir`` (port 0, tracking off, then
+    ``overrides``); yields its endpoint and, after SIGTERM on exit, a dict filled with its
+    final counters."""
     stats: dict = {}
     cmd = [
         sys.executable,
@@ -76,6 +79,7 @@ def served(controllers_dir: Path, out: Path, engine: str) -> Iterator[tuple[str,
         "serve.port=0",
         f"serve.engine={engine}",
         f"hydra.run.dir={out}",
+        *overrides,
     ]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
@@ -150,11 +154,13 @@ def in_process_step_times(controller, inputs: np.ndarray) -> dict:
     return {"reference_model_step": percentiles(ref), "batched_one_robot": percentiles(fast)}
 
 
-def bench_one_robot(endpoint: str, controllers, cfg, episodes: int, repeats: int) -> dict:
+def bench_one_robot(
+    endpoint: str, controllers, cfg, episodes: int, repeats: int, busy_poll_s: float = 0.0
+) -> dict:
     from tmaze.serve import connect
 
     runs, sent = [], None
-    with connect(endpoint) as server:
+    with connect(endpoint, busy_poll_s=busy_poll_s) as server:
         session = server.open(0)
         for r in range(repeats):
             times, sent = one_robot_episodes(session, cfg, episodes, seed=r)
@@ -291,6 +297,17 @@ def main(argv: list[str] | None = None) -> dict:
             one = bench_one_robot(endpoint, controllers, cfg, episodes, repeats)
         one["server"] = stats
         results["one_robot"] = one
+        # the same with both ends polling for 1 ms before they sleep (serve.busy_poll_s):
+        # faster only where each end has a core to itself (docs/serve.md)
+        poll = ("serve.busy_poll_s=0.001",)
+        with served(product, Path(tmp) / "serve-poll", args.engine, *poll) as (endpoint, stats):
+            polling = bench_one_robot(endpoint, controllers, cfg, episodes, repeats, 0.001)
+        results["one_robot_polling"] = {
+            "busy_poll_s": 0.001,
+            "round_trip": polling["round_trip"],
+            "round_trip_repeats": polling["round_trip_repeats"],
+            "server": stats,
+        }
         rt = one["round_trip"]
         ref = one["in_process"]["reference_model_step"]
         print(
@@ -298,6 +315,8 @@ def main(argv: list[str] | None = None) -> dict:
             f" (in process, same inputs: Model.step p50 {ref['p50_ms']:.3f} ms,"
             f" p99 {ref['p99_ms']:.3f} ms)"
         )
+        pt = results["one_robot_polling"]["round_trip"]
+        print(f"  polling both ends: p50 {pt['p50_ms']:.3f} ms, p99 {pt['p99_ms']:.3f} ms")
         print(f"{len(controllers)} controllers x {cfg.protocol.runs_per_reservoir} robots")
         with served(product, Path(tmp) / "serve-many", args.engine) as (endpoint, stats):
             many = bench_many_robots(endpoint, controllers, cfg, repeats, args.engine)

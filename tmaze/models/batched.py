@@ -514,9 +514,18 @@ class DenseRows(Layout):
         return y
 
 
+def _one_robot(ndim: int, axes: tuple[int, int], group: int, row: int) -> tuple[slice, ...]:
+    """Basic-slicing index of one robot, keeping every axis (length 1 on the two)."""
+    index = [slice(None)] * ndim
+    index[axes[0]], index[axes[1]] = slice(group, group + 1), slice(row, row + 1)
+    return tuple(index)
+
+
 def _take(a: np.ndarray, axes: tuple[int, int], groups: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """``a``'s entries of robots ``rows[i, j]`` of groups ``groups[i]``, as a compact array
     with the same axes; ``axes`` are (group axis, robot axis) of ``a``."""
+    if rows.size == 1:  # one robot (a server's lone session): plain slicing, no moveaxis
+        return a[_one_robot(a.ndim, axes, int(groups[0]), int(rows.flat[0]))].copy()
     sub = np.moveaxis(a, axes, (0, 1))[groups[:, None], rows]
     return np.ascontiguousarray(np.moveaxis(sub, (0, 1), axes))
 
@@ -525,6 +534,9 @@ def _put(
     a: np.ndarray, axes: tuple[int, int], groups: np.ndarray, rows: np.ndarray, values: Any
 ) -> None:
     """Inverse of :func:`_take`: write ``values`` back into ``a`` in place."""
+    if rows.size == 1:
+        a[_one_robot(a.ndim, axes, int(groups[0]), int(rows.flat[0]))] = values
+        return
     if isinstance(values, np.ndarray):
         values = np.moveaxis(values, axes, (0, 1))
     np.moveaxis(a, axes, (0, 1))[groups[:, None], rows] = values

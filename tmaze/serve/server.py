@@ -218,8 +218,8 @@ class ControllerServer:
         log.info("serving %d controllers on %s", self.engine.n_controllers, self.endpoint)
         try:
             while not self._stopping:
-                # Keep polling for busy_poll_s after the last event before sleeping: a
-                # sleeping CPU takes tens of µs to wake, more than a small step costs.
+                # Poll for busy_poll_s after the last event before sleeping (0 by default:
+                # on a shared core a polling server misses requests by up to a tick).
                 if time.perf_counter() - last_event < busy_poll:
                     timeout = 0.0
                 else:
