@@ -350,9 +350,21 @@ def test_a_nan_in_one_robot_steps_no_robot_of_the_request(serve, controllers, se
         assert np.array_equal(got[j], reference_commands(controllers[j], sensors[j, :10]))
 
 
-def test_malformed_and_oversized_messages_get_errors_and_the_stream_goes_on(serve) -> None:
+def test_malformed_and_oversized_messages_get_errors_and_the_stream_goes_on(
+    serve, controllers, sensors
+) -> None:
+    """Garbage between a session's steps gets error replies; the session steps on exactly
+    as if it had never come, and the connection takes new requests."""
     served = serve("serve.max_message_bytes=4096")
     raw = Raw(served.endpoint)
+    (robot,) = wire.read_ids(raw.request(MessageType.OPEN, 1, wire.ids_body([0]), rid=2))
+    u = sensors[0, :8]
+
+    def step(t: int) -> np.ndarray:
+        reply = raw.request(MessageType.STEP, 1, wire.step_body([robot], u[t : t + 1]), rid=50 + t)
+        return wire.read_commands(reply)[0]
+
+    commands = [step(t) for t in range(4)]
     raw.send(wire.LENGTH.pack(12) + b"XX" + bytes(10))  # bad magic
     assert raw.error()[0] == ErrorCode.MALFORMED
     raw.send(wire.LENGTH.pack(5) + b"hello")  # shorter than a header
@@ -372,7 +384,10 @@ def test_malformed_and_oversized_messages_get_errors_and_the_stream_goes_on(serv
     (sid,) = wire.read_ids(opened)
     reply = raw.request(MessageType.STEP, 1, wire.step_body([sid], np.zeros((1, 14))))
     assert wire.read_commands(reply).shape == (1, 2)
+    commands += [step(t) for t in range(4, 8)]
+    assert np.array_equal(np.array(commands), reference_commands(controllers[0], u))
     assert served.server.stats.errors["malformed"] == 3
+    assert served.server.stats.errors["too_large"] == 1
 
 
 def test_pipelined_requests_are_answered_in_order(serve) -> None:
@@ -402,6 +417,35 @@ def test_requests_before_hello_are_refused(serve) -> None:
 
 
 # --- limits, token, disconnects ---------------------------------------------------------
+
+
+def other_address() -> str | None:
+    """An IPv4 address of this machine that is not loopback (None if it has none)."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.connect(("10.255.255.255", 9))  # no packet is sent: this only picks a route
+        address = probe.getsockname()[0]
+    except OSError:
+        return None
+    finally:
+        probe.close()
+    return None if address.startswith("127.") else address
+
+
+def test_the_server_listens_on_localhost_unless_told_otherwise(serve) -> None:
+    served = serve()
+    port = wire.parse_endpoint(served.endpoint)[1]
+    assert served.server._listener.getsockname()[0] == "127.0.0.1"
+    address = other_address()
+    if address is not None:  # this machine's other interface does not reach it
+        with pytest.raises(ConnectionRefusedError):
+            socket.create_connection((address, port), timeout=2).close()
+    everywhere = serve("serve.host=0.0.0.0")
+    assert everywhere.server._listener.getsockname()[0] == "0.0.0.0"
+    if address is not None:
+        port = wire.parse_endpoint(everywhere.endpoint)[1]
+        with connect(f"tcp://{address}:{port}") as server:
+            assert server.n_controllers == 2
 
 
 def test_a_disconnecting_client_frees_its_sessions(serve) -> None:
