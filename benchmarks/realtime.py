@@ -11,7 +11,10 @@ per section, so each section's server counters are its own. Then:
 1. **One robot**: a simulated robot in this process drives closed-loop episodes through a
    session, one round trip per control step; the round-trip time of every step (after one
    warm-up episode) gives p50 / p90 / p99 / max, beside what the controller costs in process
-   (reservoirpy ``Model.step`` and the batched engine on one robot, same inputs).
+   (reservoirpy ``Model.step`` and the batched engine on one robot, same inputs). The same
+   again with both ends polling for 1 ms before they sleep (``serve.busy_poll_s``), and
+   with both ends ``SCHED_FIFO`` (``serve.realtime_priority``; where permitted): on a busy
+   machine the default scheduler makes a woken process wait for a core now and then.
 2. **300 robots, one client**: the cell's 300 test episodes with ``evaluator.engine=remote``
    (all robots in one STEP message per step) against the in-process batched engine, timed;
    the outcomes, commands and trajectories must be identical. The same 300 sessions then
@@ -54,6 +57,8 @@ HERE = Path(__file__).resolve().parent
 CELL = ["env=A", "robot=sensors7", "tracking=off"]
 QUICK_CELL = [*CELL, "protocol.reservoirs=2", "protocol.runs_per_reservoir=6"]
 QUICK_CELL += ["demonstrator.n_demos=8", "model.nodes.reservoir.units=100"]
+
+REALTIME_PRIORITY = 10  # SCHED_FIFO priority of the real-time one-robot section
 
 TARGETS = {
     "one_robot_round_trip_p50_ms": 0.5,
@@ -175,6 +180,32 @@ def bench_one_robot(
         "round_trip_repeats": runs,
         "in_process": local,
         "transport_overhead_p50_ms": summary["p50_ms"] - local["reference_model_step"]["p50_ms"],
+    }
+
+
+def bench_one_robot_realtime(
+    product: Path, out: Path, engine: str, controllers, cfg, episodes: int, repeats: int
+) -> dict:
+    """The one-robot round trips with the server and this process (the robot) both
+    ``SCHED_FIFO`` (``serve.realtime_priority``), where this machine permits it."""
+    from tmaze.serve import set_realtime_priority
+    from tmaze.serve.priority import realtime_permitted
+
+    if not realtime_permitted(REALTIME_PRIORITY):
+        return {"permitted": False}
+    option = f"serve.realtime_priority={REALTIME_PRIORITY}"
+    with served(product, out, engine, option) as (endpoint, stats):
+        set_realtime_priority(REALTIME_PRIORITY)
+        try:
+            rt = bench_one_robot(endpoint, controllers, cfg, episodes, repeats)
+        finally:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return {
+        "permitted": True,
+        "priority": REALTIME_PRIORITY,
+        "round_trip": rt["round_trip"],
+        "round_trip_repeats": rt["round_trip_repeats"],
+        "server": stats,
     }
 
 
@@ -308,6 +339,9 @@ def main(argv: list[str] | None = None) -> dict:
             "round_trip_repeats": polling["round_trip_repeats"],
             "server": stats,
         }
+        results["one_robot_realtime"] = bench_one_robot_realtime(
+            product, Path(tmp) / "serve-rt", args.engine, controllers, cfg, episodes, repeats
+        )
         rt = one["round_trip"]
         ref = one["in_process"]["reference_model_step"]
         print(
@@ -317,6 +351,9 @@ def main(argv: list[str] | None = None) -> dict:
         )
         pt = results["one_robot_polling"]["round_trip"]
         print(f"  polling both ends: p50 {pt['p50_ms']:.3f} ms, p99 {pt['p99_ms']:.3f} ms")
+        if results["one_robot_realtime"]["permitted"]:
+            ft = results["one_robot_realtime"]["round_trip"]
+            print(f"  both ends SCHED_FIFO: p50 {ft['p50_ms']:.3f} ms, p99 {ft['p99_ms']:.3f} ms")
         print(f"{len(controllers)} controllers x {cfg.protocol.runs_per_reservoir} robots")
         with served(product, Path(tmp) / "serve-many", args.engine) as (endpoint, stats):
             many = bench_many_robots(endpoint, controllers, cfg, repeats, args.engine)

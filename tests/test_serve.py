@@ -564,6 +564,7 @@ def test_serve_config_composes_and_its_bad_values_name_the_key(monkeypatch) -> N
         ("serve.port=70000", "serve.port"),
         ("serve.max_sessions=0", "serve.max_sessions"),
         ("serve.engine=gpu", "serve.engine"),
+        ("serve.realtime_priority=100", "serve.realtime_priority"),
         ("serve.require_token=true", "serve.require_token"),
         ("evaluator.engine=remote", "evaluator.endpoint"),
         ("evaluator.engine=remote evaluator.endpoint=nohost", "evaluator.endpoint"),
@@ -577,6 +578,37 @@ def test_serve_config_composes_and_its_bad_values_name_the_key(monkeypatch) -> N
     validate(compose_config("evaluate", remote))
     with pytest.raises(ConfigError, match="paper stage"):  # it trains its own controllers
         validate(compose_config("paper", remote))
+
+
+def test_a_realtime_server_runs_its_event_loop_sched_fifo(controllers, tmp_path) -> None:
+    """``serve.realtime_priority`` puts the serving thread under SCHED_FIFO (where this
+    process may; elsewhere the config is refused before anything starts)."""
+    from tmaze.serve.priority import realtime_permitted
+    from tmaze.serve.stage import serve_until_signal
+
+    overrides = ["inputs.controllers=" + "0" * 32, "serve.realtime_priority=5"]
+    if not realtime_permitted(5):
+        with pytest.raises(ConfigError, match=r"^serve\.realtime_priority: got 5"):
+            validate(compose_config("serve", overrides))
+        return
+    validate(compose_config("serve", overrides))
+    config = settings("serve.realtime_priority=5")
+    server = ControllerServer(make_engine(controllers, config.engine), config)
+    server.bind()
+    result: list = []
+    thread = threading.Thread(target=lambda: result.append(serve_until_signal(server, tmp_path)))
+    thread.start()
+    try:
+        assert wait_for(lambda: (tmp_path / "endpoint").exists())
+        assert os.sched_getscheduler(thread.native_id) == os.SCHED_FIFO
+        assert os.sched_getparam(thread.native_id).sched_priority == 5
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER  # only the serving thread
+        with connect(server.endpoint) as client:
+            client.open(0).step(np.zeros(client.n_inputs))
+    finally:
+        server.stop()
+        thread.join(10)
+    assert result and result[0][0].robot_steps == 1
 
 
 # --- MLflow model URIs ------------------------------------------------------------------

@@ -353,11 +353,13 @@ class ServeConfig:
     require_token: bool = MISSING  # refuse to start when that variable is unset or empty
     report_interval_s: float = MISSING  # [s] log the counters to MLflow this often; 0 = at stop
     busy_poll_s: float = MISSING  # [s] keep polling this long after a request before sleeping
+    realtime_priority: int = MISSING  # 0 = the default scheduler; 1..99 = SCHED_FIFO priority
 
     def validate(self, prefix: str = "serve") -> None:
         import os
 
         from tmaze.serve.engine import ENGINES
+        from tmaze.serve.priority import MAX_PRIORITY, realtime_permitted
 
         _require(bool(self.host), f"{prefix}.host", self.host, "a host name or IP address")
         _require(0 <= self.port <= 65535, f"{prefix}.port", self.port, "0..65535 (0 = any free)")
@@ -374,6 +376,15 @@ class ServeConfig:
             "1024 .. 2**32 - 1",
         )
         _require(0 <= self.busy_poll_s <= 1, f"{prefix}.busy_poll_s", self.busy_poll_s, "[0, 1]")
+        priority, key = self.realtime_priority, f"{prefix}.realtime_priority"
+        _require(0 <= priority <= MAX_PRIORITY, key, priority, f"0..{MAX_PRIORITY} (0 = off)")
+        _require(
+            priority == 0 or realtime_permitted(priority),
+            key,
+            priority,
+            "0: this process may not use SCHED_FIFO (it needs CAP_SYS_NICE or ulimit -r >= "
+            f"{priority})",
+        )
         _require(
             self.report_interval_s >= 0,
             f"{prefix}.report_interval_s",

@@ -9,9 +9,19 @@ vector every control step.
 Modules: :mod:`~tmaze.serve.wire` (the versioned wire protocol, ``docs/serve.md``),
 :mod:`~tmaze.serve.engine` (sessions and how they are stepped), :mod:`~tmaze.serve.server`
 (the event loop), :mod:`~tmaze.serve.client` (the robot side), :mod:`~tmaze.serve.stage`
-(what ``pipelines.serve`` runs), :mod:`~tmaze.serve.stats` (counters and latencies).
+(what ``pipelines.serve`` runs), :mod:`~tmaze.serve.stats` (counters and latencies),
+:mod:`~tmaze.serve.priority` (real-time scheduling for a control loop).
 """
 
 from tmaze.serve.client import Client, RemoteError, RemotePolicy, RemoteSession, ServerGone, connect
+from tmaze.serve.priority import set_realtime_priority
 
-__all__ = ["Client", "RemoteError", "RemotePolicy", "RemoteSession", "ServerGone", "connect"]
+__all__ = [
+    "Client",
+    "RemoteError",
+    "RemotePolicy",
+    "RemoteSession",
+    "ServerGone",
+    "connect",
+    "set_realtime_priority",
+]

@@ -18,6 +18,7 @@ from tmaze.models.controller import Controller
 from tmaze.models.store import load_controllers
 from tmaze.products import manifest_sha256
 from tmaze.serve.engine import make_engine
+from tmaze.serve.priority import set_realtime_priority
 from tmaze.serve.server import ControllerServer
 from tmaze.serve.stats import ServerStats
 
@@ -86,6 +87,7 @@ def server_tags(server: ControllerServer) -> dict[str, str]:
         "tmaze.serve.engine": server.engine.name,
         "tmaze.serve.n_controllers": str(server.info.n_controllers),
         "tmaze.serve.token_required": str(server.token_required).lower(),
+        "tmaze.serve.realtime_priority": str(server.settings.realtime_priority),
     }
 
 
@@ -96,7 +98,8 @@ def serve_until_signal(
 ) -> tuple[ServerStats, str]:
     """Serve until SIGTERM or SIGINT (Ctrl-C), then stop cleanly.
 
-    While serving, ``out/endpoint`` holds the server's address (for scripts that started it
+    The calling thread runs the event loop, ``SCHED_FIFO`` if ``serve.realtime_priority``
+    is set. While serving, ``out/endpoint`` holds the server's address (for scripts that started it
     on port 0). Returns the final counters and the signal that stopped it (``""`` if
     :meth:`ControllerServer.stop` was called otherwise).
     """
@@ -111,6 +114,7 @@ def serve_until_signal(
         previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     endpoint_file = Path(out) / ENDPOINT_FILE
     endpoint_file.parent.mkdir(parents=True, exist_ok=True)
+    set_realtime_priority(server.settings.realtime_priority)
     endpoint_file.write_text(f"{server.endpoint}\n")
     try:
         stats = server.serve(report)
