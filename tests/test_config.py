@@ -62,11 +62,32 @@ def test_every_experiment_composes(experiment):
         ("evaluator.sensor_noise=-1", "evaluator.sensor_noise"),
         ("protocol.runs_per_reservoir=7", "protocol.runs_per_reservoir"),
         ("demonstrator.n_demos=1", "demonstrator.n_demos"),
+        ("demonstrator.turn_cue=compass", "demonstrator.turn_cue"),
+        ("protocol.split=train", "protocol.split"),
+        # the sign must be a stretch of the main corridor's wall, of non-zero length
+        ("env.sign_y_min=60 env.sign_y_max=60", "env.sign_y_min/sign_y_max"),
+        ("env.sign_y_min=-5", "env.sign_y_min/sign_y_max"),
+        ("env.sign_y_max=1000", "env.sign_y_min/sign_y_max"),
+        ("env.sign_y_max=146 env.corridor_length=146", "env.sign_y_min/sign_y_max"),
+        # every start pose the jitter allows must be free space for the robot's body
+        ("env.start_x=250", "env.start_x/start_y"),
+        ("env.start_y=5", "env.start_x/start_y"),
+        ("env.start_x=305", "env.start_x/start_y"),
+        ("env.start_jitter_xy=45", "env.start_x/start_y"),
+        ("robot.radius=25", "env.start_x/start_y"),
+        # the robot must fit the corridor and the arms; the goal must lie inside the arm
+        ("env.arm_width=15", "env.arm_width"),
+        (
+            "env.corridor_right_x=318 env.start_x=309 env.start_jitter_xy=0",
+            "env.corridor_right_x",
+        ),
+        ("env.goal_depth=300", "env.goal_depth"),
+        ("robot.n_sensors=4", "demonstrator.turn_cue"),
     ],
 )
 def test_bad_values_name_the_key_and_what_is_allowed(override, key):
     with pytest.raises(ConfigError) as err:
-        validate(compose_config("paper", [override]))
+        validate(compose_config("paper", override.split()))
     assert str(err.value).startswith(f"{key}:")
     assert "allowed:" in str(err.value)
     assert "\n" not in str(err.value)
@@ -90,7 +111,12 @@ def demonstrate(cwd: Path, *args: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize(
     ("override", "expect"),
-    [("robot.n_sensors=0", "robot.n_sensors: got 0; allowed: an int >= 1"), ("env=C", "env/C")],
+    [
+        ("robot.n_sensors=0", "robot.n_sensors: got 0; allowed: an int >= 1"),
+        ("env=C", "env/C"),
+        ("env.sign_y_max=1000", "config error: env.sign_y_min/sign_y_max: got"),
+        ("env.arm_width=15", "config error: env.arm_width: got 15.0; allowed: > the robot's"),
+    ],
 )
 def test_bad_override_exits_nonzero_and_writes_nothing(tmp_path: Path, override, expect):
     run_dir = tmp_path / "run"

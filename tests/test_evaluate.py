@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from tests.conftest import compose_config
-from tmaze.config import EnvConfig, to_object
 from tmaze.protocol import cell_summary, evaluate_controllers, train_controllers, train_one
 
 QUICK = ["protocol.reservoirs=2", "protocol.runs_per_reservoir=6", "demonstrator.n_demos=12"]
@@ -75,20 +74,18 @@ def test_cell_summary_fields_and_consistency():
     assert cell["neither"] == pytest.approx(np.mean(results.outcome == 2))
 
 
-def test_reservoir_memory_beats_feedforward_at_the_junction():
-    """Open loop on held-out demonstrations: around the junction the expert's turn depends on
-    the sign seen long before; the ESN predicts it, the memoryless readout cannot."""
-    esn_cfg = compose_config("paper", ["demonstrator.n_demos=40"])
-    ff_cfg = compose_config("paper", ["model=no_memory", "demonstrator.n_demos=40"])
-    esn, ff = train_one(esn_cfg, 0).controller, train_one(ff_cfg, 0).controller
-    held_out = train_one(esn_cfg, 1).demos  # another reservoir's (fresh) dataset
-    junction_y = to_object(esn_cfg.env, EnvConfig).junction_y
-    errors = {}
-    for name, controller in (("esn", esn), ("no_memory", ff)):
-        err = []
-        for u, target, pose in zip(held_out.inputs, held_out.targets, held_out.poses, strict=True):
-            pred = controller.run(u)
-            junction = (pose[:, 1] > junction_y - 40) & (pose[:, 1] < junction_y + 60)
-            err.append((pred[junction, 0] - target[junction, 0]) ** 2)
-        errors[name] = float(np.sqrt(np.mean(np.concatenate(err))))
-    assert errors["esn"] < 0.7 * errors["no_memory"], errors
+def test_reservoir_memory_is_what_picks_the_goal_side():
+    """Closed loop, env A, 7 sensors: both controllers reach an arm, but only the ESN picks the
+    signalled one; the memoryless readout cannot remember the sign and picks at chance."""
+    picked = {}
+    for model in ("esn", "no_memory"):
+        cfg = compose_config(
+            "paper", [f"model={model}", "protocol.reservoirs=2", "protocol.runs_per_reservoir=40"]
+        )
+        controllers = [t.controller for t in train_controllers(cfg, progress=False)]
+        results = evaluate_controllers(cfg, controllers, progress=False)
+        in_arm = results.outcome != 2
+        assert in_arm.mean() >= 0.8, model
+        picked[model] = float(results.success[in_arm].mean())
+    assert picked["esn"] >= 0.85, picked
+    assert abs(picked["no_memory"] - 0.5) <= 0.15, picked

@@ -11,6 +11,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from tmaze.sim.batch import BatchSim
+from tmaze.sim.geometry import OUTCOME_NAMES
 from tmaze.sim.gym_env import ENV_ID, TMazeEnv, register
 
 # check_env's advice to normalise the action box to [-1, 1]: the actions are the paper's
@@ -79,8 +80,12 @@ def test_episode_runs_to_truncation_and_never_terminates(env_a, robot7) -> None:
     assert len(out["rew"]) == n
     assert out["trunc"] == [False] * (n - 1) + [True]
     assert not any(out["term"])
-    assert out["info"][-1]["t"] == n and out["info"][-1]["outcome"] == "neither"
-    assert out["rew"] == [0.0] * n  # straight up ends in the junction: no arm, no reward
+    last = out["info"][-1]
+    assert last["t"] == n
+    # the outcome is the arm the final pose lies in, rewarded only if it is the sign's side
+    arm = env.sim.geometry.classify(last["pose"][None, :2])[0]
+    assert last["outcome"] == OUTCOME_NAMES[arm]
+    assert out["rew"] == [0.0] * (n - 1) + [float(arm == last["sign_side"])]
     assert any(i["collided"] for i in out["info"][1:])  # it hit the top wall and went on
     with pytest.raises(RuntimeError):
         env.step(np.zeros(2))

@@ -170,14 +170,17 @@ def test_cone_reports_the_nearest_of_its_rays(geometry_a, robot3) -> None:
 
 def test_nothing_in_range_reads_one_and_empty_hue(geometry_b, robot3, robot7) -> None:
     robot = replace(single_ray(robot3, n_sensors=1), empty_hue=0.25)
-    pose = np.array([[350.0, 40.0, 90.0]])  # env B: the far wall is 360 d.u. ahead
+    e = geometry_b.env
+    pose = np.array([[350.0, 40.0, 90.0]])
+    far = e.junction_y + e.arm_width - 40.0  # env B: the far wall, beyond the sensor range
+    assert far - robot.radius > robot.sensor_range
     readings, sees = read_sensors(geometry_b, robot, pose, np.array([0]))
     np.testing.assert_array_equal(readings[0], [1.0, 0.25])
     assert not sees.any()
     # the same view with a longer range sees the wall: the saturation is the range, no more
     longer = replace(robot, sensor_range=400.0)
     readings, _ = read_sensors(geometry_b, longer, pose, np.array([0]))
-    assert readings[0, 0] == pytest.approx((360.0 - robot.radius) / 400.0, abs=1e-12)
+    assert readings[0, 0] == pytest.approx((far - robot.radius) / 400.0, abs=1e-12)
     assert readings[0, 1] == geometry_b.env.wall_hue
     # the 7-sensor robot's forward cone (80..100 deg) passes the junction and sees nothing
     readings, _ = read_sensors(geometry_b, robot7, pose, np.array([0]))
@@ -499,7 +502,7 @@ def test_classification_of_hand_picked_points(geometry_a, geometry_b) -> None:
     )
     expected = [LEFT, LEFT, NEITHER, NEITHER, RIGHT, RIGHT, NEITHER, NEITHER, NEITHER]
     np.testing.assert_array_equal(geometry_a.classify(pts), expected)
-    # in env B the arms are 150 d.u. higher
+    # in env B the arms are one corridor length (A's) higher
     np.testing.assert_array_equal(
         geometry_b.classify(np.array([[100.0, 200.0], [100.0, 350.0], [600.0, 350.0]])),
         [NEITHER, LEFT, RIGHT],

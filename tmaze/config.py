@@ -96,21 +96,15 @@ class EnvConfig:
             f"> {prefix}.corridor_right_x",
         )
         _require(
-            0 <= self.sign_y_min < self.sign_y_max <= self.junction_y,
+            0 < self.sign_y_min < self.sign_y_max < self.junction_y,
             f"{prefix}.sign_y_min/sign_y_max",
             (self.sign_y_min, self.sign_y_max),
-            "0 <= sign_y_min < sign_y_max <= junction_y",
+            f"0 < sign_y_min < sign_y_max < junction_y ({self.junction_y:g}): a stretch of the "
+            "main corridor's wall",
         )
         for key in ("wall_hue", "sign_hue"):
             value = getattr(self, key)
             _require(0.0 <= value <= 1.0, f"{prefix}.{key}", value, "[0, 1]")
-        _require(
-            self.corridor_left_x < self.start_x < self.corridor_right_x
-            and 0 < self.start_y < self.junction_y,
-            f"{prefix}.start_x/start_y",
-            (self.start_x, self.start_y),
-            "a point inside the main corridor",
-        )
         _require(
             self.start_jitter_xy >= 0, f"{prefix}.start_jitter_xy", self.start_jitter_xy, ">= 0"
         )
@@ -120,9 +114,53 @@ class EnvConfig:
             self.start_jitter_heading_deg,
             ">= 0",
         )
+        j = self.start_jitter_xy
+        _require(
+            self.corridor_left_x < self.start_x - j
+            and self.start_x + j < self.corridor_right_x
+            and 0 < self.start_y - j
+            and self.start_y + j < self.junction_y,
+            f"{prefix}.start_x/start_y",
+            (self.start_x, self.start_y),
+            f"a point whose ±start_jitter_xy ({j:g}) box lies inside the main corridor",
+        )
+        _require(
+            self.arm_left_end_x + self.goal_depth < self.corridor_left_x
+            and self.arm_right_end_x - self.goal_depth > self.corridor_right_x,
+            f"{prefix}.goal_depth",
+            self.goal_depth,
+            "less than either arm's length beyond the corridor (the goal lies inside the arm)",
+        )
         _require(self.warmup_steps >= 0, f"{prefix}.warmup_steps", self.warmup_steps, "an int >= 0")
         _require(self.horizon >= 1, f"{prefix}.horizon", self.horizon, "an int >= 1")
         _require(self.goal_depth >= 0, f"{prefix}.goal_depth", self.goal_depth, ">= 0")
+
+    def validate_robot(self, robot: RobotConfig, prefix: str = "env") -> None:
+        """Checks that need the robot's size: it fits the corridor and arms, and every start
+        pose the jitter allows is free space for its body."""
+        width = self.corridor_right_x - self.corridor_left_x
+        _require(
+            width > 2 * robot.radius,
+            f"{prefix}.corridor_right_x",
+            self.corridor_right_x,
+            f"a main corridor wider than the robot (2 * robot.radius = {2 * robot.radius:g})",
+        )
+        _require(
+            self.arm_width > 2 * robot.radius,
+            f"{prefix}.arm_width",
+            self.arm_width,
+            f"> the robot's diameter (2 * robot.radius = {2 * robot.radius:g})",
+        )
+        j, r = self.start_jitter_xy, robot.radius
+        _require(
+            self.corridor_left_x + r <= self.start_x - j
+            and self.start_x + j <= self.corridor_right_x - r
+            and r <= self.start_y - j,
+            f"{prefix}.start_x/start_y",
+            (self.start_x, self.start_y),
+            f"a start whose ±start_jitter_xy ({j:g}) box keeps the robot (radius {r:g}) off "
+            "the walls",
+        )
 
 
 @dataclass
@@ -199,17 +237,28 @@ class DemonstratorConfig:
     """Scripted expert (``conf/demonstrator/*.yaml``).
 
     The expert steers to the corridor's centre line, turns towards the arm that the sign
-    points to once it is ``turn_lead`` short of the arm's centre line, and stops at the goal.
-    ``perturb_*`` > 0 executes extra Gaussian perturbation on top of the intended command while
-    the recorded target stays the intended one (noise-injected demonstrations, DART).
+    points to at the T-junction, and stops at the goal (within ``env.goal_depth`` of the arm's
+    end wall). ``turn_cue`` says how it knows it is at the junction: its true pose (``pose``:
+    the wall ahead within ``turn_distance``), its noisy front distance reading (``front``:
+    the same, as the robot reads it) or its goal-side reading (``opening``: the side wall has
+    ended, farther than ``opening_distance``); ``goal_cue`` likewise for the goal (``pose`` or
+    ``front``). ``end_at_goal`` ends each demonstration there (later steps carry NaN targets,
+    not trained on); ``only_correct`` replaces runs that miss the goal. ``perturb_*`` > 0
+    executes extra Gaussian perturbation on top of the intended command while the recorded
+    target stays the intended one (noise-injected demonstrations, DART).
     """
 
     n_demos: int = MISSING  # [1] balanced left/right
     cruise_speed: float = MISSING  # [d.u. per step]
     turn_speed: float = MISSING  # [d.u. per step] speed while turning at the junction
-    turn_lead: float = MISSING  # [d.u.] start turning this far before the arm's centre line
+    turn_cue: str = MISSING  # pose | front | opening: what starts the turn
+    turn_distance: float = MISSING  # [d.u.] pose / front: turn once the wall ahead is this close
+    opening_distance: float = MISSING  # [d.u.] opening: turn once the goal side reads this far
+    goal_cue: str = MISSING  # pose | front: what tells the expert it has arrived
     heading_gain: float = MISSING  # [1] turn per degree of heading error
     lateral_gain: float = MISSING  # [deg per d.u.] heading set-point per d.u. off the centre line
+    end_at_goal: bool = MISSING  # a demonstration ends when the expert reaches its goal
+    only_correct: bool = MISSING  # replace episodes in which the expert missed its goal
     perturb_turn_deg: float = MISSING  # [deg] σ of extra executed turn noise (DART), 0 = paper
     perturb_speed: float = MISSING  # [d.u.] σ of extra executed speed noise (DART), 0 = paper
 
@@ -217,13 +266,36 @@ class DemonstratorConfig:
         _require(self.n_demos >= 2, f"{prefix}.n_demos", self.n_demos, "an int >= 2")
         _require(self.cruise_speed > 0, f"{prefix}.cruise_speed", self.cruise_speed, "> 0")
         _require(self.turn_speed > 0, f"{prefix}.turn_speed", self.turn_speed, "> 0")
-        _require(self.turn_lead >= 0, f"{prefix}.turn_lead", self.turn_lead, ">= 0")
+        _require(self.turn_distance > 0, f"{prefix}.turn_distance", self.turn_distance, "> 0")
         _require(self.heading_gain > 0, f"{prefix}.heading_gain", self.heading_gain, "> 0")
         _require(self.lateral_gain >= 0, f"{prefix}.lateral_gain", self.lateral_gain, ">= 0")
+        _require(
+            self.turn_cue in ("pose", "front", "opening"),
+            f"{prefix}.turn_cue",
+            self.turn_cue,
+            "pose, front, opening",
+        )
+        _require(
+            self.opening_distance > 0, f"{prefix}.opening_distance", self.opening_distance, "> 0"
+        )
+        _require(
+            self.goal_cue in ("pose", "front"), f"{prefix}.goal_cue", self.goal_cue, "pose, front"
+        )
         _require(
             self.perturb_turn_deg >= 0, f"{prefix}.perturb_turn_deg", self.perturb_turn_deg, ">= 0"
         )
         _require(self.perturb_speed >= 0, f"{prefix}.perturb_speed", self.perturb_speed, ">= 0")
+
+    def validate_robot(self, robot: RobotConfig, prefix: str = "demonstrator") -> None:
+        """A front cue reads the sensor straight ahead, which only an odd count has."""
+        for key in ("turn_cue", "goal_cue"):
+            _require(
+                getattr(self, key) != "front" or robot.n_sensors % 2 == 1,
+                f"{prefix}.{key}",
+                getattr(self, key),
+                f"pose with robot.n_sensors={robot.n_sensors} (front needs a sensor at 0 deg: "
+                "an odd n_sensors)",
+            )
 
 
 @dataclass
@@ -278,8 +350,12 @@ class ProtocolConfig:
     envs: list[str] = MISSING
     sensors: list[int] = MISSING
     noises: list[float] = MISSING
+    split: str = MISSING  # test | validation: which seed stream the closed-loop episodes use
 
     def validate(self, prefix: str = "protocol") -> None:
+        _require(
+            self.split in ("test", "validation"), f"{prefix}.split", self.split, "test, validation"
+        )
         _require(self.reservoirs >= 1, f"{prefix}.reservoirs", self.reservoirs, "an int >= 1")
         _require(
             self.runs_per_reservoir >= 2 and self.runs_per_reservoir % 2 == 0,
@@ -359,3 +435,8 @@ def validate(cfg: DictConfig) -> None:
         node = cfg.get(key)
         if node is not None:
             to_object(node, schema).validate(key)
+    if cfg.get("env") is not None and cfg.get("robot") is not None:
+        robot = to_object(cfg.robot, RobotConfig)
+        to_object(cfg.env, EnvConfig).validate_robot(robot, "env")
+        if cfg.get("demonstrator") is not None:
+            to_object(cfg.demonstrator, DemonstratorConfig).validate_robot(robot, "demonstrator")

@@ -1,16 +1,30 @@
 """The scripted expert and the collection of imitation datasets.
 
-The expert knows the sign side and the robot's true pose (it is the data-generating "simple
-set of rules" of the paper, section III.A). It keeps to the corridor's centre line (no wall
-following), turns towards the signalled arm once within ``turn_lead`` of the arm's centre line,
-follows the arm's centre line and stops at the goal. Each recorded step holds the noisy
-sensor readings and the expert's *intended* command; the executed command carries the
-actuator noise and, when ``perturb_*`` > 0, extra perturbation (noise-injected
-demonstrations, DART — Laskey et al. 2017), so the dataset shows how to recover from drift.
+The expert is the paper's data-generating "simple set of rules (e.g., go from the initial
+position until the T-junction, then turn left if the sign was at the left side)", section
+III.A. It knows the sign side and steers by the robot's true pose: it keeps to the corridor's
+centre line (no wall following), turns towards the signalled arm, follows the arm's centre
+line and stops at the goal. *When* it turns and when it has arrived are decided either from
+the true pose (``turn_cue`` / ``goal_cue`` = ``pose``) or, like a rule set running on the
+robot, from the robot's own noisy readings: ``front`` — the turn starts once the front sensor
+reads the wall ahead (the T's far wall) within ``turn_distance``, and the goal is reached,
+inside the signalled arm, once it reads the arm's end wall within ``env.goal_depth``;
+``opening`` — the turn starts once the goal-side sensor reads the corridor wall gone. The
+sensor noise of the training data (5 %, i.e. 15 d.u.) then varies where each run turns and
+stops, which is what spreads the expert's path length as much as the paper's (26.3 ± 1.6 and
+34.9 ± 1.5 steps; docs/calibration.md).
+
+Each recorded step holds the noisy sensor readings and the expert's *intended* command; the
+executed command carries the actuator noise and, when ``perturb_*`` > 0, extra perturbation
+(noise-injected demonstrations, DART — Laskey et al. 2017), clipped with the command to the
+actuator limits, so the dataset shows how to recover from drift. With ``end_at_goal`` an
+episode is over once the goal is reached: later steps carry NaN targets and are not trained
+on (the paper's demonstrations last the 26.3 steps "for the realization of the T-maze task").
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -18,9 +32,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig
+from tmaze.difficulty import difficulty_stats
 from tmaze.rng import generator
 from tmaze.sim.batch import BatchSim
 from tmaze.sim.geometry import LEFT, MazeGeometry
+from tmaze.sim.sensors import sensor_angles
 
 # largest heading offset [deg] the centre-line correction asks for; keeps the expert pointing
 # along the corridor even when far off the line
@@ -34,6 +50,9 @@ def _angle_diff(target_deg: np.ndarray, heading_deg: np.ndarray) -> np.ndarray:
 
 class ScriptedExpert:
     """Vectorised rule-based controller with privileged state (pose, sign side).
+
+    Stateful over an episode: :meth:`reset` starts a batch, :meth:`perceive` updates whether
+    each robot has started its turn and reached its goal, :meth:`act` gives the commands.
 
     Parameters
     ----------
@@ -49,17 +68,78 @@ class ScriptedExpert:
         e = geometry.env
         self.corridor_x = 0.5 * (e.corridor_left_x + e.corridor_right_x)
         self.arm_y = e.junction_y + 0.5 * e.arm_width
+        self.far_wall_y = e.junction_y + e.arm_width
+        angles = sensor_angles(robot)
+        front = np.flatnonzero(np.isclose(angles, 0.0))
+        if "front" in (cfg.turn_cue, cfg.goal_cue) and front.size == 0:
+            raise ValueError("demonstrator: a front cue needs a sensor at 0 deg (odd n_sensors)")
+        self.front_sensor = int(front[0]) if front.size else -1
+        # the outermost sensors look at the corridor's side walls: index 0 is the rightmost
+        self.side_sensor = np.array([len(angles) - 1, 0])  # by sign side: left, right
+        self.sign_side = np.zeros(0, dtype=np.int64)
+        self.turning = np.zeros(0, dtype=bool)
+        self.at_goal = np.zeros(0, dtype=bool)
 
-    def act(self, poses: np.ndarray, sign_side: np.ndarray, at_goal: np.ndarray) -> np.ndarray:
-        """Intended command of every robot.
+    def reset(self, sign_side: np.ndarray) -> None:
+        """Start a batch of episodes with these sign sides (0 left, 1 right), shape (B,)."""
+        self.sign_side = np.asarray(sign_side, dtype=np.int64)
+        self.turning = np.zeros(self.sign_side.shape, dtype=bool)
+        self.at_goal = np.zeros(self.sign_side.shape, dtype=bool)
+
+    def _arm_heading(self, y: np.ndarray) -> np.ndarray:
+        lateral_arm = np.clip(
+            self.cfg.lateral_gain * (y - self.arm_y),
+            -_MAX_LATERAL_CORRECTION_DEG,
+            _MAX_LATERAL_CORRECTION_DEG,
+        )
+        return np.where(self.sign_side == LEFT, 180.0 + lateral_arm, -lateral_arm)
+
+    def perceive(self, poses: np.ndarray, readings: np.ndarray) -> np.ndarray:
+        """Update the turn and goal decisions at the current step.
 
         Parameters
         ----------
         poses : ndarray, shape (B, 3)
             x [d.u.], y [d.u.], heading [deg].
-        sign_side : ndarray of int, shape (B,)
-        at_goal : ndarray of bool, shape (B,)
-            Robots that already reached their goal stop.
+        readings : ndarray, shape (B, 2 n)
+            The robot's (noisy) sensor readings at these poses.
+
+        Returns
+        -------
+        ndarray of bool, shape (B,)
+            Robots that reached their goal at this step (for the first time).
+        """
+        c, e, r = self.cfg, self.geometry.env, self.robot
+        xy = poses[:, :2]
+        # what a sensor says lies ahead of it, from the robot's centre [d.u.]
+        seen = readings[:, : r.n_sensors] * r.sensor_range + r.radius
+        # the sensors see the junction as described only when looking up the corridor
+        facing_up = np.abs(_angle_diff(90.0, poses[:, 2])) <= 2.0 * r.max_turn_deg
+        if c.turn_cue == "pose":
+            self.turning |= self.far_wall_y - poses[:, 1] <= c.turn_distance
+        elif c.turn_cue == "front":
+            self.turning |= facing_up & (seen[:, self.front_sensor] <= c.turn_distance)
+        else:  # opening: the goal-side wall has ended, the T-junction is beside the robot
+            side = seen[np.arange(len(xy)), self.side_sensor[self.sign_side]]
+            self.turning |= facing_up & (side >= c.opening_distance)
+        if c.goal_cue == "pose":
+            goal = self.geometry.reached_goal(xy, self.sign_side)
+        else:  # front: inside the signalled arm, facing along it, its end wall close ahead
+            in_arm = self.geometry.classify(xy) == self.sign_side
+            facing = np.abs(_angle_diff(self._arm_heading(poses[:, 1]), poses[:, 2]))
+            near = seen[:, self.front_sensor] <= e.goal_depth
+            goal = self.turning & in_arm & (facing <= 2.0 * r.max_turn_deg) & near
+        newly = goal & ~self.at_goal
+        self.at_goal |= newly
+        return newly
+
+    def act(self, poses: np.ndarray) -> np.ndarray:
+        """Intended command of every robot (robots at their goal stop).
+
+        Parameters
+        ----------
+        poses : ndarray, shape (B, 3)
+            x [d.u.], y [d.u.], heading [deg].
 
         Returns
         -------
@@ -68,28 +148,20 @@ class ScriptedExpert:
         """
         c = self.cfg
         x, y, heading = poses[:, 0], poses[:, 1], poses[:, 2]
-        turning = y >= self.arm_y - c.turn_lead
         lateral_corridor = np.clip(
             c.lateral_gain * (x - self.corridor_x),
             -_MAX_LATERAL_CORRECTION_DEG,
             _MAX_LATERAL_CORRECTION_DEG,
         )
-        lateral_arm = np.clip(
-            c.lateral_gain * (y - self.arm_y),
-            -_MAX_LATERAL_CORRECTION_DEG,
-            _MAX_LATERAL_CORRECTION_DEG,
-        )
-        left = sign_side == LEFT
-        arm_heading = np.where(left, 180.0 + lateral_arm, -lateral_arm)
-        target = np.where(turning, arm_heading, 90.0 + lateral_corridor)
+        target = np.where(self.turning, self._arm_heading(y), 90.0 + lateral_corridor)
         error = _angle_diff(target, heading)
         turn = np.clip(c.heading_gain * error, -self.robot.max_turn_deg, self.robot.max_turn_deg)
         # slow down while the heading is far from the arm's direction, so the turn fits the arm
-        sharp = turning & (np.abs(error) > 2.0 * self.robot.max_turn_deg)
+        sharp = self.turning & (np.abs(error) > 2.0 * self.robot.max_turn_deg)
         speed = np.where(sharp, c.turn_speed, c.cruise_speed)
         speed = np.clip(speed, self.robot.min_speed, self.robot.max_speed)
         command = np.column_stack([turn, speed])
-        command[at_goal] = 0.0
+        command[self.at_goal] = 0.0
         return command
 
 
@@ -102,7 +174,8 @@ class Demonstrations:
     inputs : ndarray, shape (N, T, 2 n)
         Noisy sensor readings in [0, 1] (distances, then colours).
     targets : ndarray, shape (N, T, 2)
-        Expert's intended turn [deg] and speed [d.u.]; zero during the warm-up.
+        Expert's intended turn [deg] and speed [d.u.]; zero during the warm-up; NaN after
+        the goal when the episode ends there (``demonstrator.end_at_goal``).
     poses : ndarray, shape (N, T, 3)
         Pose at which ``inputs[:, t]`` was read: x [d.u.], y [d.u.], heading [deg].
     final_poses : ndarray, shape (N, 3)
@@ -112,6 +185,8 @@ class Demonstrations:
     steps_to_goal : ndarray, shape (N,)
         Driving steps until the goal was first reached (NaN if never).
     collisions : ndarray of bool, shape (N, T)
+    sees_sign : ndarray of bool, shape (N, T)
+        Whether any sensor's nearest hit was the sign when ``inputs[:, t]`` was read.
     """
 
     inputs: np.ndarray
@@ -121,6 +196,7 @@ class Demonstrations:
     sign_side: np.ndarray
     steps_to_goal: np.ndarray
     collisions: np.ndarray
+    sees_sign: np.ndarray
 
     def save(self, path: Path, **extra: np.ndarray) -> None:
         """Write the arrays (and ``extra`` ones) to an uncompressed ``.npz`` file."""
@@ -131,18 +207,50 @@ class Demonstrations:
         with np.load(path, allow_pickle=False) as data:
             return cls(**{k: data[k] for k in cls.__dataclass_fields__})
 
-    def summary(self, geometry: MazeGeometry) -> dict[str, float]:
-        """Steps-to-goal statistics and the fraction of episodes ending in the correct arm."""
+    def difficulty(self, warmup: int, geometry: MazeGeometry) -> dict[str, float]:
+        """:func:`tmaze.difficulty.difficulty_stats` of the demonstrations (the gap over the
+        correct ones); ``warmup`` [steps] as in the episodes' env."""
+        headings = np.concatenate([self.poses[:, warmup:, 2], self.final_poses[:, None, 2]], 1)
+        return difficulty_stats(
+            self.sees_sign,
+            headings,
+            warmup,
+            self.collisions,
+            self.steps_to_goal,
+            self.correct(geometry),
+        )
+
+    def correct(self, geometry: MazeGeometry) -> np.ndarray:
+        """Episodes that reached their goal and ended in the signalled arm, shape (N,)."""
         arm = geometry.classify(self.final_poses[:, :2])
-        correct = (arm == self.sign_side) & np.isfinite(self.steps_to_goal)
+        return (arm == self.sign_side) & np.isfinite(self.steps_to_goal)
+
+    @classmethod
+    def concat(cls, parts: Sequence[Demonstrations]) -> Demonstrations:
+        """The episodes of ``parts`` one after the other (e.g. every controller's dataset)."""
+        if len(parts) == 1:
+            return parts[0]
+        fields = cls.__dataclass_fields__
+        return cls(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in fields})
+
+    def take(self, index: np.ndarray) -> Demonstrations:
+        """The episodes ``index`` (shape (K,)), in that order."""
+        return Demonstrations(**{k: getattr(self, k)[index] for k in self.__dataclass_fields__})
+
+    def summary(self, geometry: MazeGeometry, warmup: int) -> dict[str, float]:
+        """Steps-to-goal statistics, the fraction of episodes ending in the correct arm and
+        the difficulty statistics (:meth:`difficulty`, keys prefixed ``difficulty.``)."""
         reached = self.steps_to_goal[np.isfinite(self.steps_to_goal)]
-        return {
+        out = {
             "n_demos": int(self.sign_side.shape[0]),
             "steps_mean": float(reached.mean()) if reached.size else float("nan"),
             "steps_sd": float(reached.std(ddof=1)) if reached.size > 1 else float("nan"),
-            "success_rate": float(correct.mean()),
+            "success_rate": float(self.correct(geometry).mean()),
             "collision_rate": float(self.collisions.any(axis=1).mean()),
+            "trained_steps_mean": float(np.isfinite(self.targets[:, warmup:, 0]).sum(1).mean()),
         }
+        out.update({f"difficulty.{k}": v for k, v in self.difficulty(warmup, geometry).items()})
+        return out
 
 
 def balanced_sides(n: int) -> np.ndarray:
@@ -158,7 +266,12 @@ def collect_demonstrations(
     key: tuple = (),
     progress: bool = True,
 ) -> Demonstrations:
-    """Drive the scripted expert through ``cfg.n_demos`` episodes (all in one batch).
+    """Drive the scripted expert through ``cfg.n_demos`` episodes, balanced left/right.
+
+    With ``cfg.only_correct`` an episode in which the expert does not reach its goal (its
+    sensor-triggered turn can come too early) is no example of the task and is replaced by
+    the next episode of the same sign side; the dataset holds episodes ``0, 1, 2, ...`` of
+    each side in order, skipping the failed ones, so it stays a function of the seed.
 
     Parameters
     ----------
@@ -174,14 +287,58 @@ def collect_demonstrations(
     Returns
     -------
     Demonstrations
+        Episodes ordered left, right, left, ... (``balanced_sides``).
     """
     n = cfg.n_demos
+    demos = _drive_expert(env, robot, cfg, seed, key, np.arange(n), progress)
+    if not cfg.only_correct:
+        return demos
+    geometry = MazeGeometry.from_config(env)
+    wanted = balanced_sides(n)
+    batches, tried = [demos], n
+    while True:
+        pool = Demonstrations.concat(batches)
+        correct = pool.correct(geometry)
+        picked = [np.flatnonzero(correct & (pool.sign_side == side)) for side in (0, 1)]
+        short = max(int((wanted == side).sum()) - len(picked[side]) for side in (0, 1))
+        if short <= 0:
+            break
+        if tried >= _MAX_ATTEMPTS_PER_DEMO * n:
+            raise RuntimeError(
+                f"the expert reached its goal in only {int(correct.sum())} of {tried} episodes"
+            )
+        extra = np.arange(tried, tried + 2 * short + 2)
+        batches.append(_drive_expert(env, robot, cfg, seed, key, extra, False))
+        tried += len(extra)
+    order = np.empty(n, dtype=np.int64)
+    for side in (0, 1):
+        slots = np.flatnonzero(wanted == side)
+        order[slots] = picked[side][: len(slots)]
+    return pool.take(order)
+
+
+# give up when fewer than one in this many expert episodes is correct
+_MAX_ATTEMPTS_PER_DEMO = 4
+
+
+def _drive_expert(
+    env: EnvConfig,
+    robot: RobotConfig,
+    cfg: DemonstratorConfig,
+    seed: int,
+    key: tuple,
+    episodes: np.ndarray,
+    progress: bool,
+) -> Demonstrations:
+    """Episodes number ``episodes`` of the expert, all in one batch (sign side = number % 2)."""
+    n = len(episodes)
     sim = BatchSim(env, robot)
     expert = ScriptedExpert(sim.geometry, robot, cfg)
-    sides = balanced_sides(n)
-    obs = sim.reset(sides, [generator(seed, *key, "demo", i, "sim") for i in range(n)])
+    sides = balanced_sides(int(episodes.max()) + 1)[episodes] if n else np.zeros(0, np.int64)
+    obs = sim.reset(sides, [generator(seed, *key, "demo", int(i), "sim") for i in episodes])
+    expert.reset(sides)
     sigma = np.array([cfg.perturb_turn_deg, cfg.perturb_speed])
-    perturb_rngs = [generator(seed, *key, "demo", i, "perturb") for i in range(n)]
+    perturb_rngs = [generator(seed, *key, "demo", int(i), "perturb") for i in episodes]
     perturbation = sigma * np.stack([g.standard_normal((sim.n_steps, 2)) for g in perturb_rngs])
 
     T, w = sim.n_steps, env.warmup_steps
@@ -189,18 +346,23 @@ def collect_demonstrations(
     targets = np.zeros((n, T, 2))
     poses = np.zeros((n, T, 3))
     collisions = np.zeros((n, T), dtype=bool)
+    sees_sign = np.zeros((n, T), dtype=bool)
     steps_to_goal = np.full(n, np.nan)
-    at_goal = np.zeros(n, dtype=bool)
     bar = tqdm(range(T), desc=f"demonstrations ({n} episodes)", disable=not progress, leave=False)
     for t in bar:
         inputs[:, t], poses[:, t] = obs, sim.poses
-        command = expert.act(sim.poses, sides, at_goal) if t >= w else np.zeros((n, 2))
+        sees_sign[:, t] = sim.sees_sign.any(axis=1)
+        if t == w:
+            expert.perceive(sim.poses, obs)  # where the robot stands when it starts to drive
+        command = expert.act(sim.poses) if t >= w else np.zeros((n, 2))
         targets[:, t] = command
         obs, collisions[:, t] = sim.step(command, perturbation[:, t])
         if t >= w:
-            newly = sim.geometry.reached_goal(sim.poses[:, :2], sides) & ~at_goal
-            steps_to_goal[newly] = t - w + 1
-            at_goal |= newly
+            steps_to_goal[expert.perceive(sim.poses, obs)] = t - w + 1
+    if cfg.end_at_goal:
+        # the episode is over at the goal: no command is demonstrated from there on
+        after_goal = np.arange(T) >= w + np.nan_to_num(steps_to_goal, nan=T)[:, None]
+        targets[after_goal] = np.nan
     return Demonstrations(
         inputs=inputs,
         targets=targets,
@@ -209,4 +371,5 @@ def collect_demonstrations(
         sign_side=sides,
         steps_to_goal=steps_to_goal,
         collisions=collisions,
+        sees_sign=sees_sign,
     )

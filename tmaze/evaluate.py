@@ -21,13 +21,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from tmaze.config import EnvConfig, RobotConfig
+from tmaze.difficulty import difficulty_stats, last_cue_step, turn_start_step
 from tmaze.models.batched import compile_batched
 from tmaze.models.controller import Controller
 from tmaze.rng import generator
 from tmaze.sim.batch import BatchSim
-
-# |heading - 90 deg| [deg] beyond which the robot counts as turning out of the corridor
-TURN_HEADING_THRESHOLD_DEG = 10.0
 
 
 @dataclass
@@ -51,6 +49,9 @@ class EpisodeResults:
         Whether any sensor's nearest hit was the sign at each observation.
     outcome : ndarray of int, shape (E,)
         0 left arm, 1 right arm, 2 neither (final position).
+    steps_to_goal : ndarray, shape (E,)
+        Driving steps until the robot first reached the goal of its sign side (the region
+        the expert stops in, ``env.goal_depth`` from the arm's end wall); NaN if never.
     warmup : int
         Stand-still steps at the start of every episode.
     """
@@ -63,6 +64,7 @@ class EpisodeResults:
     collisions: np.ndarray
     sees_sign: np.ndarray
     outcome: np.ndarray
+    steps_to_goal: np.ndarray
     warmup: int
 
     @property
@@ -73,23 +75,26 @@ class EpisodeResults:
     @property
     def cue_lost(self) -> np.ndarray:
         """Driving step at which the sign was last seen (negative: during the warm-up; NaN:
-        never seen), shape (E,)."""
-        T = self.sees_sign.shape[1]
-        seen = self.sees_sign.any(axis=1)
-        last = T - 1 - np.argmax(self.sees_sign[:, ::-1], axis=1)
-        return np.where(seen, last - self.warmup, np.nan)
+        never seen), shape (E,); see :func:`tmaze.difficulty.last_cue_step`."""
+        return last_cue_step(self.sees_sign, self.warmup)
 
     @property
     def turn_start(self) -> np.ndarray:
-        """Driving step at which the turn out of the corridor began (the paper's Fig. 5):
-        the last step with the heading within ``TURN_HEADING_THRESHOLD_DEG`` of straight up
-        the corridor; NaN if the robot never turned, shape (E,)."""
-        heading = self.trajectory[:, self.warmup :, 2]
-        straight = np.abs((heading - 90.0 + 180.0) % 360.0 - 180.0) <= TURN_HEADING_THRESHOLD_DEG
-        n = straight.shape[1]
-        last = n - 1 - np.argmax(straight[:, ::-1], axis=1)
-        turned = ~straight[:, -1] & straight.any(axis=1)
-        return np.where(turned, last, np.nan)
+        """Driving step at which the turn out of the corridor began (the paper's Fig. 5),
+        NaN if the robot never turned, shape (E,); see :func:`tmaze.difficulty.turn_start_step`."""
+        return turn_start_step(self.trajectory[:, self.warmup :, 2])
+
+    def difficulty(self, gap_mask: np.ndarray | None = None) -> dict[str, float]:
+        """:func:`tmaze.difficulty.difficulty_stats` of these episodes (the cue-to-turn gap over
+        ``gap_mask``, default the successful runs, as the paper's examples are)."""
+        return difficulty_stats(
+            self.sees_sign,
+            self.trajectory[:, self.warmup :, 2],
+            self.warmup,
+            self.collisions,
+            self.steps_to_goal,
+            self.success if gap_mask is None else gap_mask,
+        )
 
     def select(self, mask: np.ndarray) -> EpisodeResults:
         """The episodes where ``mask`` (shape (E,)) is true."""
@@ -188,6 +193,11 @@ def _run(
         outputs[:, t] = policy_step(obs)
         obs, collisions[:, t] = sim.step(outputs[:, t])
     trajectory[:, T] = sim.poses
+    w = sim.env.warmup_steps
+    at_goal = sim.geometry.reached_goal(
+        trajectory[:, w + 1 :, :2].reshape(-1, 2), np.repeat(sides, T - w)
+    ).reshape(E, T - w)
+    steps_to_goal = np.where(at_goal.any(axis=1), np.argmax(at_goal, axis=1) + 1.0, np.nan)
     return EpisodeResults(
         controller=index,
         sign_side=sides,
@@ -197,7 +207,8 @@ def _run(
         collisions=collisions,
         sees_sign=sees_sign,
         outcome=sim.outcome(),
-        warmup=sim.env.warmup_steps,
+        steps_to_goal=steps_to_goal,
+        warmup=w,
     )
 
 

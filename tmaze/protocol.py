@@ -16,7 +16,14 @@ import numpy as np
 from omegaconf import DictConfig
 from tqdm.auto import tqdm
 
-from tmaze.config import DemonstratorConfig, EnvConfig, EvaluatorConfig, RobotConfig, to_object
+from tmaze.config import (
+    DemonstratorConfig,
+    EnvConfig,
+    EvaluatorConfig,
+    ProtocolConfig,
+    RobotConfig,
+    to_object,
+)
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults, evaluate_closed_loop
 from tmaze.models.controller import Controller
@@ -35,6 +42,17 @@ PAPER_TABLES: dict[tuple[str, int, float], tuple[float, float]] = {
     ("B", 3, 0.05): (0.28, 0.26),
     ("B", 7, 0.05): (0.69, 0.69),
 }
+
+
+#: Seeds reserved for calibrating the world (``experiments.calibrate``) and tuning; results
+#: are reported on other seeds (0, 1, 2), so no reported test episode informed a choice.
+CALIBRATION_SEEDS: tuple[int, ...] = tuple(range(1000, 1010))
+REPORTED_SEEDS: tuple[int, ...] = (0, 1, 2)
+
+#: ``protocol.split``: which closed-loop episodes a run tests on. ``test`` episodes are the
+#: ones tables report; ``validation`` episodes come from their own seed stream (same
+#: controllers, other start poses and noise), for choosing hyperparameters.
+SPLITS = ("test", "validation")
 
 
 def output_scale(robot: RobotConfig) -> np.ndarray:
@@ -98,10 +116,12 @@ def train_controllers(
 def evaluate_controllers(
     cfg: DictConfig, controllers: list[Controller], progress: bool = True
 ) -> EpisodeResults:
-    """Closed-loop test of ``controllers`` at ``evaluator.sensor_noise``."""
+    """Closed-loop test of ``controllers`` at ``evaluator.sensor_noise``, on the episodes of
+    ``protocol.split`` (test or validation: disjoint seed streams)."""
     env = to_object(cfg.env, EnvConfig)
     robot = to_object(cfg.robot, RobotConfig)
     ev = to_object(cfg.evaluator, EvaluatorConfig)
+    split = to_object(cfg.protocol, ProtocolConfig).split
     return evaluate_closed_loop(
         controllers,
         env,
@@ -109,7 +129,7 @@ def evaluate_controllers(
         ev.sensor_noise,
         cfg.protocol.runs_per_reservoir,
         cfg.seed,
-        key=("test", env.name, robot.n_sensors, ev.sensor_noise),
+        key=(split, env.name, robot.n_sensors, ev.sensor_noise),
         engine=ev.engine,
         dtype=ev.dtype,
         progress=progress,
@@ -117,7 +137,8 @@ def evaluate_controllers(
 
 
 def cell_summary(env: str, sensors: int, noise: float, results: EpisodeResults) -> dict:
-    """One table cell: success fractions per goal side with 95 % Wilson intervals.
+    """One table cell: success fractions per goal side with 95 % Wilson intervals, and how
+    hard the cell's episodes were.
 
     Returns
     -------
@@ -125,7 +146,9 @@ def cell_summary(env: str, sensors: int, noise: float, results: EpisodeResults) 
         ``env, sensors, noise, left, right, overall, n_left, n_right, neither`` (fractions of
         runs; ``n_*`` counts), ``left_ci``/``right_ci``/``overall_ci`` (low, high),
         ``paper_left``/``paper_right`` (None outside the paper's cells), ``time_gap_mean``
-        [steps] (turn start − cue lost, successful runs), ``collision_rate``.
+        [steps] (turn start − cue lost, successful runs), ``collision_rate``, and
+        ``difficulty``: :meth:`EpisodeResults.difficulty` (cue visibility, cue-to-turn gap of
+        the successful runs, path length, collisions).
     """
     out: dict = {"env": env, "sensors": int(sensors), "noise": float(noise)}
     success = results.success
@@ -144,15 +167,19 @@ def cell_summary(env: str, sensors: int, noise: float, results: EpisodeResults) 
     out["time_gap_mean"] = float(gap.mean()) if gap.size else float("nan")
     paper = PAPER_TABLES.get((env, int(sensors), round(float(noise), 4)))
     out["paper_left"], out["paper_right"] = paper if paper else (None, None)
+    out["difficulty"] = results.difficulty()
     return out
 
 
 def cell_metrics(cell: dict, prefix: str = "") -> dict[str, float]:
     """The numeric entries of a :func:`cell_summary` as flat MLflow metrics
-    (``left``, ``right``, ``overall``, ``neither``, ``*_ci_low`` / ``*_ci_high``, …)."""
+    (``left``, ``right``, ``overall``, ``neither``, ``*_ci_low`` / ``*_ci_high``, …, and the
+    nested ``difficulty`` / ``demos`` statistics as ``difficulty.gap_mean``, …)."""
     out: dict[str, float] = {}
     for key, value in cell.items():
-        if key.endswith("_ci"):
+        if key in ("difficulty", "demos"):  # nested statistics: difficulty.gap_mean, ...
+            out.update({f"{prefix}{key}.{k}": float(v) for k, v in value.items()})
+        elif key.endswith("_ci"):
             out[f"{prefix}{key}_low"], out[f"{prefix}{key}_high"] = map(float, value)
         elif isinstance(value, float) and key != "noise":
             out[f"{prefix}{key}"] = value

@@ -228,3 +228,48 @@ def table_markdown(cells: Sequence[dict], noise: float, number: str) -> str:
                 row.append(f" **{cell[side]:.0%}** [{lo:.0%}, {hi:.0%}]{ref} |")
         lines.append("".join(row))
     return "\n".join(lines)
+
+
+def _difficulty_row(label: str, d: dict) -> str:
+    def num(key: str, fmt: str = "{:.1f}") -> str:
+        v = d.get(key)
+        return "–" if v is None or not math.isfinite(v) else fmt.format(v)
+
+    return (
+        f"| {label} | {num('cue_warmup_rate', '{:.0%}')} | {num('cue_first_mean')} / "
+        f"{num('cue_last_mean')} | {num('turn_start_mean')} | {num('gap_mean')} ± "
+        f"{num('gap_sd')} | {num('path_steps_mean')} ± {num('path_steps_sd')} | "
+        f"{num('collision_rate', '{:.0%}')} |"
+    )
+
+
+def difficulty_markdown(cells: Sequence[dict]) -> str:
+    """How hard each cell's world was (:mod:`tmaze.difficulty`): for each env and robot the
+    expert's demonstrations (every controller's, pooled), then each test noise level.
+
+    Driving steps count from the start of the drive (0); the gap is turn start minus the last
+    sight of the sign, over the correct demonstrations and the successful test runs.
+    """
+    lines = [
+        "**Task difficulty** (driving steps; demos = the expert's training runs, "
+        "test = closed-loop runs, gap over the successful ones)",
+        "",
+        "| episodes | sign in view in warm-up | first / last sight of the sign | turn start "
+        "| cue-to-turn gap | path to goal | episodes with a collision |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    seen = set()
+    for cell in sorted(cells, key=lambda c: (c["env"], c["sensors"], c["noise"])):
+        pair = (cell["env"], cell["sensors"])
+        if pair not in seen and "demos" in cell:
+            seen.add(pair)
+            demo = {
+                k.removeprefix("difficulty."): v
+                for k, v in cell["demos"].items()
+                if k.startswith("difficulty.")
+            }
+            lines.append(_difficulty_row(f"{pair[0]}, {pair[1]} sensors, demos", demo))
+        if "difficulty" in cell:
+            label = f"{pair[0]}, {pair[1]} sensors, test {cell['noise']:.0%}"
+            lines.append(_difficulty_row(label, cell["difficulty"]))
+    return "\n".join(lines)

@@ -27,7 +27,13 @@ from tmaze.protocol import (
     train_controllers,
     training_key,
 )
-from tmaze.report import plot_episode, plot_final_positions, plot_trajectories, table_markdown
+from tmaze.report import (
+    difficulty_markdown,
+    plot_episode,
+    plot_final_positions,
+    plot_trajectories,
+    table_markdown,
+)
 from tmaze.sim.geometry import MazeGeometry
 
 
@@ -48,7 +54,7 @@ def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, 
     key = training_key(env, robot, 0)
     demos = collect_demonstrations(env, robot, demo_cfg, cfg.seed, key=key, progress=progress)
     geometry = MazeGeometry.from_config(env)
-    summary = demos.summary(geometry)
+    summary = demos.summary(geometry, env.warmup_steps)
     out.mkdir(parents=True, exist_ok=True)
     demos.save(out / "demos.npz", config=np.array(OmegaConf.to_yaml(cfg, resolve=True)))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -269,6 +275,7 @@ def write_paper_outputs(
     noises = sorted({c["noise"] for c in cells})
     numbers = {0.01: "I", 0.05: "II"}
     md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
+    md.append(difficulty_markdown(cells))
     written[1].write_text("\n\n".join(md) + "\n")
     for name, res in results.items():
         save_episodes(res, out / f"episodes_{name.replace(' ', '_')}.npz")
@@ -387,6 +394,7 @@ def run_protocol(
         controllers = [t.controller for t in trained[pair]]
         res = evaluate_controllers(cell_cfg, controllers, progress=progress)
         cell = cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res)
+        cell["demos"] = demos_summary(cell_cfg, trained[pair])
         if on_cell is not None:
             on_cell(cell, trained[pair], fresh)
         name = cell_name(cell)
@@ -394,6 +402,14 @@ def run_protocol(
         results[name], demos[name], cfgs[name] = res, trained[pair][0].demos, cell_cfg
     write_paper_outputs(cells, results, demos, cfgs, out)
     return cells
+
+
+def demos_summary(cfg: DictConfig, trained: list[TrainedController]) -> dict[str, float]:
+    """:meth:`Demonstrations.summary` of every controller's training data pooled: how long the
+    expert's runs are and how hard its world is (the cell's ``demos`` entry)."""
+    env = to_object(cfg.env, EnvConfig)
+    pooled = Demonstrations.concat([t.demos for t in trained])
+    return pooled.summary(MazeGeometry.from_config(env), env.warmup_steps)
 
 
 def mean_success(cells: list[dict]) -> float:

@@ -141,6 +141,6 @@ def fit_controller(
     metrics = {
         "nrmse_turn": float(nrmse[0]),
         "nrmse_speed": float(nrmse[1]),
-        "n_samples": float(len(y_fit)),
+        "n_samples": float(keep.sum()),
     }
     return controller, metrics

@@ -149,7 +149,11 @@ class BatchSim:
         return np.clip(noisy, 0.0, 1.0)
 
     def execute(self, commands: np.ndarray, perturbation: np.ndarray | None = None) -> np.ndarray:
-        """The executed command of this step: clipped command + perturbation + actuator noise.
+        """The executed command of this step: clip(command + perturbation) + actuator noise.
+
+        The perturbation (noise-injected demonstrations) is part of what the robot is told to
+        do, so the sum is held to the actuator limits like any command (the paper's robot
+        turns at most 15 deg a step); only the actuator noise comes on top of the limits.
 
         Parameters
         ----------
@@ -164,7 +168,7 @@ class BatchSim:
         """
         c = sanitize_commands(self.robot, commands)
         if perturbation is not None:
-            c = c + perturbation
+            c = sanitize_commands(self.robot, c + perturbation)
         sigma = np.array([self.robot.turn_noise_deg, self.robot.speed_noise])
         return c + sigma * self.tape.actuator[:, self.t]
 

@@ -1,0 +1,185 @@
+"""Task difficulty as a measured output: when the sign is in view, when the turn starts.
+
+The paper's task is hard because of the delay between the last sight of the sign and the
+turn at the junction (its Figs. 4 and 5: sign last perceived at driving step 9, turn at 14,
+"at least 5 timesteps"; 18 steps in env B). These functions measure that delay — and what
+else decides how hard the world is — on any set of episodes, demonstrations or closed-loop
+tests alike, so a world's difficulty is reported next to every success rate.
+
+Step numbering: observation ``t`` of an episode is read at the pose reached after ``t``
+steps; the first ``warmup`` of them are the stand-still warm-up. A *driving step* ``k`` is
+observation ``warmup + k``: ``k = 0`` is the pose at which the robot starts to move, ``k``
+the pose after ``k`` moves. Steps in the warm-up are negative (``-warmup .. -1``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# |heading - 90 deg| [deg] beyond which the robot counts as turning out of the corridor
+TURN_HEADING_THRESHOLD_DEG = 10.0
+
+
+def cue_in_warmup(sees_sign: np.ndarray, warmup: int) -> np.ndarray:
+    """Whether the sign is in view at any warm-up observation.
+
+    Parameters
+    ----------
+    sees_sign : ndarray of bool, shape (E, T)
+        Whether any sensor's nearest hit is the sign at each observation.
+    warmup : int
+        [steps] stand-still observations at the start.
+
+    Returns
+    -------
+    ndarray of bool, shape (E,)
+    """
+    return np.asarray(sees_sign)[:, :warmup].any(axis=1)
+
+
+def first_cue_step(sees_sign: np.ndarray, warmup: int) -> np.ndarray:
+    """First *driving* step at which the sign is in view (NaN: never seen while driving).
+
+    Parameters
+    ----------
+    sees_sign : ndarray of bool, shape (E, T)
+    warmup : int
+
+    Returns
+    -------
+    ndarray, shape (E,)  [driving steps, >= 0]
+    """
+    driving = np.asarray(sees_sign)[:, warmup:]
+    return np.where(driving.any(axis=1), np.argmax(driving, axis=1), np.nan)
+
+
+def last_cue_step(sees_sign: np.ndarray, warmup: int) -> np.ndarray:
+    """Driving step at which the sign is seen for the last time (the paper's "last
+    perception of the sign"); negative when it was last seen during the warm-up, NaN when
+    never seen.
+
+    Parameters
+    ----------
+    sees_sign : ndarray of bool, shape (E, T)
+    warmup : int
+
+    Returns
+    -------
+    ndarray, shape (E,)  [driving steps]
+    """
+    sees_sign = np.asarray(sees_sign)
+    T = sees_sign.shape[1]
+    last = T - 1 - np.argmax(sees_sign[:, ::-1], axis=1)
+    return np.where(sees_sign.any(axis=1), last - warmup, np.nan)
+
+
+def turn_start_step(headings: np.ndarray) -> np.ndarray:
+    """Driving step at which the turn out of the corridor begins (the paper's Fig. 5).
+
+    The last step whose heading is within :data:`TURN_HEADING_THRESHOLD_DEG` of straight up
+    the corridor (90 deg), for episodes that end turned away from it; NaN otherwise.
+
+    Parameters
+    ----------
+    headings : ndarray, shape (E, K)
+        Heading [deg] at driving steps ``0 .. K-1``.
+
+    Returns
+    -------
+    ndarray, shape (E,)  [driving steps]
+    """
+    headings = np.asarray(headings, dtype=np.float64)
+    off = np.abs((headings - 90.0 + 180.0) % 360.0 - 180.0)
+    straight = off <= TURN_HEADING_THRESHOLD_DEG
+    n = straight.shape[1]
+    last = n - 1 - np.argmax(straight[:, ::-1], axis=1)
+    turned = ~straight[:, -1] & straight.any(axis=1)
+    return np.where(turned, last, np.nan)
+
+
+def _mean_sd(values: np.ndarray) -> tuple[float, float]:
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    mean = float(v.mean()) if v.size else float("nan")
+    sd = float(v.std(ddof=1)) if v.size > 1 else float("nan")
+    return mean, sd
+
+
+#: Keys of :func:`difficulty_stats`, in the order tables show them.
+DIFFICULTY_KEYS = (
+    "cue_warmup_rate",
+    "cue_drive_rate",
+    "cue_first_mean",
+    "cue_last_mean",
+    "cue_steps_mean",
+    "turn_start_mean",
+    "gap_mean",
+    "gap_sd",
+    "gap_n",
+    "path_steps_mean",
+    "path_steps_sd",
+    "collision_rate",
+    "collisions_mean",
+)
+
+
+def difficulty_stats(
+    sees_sign: np.ndarray,
+    headings: np.ndarray,
+    warmup: int,
+    collisions: np.ndarray,
+    path_steps: np.ndarray,
+    gap_mask: np.ndarray | None = None,
+) -> dict[str, float]:
+    """How hard a set of episodes was: cue visibility, cue-to-turn gap, path, collisions.
+
+    Parameters
+    ----------
+    sees_sign : ndarray of bool, shape (E, T)
+        Sign in view at each observation (warm-up included).
+    headings : ndarray, shape (E, K)
+        Heading [deg] at driving steps ``0 .. K-1`` (K = horizon + 1 with the final pose).
+    warmup : int
+        [steps] stand-still observations.
+    collisions : ndarray of bool, shape (E, T)
+        Whether each step ended in a collision.
+    path_steps : ndarray, shape (E,)
+        Driving steps until the episode's goal was first reached (NaN: never).
+    gap_mask : ndarray of bool, shape (E,), optional
+        Episodes the gap is averaged over (e.g. the successful runs, as the paper's
+        examples are); default all.
+
+    Returns
+    -------
+    dict of str to float
+        ``cue_warmup_rate`` — fraction of episodes with the sign in view during the warm-up;
+        ``cue_drive_rate`` — fraction in which it is seen while driving;
+        ``cue_first_mean`` — mean first driving step it is in view (episodes that see it
+        while driving); ``cue_last_mean`` — mean step it is last seen (negative: in the
+        warm-up); ``cue_steps_mean`` — mean number of driving steps with it in view;
+        ``turn_start_mean`` [steps]; ``gap_mean``, ``gap_sd``, ``gap_n`` — turn start minus
+        last sight of the sign over ``gap_mask`` episodes that turned and saw it;
+        ``path_steps_mean``, ``path_steps_sd`` — driving steps to the goal (episodes that
+        reach it); ``collision_rate`` — fraction of episodes with at least one collision;
+        ``collisions_mean`` — collisions per episode. Means of empty sets are NaN.
+    """
+    sees_sign = np.asarray(sees_sign, dtype=bool)
+    mask = np.ones(sees_sign.shape[0], bool) if gap_mask is None else np.asarray(gap_mask, bool)
+    last = last_cue_step(sees_sign, warmup)
+    turn = turn_start_step(headings)
+    gap = (turn - last)[mask]
+    out = {
+        "cue_warmup_rate": float(cue_in_warmup(sees_sign, warmup).mean()),
+        "cue_drive_rate": float(sees_sign[:, warmup:].any(axis=1).mean()),
+        "cue_first_mean": _mean_sd(first_cue_step(sees_sign, warmup))[0],
+        "cue_last_mean": _mean_sd(last)[0],
+        "cue_steps_mean": float(sees_sign[:, warmup:].sum(axis=1).mean()),
+        "turn_start_mean": _mean_sd(turn)[0],
+    }
+    out["gap_mean"], out["gap_sd"] = _mean_sd(gap)
+    out["gap_n"] = float(np.isfinite(gap).sum())
+    out["path_steps_mean"], out["path_steps_sd"] = _mean_sd(path_steps)
+    collisions = np.asarray(collisions, dtype=bool)
+    out["collision_rate"] = float(collisions.any(axis=1).mean())
+    out["collisions_mean"] = float(collisions.sum(axis=1).mean())
+    return out
