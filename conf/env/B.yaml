@@ -3,5 +3,5 @@ defaults:
   - A
   - _self_
 name: B
-corridor_scale: 2.0        # [1] junction at y = 300 d.u.
+corridor_scale: 2.0        # [1] junction at y = 292 d.u. (the sign stays where it is in A: a longer delay)
 horizon: 46                # [steps]

@@ -4,5 +4,5 @@ defaults:
   - A
   - _self_
 name: long
-corridor_scale: 3.0        # [1] junction at y = 450 d.u.
+corridor_scale: 3.0        # [1] junction at y = 438 d.u.
 horizon: 56                # [steps]

@@ -1,35 +1,37 @@
 # @package _global_
-# Best controller found (docs/experiments.md): the test protocol is untouched (geometry,
-# horizons, test sensor noise 0.01 / 0.05, actuator noise, robot sensors and limits, 10
-# reservoirs x 30 runs, 500 units); only how the controller is trained changes.
-# Effects below: full protocol, seed 0, "mean16" = mean of the 16 table entries (paper
-# settings: 0.769, B 3-sensor mean 0.33, B3 @1 % R 0.31 < paper 0.33); "alone" = that lever
-# changed from the paper settings. Together (seeds 0/1/2): mean16 0.994 / 0.990 / 0.996, every
-# entry >= the paper's, all 7-sensor entries 1.00, B 3-sensor 0.92-0.99.
-# Training sensor noise stays the paper's 0.05 (0.01 helps alone, 0.769 -> 0.824, but adds
-# nothing on top of DART 15 + lr 0.5 + 100 demos: 0.983 -> 0.983 with 0.03).
+# Best controller found (docs/experiments.md): the test protocol and the world are untouched
+# (geometry, horizons, test sensor noise 0.01 / 0.05, actuator noise, robot sensors and limits,
+# 10 reservoirs x 30 runs, 500 units); only how the controller is trained changes.
+# Chosen on validation episodes (protocol.split=validation) of calibration seeds 1000 and 1001
+# from a grid of 36 (python -m experiments.calibrate --stage best; experiments/calibration.json
+# "best"): DART turn 10 / 15 / 20 deg x leak rate 0.2 / 0.3 / 0.5 x 200 / 400 demos x ridge
+# 1e-5 / 1e-4. The winner meets every target on validation episodes (every entry >= the
+# paper's, 7-sensor entries >= 0.95 / 0.90) with the highest mean of 16 (0.972).
 #   python -m pipelines.paper experiment=best
 experiment: best
 defaults:
   - override /model: leaky_esn
 demonstrator:
-  # DART noise-injected demonstrations: executed turn += N(0, 15 deg), labels stay the
-  # expert's intended command. Alone: mean16 0.769 -> 0.955, B3 mean 0.33 -> 0.90 (the
-  # 3-sensor robot stops crashing in long B: 'neither' 0.60 -> 0.10); 5/8/10/12/20 deg gave
-  # 0.805/0.873/0.894/0.925/0.950 (20 deg costs B7: 0.88 min).
+  # DART noise-injected demonstrations: the executed turn gets an extra N(0, 15 deg), clipped
+  # with the command to the robot's +-15 deg, while the label stays the expert's intended
+  # command, so the data shows how to recover from drift. Validation mean of 16 with lr 0.3,
+  # 400 demos: 10 / 15 / 20 deg -> 0.964 / 0.972 / 0.959.
   perturb_turn_deg: 15.0
-  # 200 balanced demonstrations instead of 50. Alone: mean16 0.769 -> 0.789 (7-sensor
-  # min 0.90 -> 0.95); on top of DART 15 + lr 0.5: 0.970 (50) -> 0.983 (100) -> 0.990 (200).
-  n_demos: 200
-  perturb_speed: 0.0       # speed perturbation: no effect alone (0.767 at 1, 0.769 at 3) or on DART 12 (-0.006)
+  # Perturbed runs fool a sensed turn cue (the front sensor of a robot turned towards a side
+  # wall reads that wall "ahead"): the expert labels by its true pose instead.
+  turn_cue: pose
+  goal_cue: pose
+  only_correct: false      # a perturbed run that misses the goal still carries the right labels
+  # 400 balanced demonstrations instead of 50: with DART 15 and lr 0.3, 200 -> 400 demos
+  # takes the validation mean of 16 from 0.950 to 0.972 (B 7 sensors 0.93 -> 0.96).
+  n_demos: 400
+  perturb_speed: 0.0
 model:
   nodes:
     reservoir:
-      # leaky_esn with lr 0.5 (time constant ~2 steps). Alone: mean16 0.769 -> 0.780
-      # (7-sensor cells 0.97-1.00, B3 0.33 -> 0.36; lr 0.3 / 0.7: 0.764 / 0.766); on top of
-      # DART 15: 0.955 -> 0.970, B7@5% L 0.94 -> 1.00.
-      lr: 0.5
+      # leaky units (time constant ~3 steps) carry the sign across the 18-step gap of env B;
+      # with DART 15 and 400 demos, lr 0.2 / 0.3 / 0.5 -> 0.968 / 0.972 / 0.956.
+      lr: 0.3
     readout:
-      # ridge 1e-5 (default 1e-6): ~8800 noisy samples for 501 features. Alone: 0.769 -> 0.760
-      # (no effect); on top of DART 15 + lr 0.5 + 200 demos: 0.990 -> 0.994, B3 0.967 -> 0.985.
+      # ridge 1e-5 (1e-4: 0.959 with DART 15, lr 0.3, 400 demos)
       ridge: 1.0e-5

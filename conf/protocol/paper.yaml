@@ -4,3 +4,4 @@ runs_per_reservoir: 30
 envs: [A, B]
 sensors: [3, 7]
 noises: [0.01, 0.05]
+split: test                # test | validation: validation episodes have their own seed stream (tuning)
