@@ -218,7 +218,9 @@ def main(argv: list[str] | None = None) -> dict:
     t(tracking, "configure", "logging: configure (import mlflow, open the store)")
     timers.wrap_context(tracking, "stage_run", "logging: stage run (open, config params, close)")
     timers.wrap_context(tracking.StageRun, "nested", "logging: nested cell runs")
-    t(tracking.StageRun, "log_controller", "logging: controllers as pyfunc models")
+    t(tracking.StageRun, "log_controllers", "logging: controllers as pyfunc models")
+    t(tracking.StageRun, "log_product", "logging: artifacts and tables")
+    t(tracking.StageRun, "log_datasets", "logging: metrics, params, tags")
     for name in ("log_metrics", "log_params", "set_tags"):
         t(tracking.StageRun, name, "logging: metrics, params, tags")
     for name in ("log_artifacts", "log_table"):
