@@ -7,18 +7,21 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from tmaze.app import stage_main
-from tmaze.stages import demonstrate, product_tags
+from tmaze.app import progress_enabled, stage_main
+from tmaze.products import manifest_sha256
+from tmaze.stages import DATASET_DIR, demonstrate, describe
 from tmaze.tracking import StageRun
 
 
-@stage_main("demonstrate", objective="steps_mean")
+@stage_main("demonstrate", objective="steps_mean", produces=DATASET_DIR, results=["summary.json"])
 def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
-    summary = demonstrate(cfg, out)
-    run.set_tags(product_tags(cfg, "demonstrate"))
+    summary = demonstrate(cfg, out, progress=progress_enabled())
+    folder = out / DATASET_DIR
+    run.log_product(DATASET_DIR, folder, manifest_sha256(folder))
     run.log_metrics(summary)
-    for name in ("demos.npz", "summary.json", "demos_trajectories.png", "demo_episode.png"):
+    for name in ("summary.json", "demos_trajectories.png", "demo_episode.png"):
         run.log_artifacts(out / name)
+    run.describe(f"{describe('demonstrate', cfg)} Success {summary['success_rate']:.0%}.")
     return summary["steps_mean"]
 
 

@@ -1,33 +1,76 @@
 """Entry-point plumbing shared by the stage scripts in ``pipelines/``.
 
 :func:`stage_main` wraps ``hydra.main``: it registers the config schemas, checks every value
-before the stage does any work (a :class:`~tmaze.config.ConfigError` becomes one line on
-stderr, exit status 2 and no output directory left behind), opens the stage's MLflow run and
-short-cuts a stage whose finished run can be reused. :func:`compose_config` composes the same
-configs outside a running stage (tests, notebooks, the gymnasium view).
+and every input before the stage does any work (a :class:`~tmaze.config.ConfigError`, any
+error Hydra raises while composing, an unusable store or a bad upstream product becomes one
+line on stderr, exit status 2 and no output directory left behind; in a multirun only that
+job fails), opens the stage's MLflow run, short-cuts a stage whose finished run can be
+reused, and ends by printing the result, the output folder, the run and the command that
+opens it in the UI. :func:`compose_config` composes the same configs outside a running stage
+(tests, notebooks, the gymnasium view).
+
+Each launching process gets its own output folder: ``hydra.run.dir`` / ``hydra.sweep.dir``
+end in the launch id :data:`LAUNCH_ENV` that :func:`stage_main` exports before Hydra composes
+(sweep workers inherit it), so two stages started in the same second never share a folder.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import logging
 import os
 import shutil
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig
 
-from tmaze.config import ConfigError, register_configs, validate
+from tmaze.config import ConfigError, register_configs, shown, validate, validate_choices
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+
+def _conf_dir() -> Path:
+    # An installed wheel ships the configs as tmaze/conf; a checkout keeps them top-level.
+    packaged = Path(__file__).resolve().parent / "conf"
+    return packaged if packaged.is_dir() else Path(__file__).resolve().parents[1] / "conf"
+
+
+CONF_DIR = _conf_dir()
+"""The primary config directory (``conf/`` of the checkout, or ``tmaze/conf`` installed)."""
+
+log = logging.getLogger(__name__)
+
+
+#: Environment variable holding the launching process's id, the last part of its output
+#: folder (``conf/<stage>.yaml``: ``hydra.run.dir``, ``hydra.sweep.dir``).
+LAUNCH_ENV = "TMAZE_LAUNCH_ID"
 
 
 def _pin_blas_threads() -> None:
     # Several jobs (joblib workers, cells) share two cores: one BLAS thread each is fastest.
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
+
+
+def progress_enabled() -> bool:
+    """Whether stages show progress bars: not when ``TQDM_DISABLE`` is set to a true value."""
+    value = os.environ.get("TQDM_DISABLE", "").strip().lower()
+    return value in ("", "0", "false", "no", "off")
+
+
+@contextlib.contextmanager
+def console() -> Iterator[None]:
+    """Log lines and warnings are written above the progress bars, never glued onto them."""
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    logging.captureWarnings(True)
+    try:
+        with logging_redirect_tqdm():
+            yield
+    finally:
+        logging.captureWarnings(False)
 
 
 def output_dir() -> Path:
@@ -37,11 +80,126 @@ def output_dir() -> Path:
     return Path(HydraConfig.get().runtime.output_dir)
 
 
+def task_overrides() -> list[str]:
+    """The running stage's overrides that a config composed for one of its cells needs:
+    the task overrides and ``hydra.searchpath`` (a user's own config folders)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return []
+    overrides = HydraConfig.get().overrides
+    searchpath = [o for o in overrides.hydra if o.split("=")[0].lstrip("+~") == "hydra.searchpath"]
+    return [*searchpath, *overrides.task]
+
+
 def _in_multirun() -> bool:
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
     return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
+
+
+def launch_id() -> str:
+    """A name unique to this process among the stages running on this host: its pid.
+
+    Together with the second in the folder name it never repeats: a pid is reused only after
+    its process has exited.
+    """
+    return str(os.getpid())
+
+
+def _group_options(group: str) -> list[str]:
+    """Options of a config group on the running Hydra's search path (schemas left out)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    if not GlobalHydra.instance().is_initialized():
+        return []
+    options = GlobalHydra.instance().config_loader().get_group_options(group)
+    return [o for o in options if not o.endswith("_schema")]
+
+
+def _schema_allowed(err: Any) -> str:
+    """What the schema allows where an OmegaConf error occurred: the field's type, or the
+    schema's keys when the key does not exist."""
+    import dataclasses
+    import typing
+
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+    schema = getattr(err, "object_type", None)
+    if not dataclasses.is_dataclass(schema):
+        return "a value of the schema's type"
+    hints = typing.get_type_hints(schema)
+    if isinstance(err, (ConfigAttributeError, ConfigKeyError)) or err.key not in hints:
+        return f"one of {', '.join(f.name for f in dataclasses.fields(schema))}"
+    kind = hints[err.key]
+    names = {int: "an int", float: "a number", str: "a string", bool: "true or false"}
+    return names.get(kind, f"a value of type {getattr(kind, '__name__', kind)}")
+
+
+def as_config_error(err: BaseException) -> ConfigError | None:
+    """The bad-input error ``err`` as a one-line :class:`~tmaze.config.ConfigError` naming
+    the key and what is allowed; None for any other error.
+
+    Handles a ``ConfigError`` itself, Hydra's composition errors (a missing group option, an
+    override of a key that does not exist or of the wrong type, a malformed override) and
+    OmegaConf's errors.
+    """
+    from hydra.errors import (
+        ConfigCompositionException,
+        MissingConfigException,
+        OverrideParseException,
+    )
+    from omegaconf.errors import OmegaConfBaseException
+
+    def first(text: object) -> str:
+        lines = str(text).strip().splitlines()
+        return lines[0].strip() if lines else ""
+
+    if isinstance(err, ConfigError):
+        return err
+    if isinstance(err, MissingConfigException):
+        missing = str(err.missing_cfg_file or "")
+        group = missing.rpartition("/")[0]
+        options = [o for o in (err.options or []) if not o.endswith("_schema")]
+        allowed = ", ".join(options) if options else "an existing config"
+        return ConfigError(group or missing, f"no config {missing!r}", allowed)
+    if isinstance(err, OverrideParseException):
+        return ConfigError(
+            f"override {err.override!r}", first(err.message), "Hydra's override grammar"
+        )
+    cause = err.__cause__ if isinstance(err, ConfigCompositionException) else err
+    if isinstance(cause, OmegaConfBaseException):
+        key = getattr(cause, "full_key", None) or "config"
+        return ConfigError(key, first(getattr(cause, "msg", None) or cause), _schema_allowed(cause))
+    if isinstance(err, ConfigCompositionException):
+        return ConfigError("config", first(err), "see the stage's --help")
+    return None
+
+
+def check_group_overrides(args: Sequence[str]) -> None:
+    """Refuse a config-group override whose value is not an option name (``experiment=1``),
+    before Hydra composes (Hydra raises a bare ``ValueError`` for it).
+
+    Raises
+    ------
+    ConfigError
+    hydra.errors.OverrideParseException
+        For an override that does not parse.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir() and p.name != "hydra"}
+    candidates = [a for a in args if "=" in a and not a.startswith("-")]
+    for override in OverridesParser.create().parse_overrides(candidates):
+        if override.key_or_group not in groups or override.is_sweep_override():
+            continue
+        value = override.value()
+        if value is not None and not isinstance(value, str):
+            options = sorted(p.stem for p in (CONF_DIR / override.key_or_group).glob("*.yaml"))
+            raise ConfigError(
+                override.key_or_group, f"got {shown(value)}", f"null or one of {', '.join(options)}"
+            )
 
 
 def _discard_output_dir() -> None:
@@ -52,6 +210,11 @@ def _discard_output_dir() -> None:
     # Only what Hydra itself wrote is there yet; remove it so a bad config leaves nothing.
     if path.exists() and all(p.name in {".hydra"} or p.suffix == ".log" for p in path.iterdir()):
         shutil.rmtree(path)
+        cwd = Path.cwd().resolve()
+        for parent in path.resolve().parents:  # outputs/<stage>/ made for it alone
+            if parent == cwd or cwd not in parent.parents or any(parent.iterdir()):
+                break
+            parent.rmdir()
 
 
 def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) -> DictConfig:
@@ -81,16 +244,118 @@ def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) ->
         return compose(stage, overrides=list(overrides))
 
 
+def report(stage: str, out: Path, run: Any, result: str) -> str:
+    """What a stage prints when it ends: its result, where the files are, which run holds it."""
+    lines = [result, ""] if result else []
+    lines.append(f"outputs:    {out}")
+    if run is None or run.run_id is None:
+        lines.append("MLflow:     tracking off (tracking=off): no run recorded")
+    else:
+        store = run.store
+        how = "reused (force=true recomputes)" if run.reused else "new"
+        lines.append(f"MLflow run: {run.run_id} ({how}), experiment {store.experiment}")
+        lines.append(f"store:      {store.display_uri}")
+        lines.append(f"open:       {store.ui_command()}   ->  {store.run_url(run.run_id)}")
+        lines.append(f"all runs:   {store.view_url()}")
+    return "\n".join(lines)
+
+
+def _store_line(cfg: DictConfig) -> str:
+    from tmaze.tracking import redact_credentials
+
+    if not cfg.tracking.enabled:
+        return "MLflow store: none (tracking=off)"
+    uri = str(cfg.tracking.uri)
+    source = " (from MLFLOW_TRACKING_URI)" if os.environ.get("MLFLOW_TRACKING_URI") == uri else ""
+    return f"MLflow store: {redact_credentials(uri)}{source}, experiment {cfg.tracking.experiment}"
+
+
 StageTask = Callable[[DictConfig, Any, Path], float]
+Precheck = Callable[[DictConfig, list[str]], None]
+Covers = Callable[[DictConfig, list[str]], list[DictConfig]]
 
 
-def stage_main(config_name: str, objective: str) -> Callable[[StageTask], Callable[[], Any]]:
+def check_stage(
+    cfg: DictConfig,
+    config_name: str,
+    choices: Mapping[str, Any],
+    overrides: Sequence[str] = (),
+    precheck: Precheck | None = None,
+) -> None:
+    """Every check a stage makes before it starts.
+
+    ``stage`` equal to the primary config's name, :func:`tmaze.config.validate`, the checks
+    that need Hydra's group ``choices`` (:func:`tmaze.config.validate_choices`), the paper
+    stage's ``protocol.envs`` against the env configs on Hydra's search path, then
+    ``precheck(cfg, overrides)`` (e.g. :func:`check_paper_cells`). A Hydra composition error
+    raised by ``precheck`` becomes a :class:`ConfigError`. Needs an initialised Hydra (inside
+    a stage, or :func:`compose_config`'s context) only for the search path and ``precheck``.
+    """
+    if cfg.get("stage") != config_name:
+        raise ConfigError(
+            "stage",
+            f"got {cfg.get('stage')!r}",
+            f"{config_name!r} (set by conf/{config_name}.yaml)",
+        )
+    validate(cfg)
+    validate_choices(cfg, choices)
+    if cfg.stage == "paper":
+        options = _group_options("env")
+        for i, name in enumerate(cfg.protocol.envs):
+            if options and name not in options:
+                raise ConfigError(
+                    f"protocol.envs[{i}]", f"no env config {name!r}", ", ".join(options)
+                )
+    if precheck is not None:
+        try:
+            precheck(cfg, list(overrides))
+        except ConfigError:
+            raise
+        except Exception as err:
+            bad_input = as_config_error(err)
+            if bad_input is None:
+                raise
+            raise bad_input from err
+
+
+def check_paper_cells(cfg: DictConfig, overrides: list[str]) -> None:
+    """The paper stage's checks of its cells, for callers outside a stage: compose and
+    validate every cell (:func:`tmaze.stages.cell_configs`), then :func:`check_cells`."""
+    from tmaze.stages import cell_configs
+
+    check_cells(cell_configs(cfg, overrides))
+
+
+def check_cells(cells: Sequence[DictConfig]) -> None:
+    """Refuse two cells of one name (cells, their controllers and outputs are keyed by env
+    name, sensors and noise)."""
+    seen: set[tuple[str, int, float]] = set()
+    for cell in cells:
+        name = (str(cell.env.name), int(cell.robot.n_sensors), float(cell.evaluator.sensor_noise))
+        if name in seen:
+            raise ConfigError(
+                "protocol.envs",
+                f"two cells named env {name[0]}, {name[1]} sensors, noise {name[2]:g}",
+                "env configs whose env.name is their file name",
+            )
+        seen.add(name)
+
+
+def stage_main(
+    config_name: str,
+    objective: str,
+    consumes: Mapping[str, Callable[..., Any]] | None = None,
+    produces: str | None = None,
+    covers: Covers | None = None,
+    results: Sequence[str] = (),
+) -> Callable[[StageTask], Callable[[], Any]]:
     """Decorate a stage ``task(cfg, run, out) -> metric`` into a Hydra application.
 
-    The wrapper validates ``cfg``, configures MLflow from ``cfg.tracking`` and opens the
-    stage's run (:func:`tmaze.tracking.stage_run`); ``task`` gets that run and the Hydra output
-    directory. A reusable finished run returns its ``objective`` metric without calling
-    ``task``. The returned value is what a Hydra sweeper optimises.
+    The wrapper validates ``cfg`` and opens the stage's run (:func:`tmaze.tracking.stage_run`)
+    with the products it consumes already verified (``run.inputs``); ``task`` gets that run
+    and the Hydra output directory. A reusable finished run returns its ``objective`` metric
+    without calling ``task`` and copies ``results`` into the new output folder. The returned
+    value is what a Hydra sweeper optimises.
 
     Parameters
     ----------
@@ -98,29 +363,68 @@ def stage_main(config_name: str, objective: str) -> Callable[[StageTask], Callab
         Primary config in ``conf/`` and the stage's name.
     objective : str
         Metric the stage returns (read back from a reused run).
+    consumes : mapping, optional
+        Product name -> loader ``(folder, expected_sha256, cfg, source) -> value``.
+    produces : str, optional
+        The product the stage writes.
+    covers : callable, optional
+        ``covers(cfg, overrides) -> cell configs`` for a stage that covers several cells.
+    results : sequence of str
+        Output files that hold the stage's result (copied from a reused run; printed).
     """
 
     def decorate(task: StageTask) -> Callable[[], Any]:
         import hydra
 
+        from tmaze import stages, tracking
+        from tmaze.products import ProductError
+
         @functools.wraps(task)
         def checked(cfg: DictConfig) -> Any:
-            try:
-                validate(cfg)
-            except ConfigError as err:
-                _discard_output_dir()
-                print(f"config error: {err}", file=sys.stderr)
-                if _in_multirun():
-                    raise  # a failed job: Hydra runs the rest of the sweep, then reports it
-                sys.exit(2)
-            from tmaze import tracking
+            from hydra.core.hydra_config import HydraConfig
 
+            hydra_cfg = HydraConfig.get()
             out = output_dir()
-            tracking.configure(cfg.tracking)
-            with tracking.stage_run(cfg, config_name, out) as run:
-                if run.reused:
-                    return run.metrics()[objective]
-                return task(cfg, run, out)
+            with contextlib.ExitStack() as stack:
+                try:
+                    check_stage(cfg, config_name, dict(hydra_cfg.runtime.choices), task_overrides())
+                    cells = None
+                    if covers is not None:
+                        try:
+                            cells = covers(cfg, task_overrides())
+                        except ConfigError:
+                            raise
+                        except Exception as err:  # a cell's composition error is bad input
+                            bad_input = as_config_error(err)
+                            if bad_input is None:
+                                raise
+                            raise bad_input from err
+                        check_cells(cells)
+                    log.info("%s", _store_line(cfg))
+                    run = stack.enter_context(
+                        tracking.stage_run(
+                            cfg,
+                            config_name,
+                            out,
+                            consumes=consumes,
+                            produces=produces,
+                            covers=cells,
+                            results=results,
+                            description=stages.describe(config_name, cfg, cells),
+                        )
+                    )
+                except (ConfigError, ProductError, tracking.StoreError) as err:
+                    _discard_output_dir()
+                    kind = {ConfigError: "config", ProductError: "input"}.get(type(err), "tracking")
+                    print(f"{kind} error: {err}", file=sys.stderr)
+                    err.printed = True  # pickled with it from a sweep worker
+                    if _in_multirun():
+                        raise  # a failed job: Hydra runs the rest of the sweep, then reports it
+                    sys.exit(2)
+                with console():
+                    value = run.metrics()[objective] if run.reused else task(cfg, run, out)
+            print(report(config_name, out, run, stages.result_text(config_name, out)), flush=True)
+            return value
 
         app = hydra.main(config_path=str(CONF_DIR), config_name=config_name, version_base="1.3")(
             checked
@@ -130,7 +434,24 @@ def stage_main(config_name: str, objective: str) -> Callable[[StageTask], Callab
         def main() -> Any:
             _pin_blas_threads()
             register_configs()
-            return app()
+            os.environ[LAUNCH_ENV] = launch_id()  # before Hydra resolves its folders
+            if os.environ.get("HYDRA_FULL_ERROR") == "1":
+                return app()  # the user asked for Hydra's full traces
+            # Hydra re-raises instead of printing a composition error over several lines and
+            # exiting 1; a bad input then gets one line and exit status 2 like a ConfigError.
+            os.environ["HYDRA_FULL_ERROR"] = "1"
+            try:
+                check_group_overrides(sys.argv[1:])
+                return app()
+            except Exception as err:
+                bad_input = as_config_error(err)
+                if bad_input is None:
+                    raise
+                if not getattr(err, "printed", False):  # a sweep job printed its own
+                    print(f"config error: {bad_input}", file=sys.stderr)
+                sys.exit(2)
+            finally:
+                os.environ.pop("HYDRA_FULL_ERROR", None)
 
         return main
 

@@ -289,36 +289,69 @@ def collect_demonstrations(
     Demonstrations
         Episodes ordered left, right, left, ... (``balanced_sides``).
     """
-    n = cfg.n_demos
-    demos = _drive_expert(env, robot, cfg, seed, key, np.arange(n), progress)
-    if not cfg.only_correct:
-        return demos
-    geometry = MazeGeometry.from_config(env)
-    wanted = balanced_sides(n)
-    batches, tried = [demos], n
-    while True:
-        pool = Demonstrations.concat(batches)
-        correct = pool.correct(geometry)
-        picked = [np.flatnonzero(correct & (pool.sign_side == side)) for side in (0, 1)]
-        short = max(int((wanted == side).sum()) - len(picked[side]) for side in (0, 1))
-        if short <= 0:
-            break
-        if tried >= _MAX_ATTEMPTS_PER_DEMO * n:
-            raise RuntimeError(
-                f"the expert reached its goal in only {int(correct.sum())} of {tried} episodes"
-            )
-        extra = np.arange(tried, tried + 2 * short + 2)
-        batches.append(_drive_expert(env, robot, cfg, seed, key, extra, False))
-        tried += len(extra)
-    order = np.empty(n, dtype=np.int64)
-    for side in (0, 1):
-        slots = np.flatnonzero(wanted == side)
-        order[slots] = picked[side][: len(slots)]
-    return pool.take(order)
+    return collect_demonstration_sets(env, robot, cfg, seed, [key], progress)[0]
 
 
 # give up when fewer than one in this many expert episodes is correct
 _MAX_ATTEMPTS_PER_DEMO = 4
+
+
+def collect_demonstration_sets(
+    env: EnvConfig,
+    robot: RobotConfig,
+    cfg: DemonstratorConfig,
+    seed: int,
+    keys: Sequence[tuple],
+    progress: bool = True,
+) -> list[Demonstrations]:
+    """One dataset per stream key, driven together in batches; dataset ``k`` equals
+    ``collect_demonstrations(..., key=keys[k])`` (every robot's episode depends on its own
+    streams only, and each key's replacements are numbered from its own attempts), at a
+    fraction of the per-step overhead.
+    """
+    n = cfg.n_demos
+    first = _drive_expert(
+        env, robot, cfg, seed, [(key, i) for key in keys for i in range(n)], progress
+    )
+    pools = [first.take(np.arange(k * n, (k + 1) * n)) for k in range(len(keys))]
+    if not cfg.only_correct:
+        return pools
+    geometry = MazeGeometry.from_config(env)
+    wanted = balanced_sides(n)
+    tried = [n] * len(keys)
+    picked: list[list[np.ndarray]] = [[] for _ in keys]
+    while True:
+        extra_ids: list[tuple[tuple, int]] = []
+        owners: list[int] = []
+        for k, key in enumerate(keys):
+            correct = pools[k].correct(geometry)
+            picked[k] = [np.flatnonzero(correct & (pools[k].sign_side == side)) for side in (0, 1)]
+            short = max(int((wanted == side).sum()) - len(picked[k][side]) for side in (0, 1))
+            if short <= 0:
+                continue
+            if tried[k] >= _MAX_ATTEMPTS_PER_DEMO * n:
+                raise RuntimeError(
+                    f"the expert reached its goal in only {int(correct.sum())} of {tried[k]} "
+                    "episodes"
+                )
+            extra = range(tried[k], tried[k] + 2 * short + 2)
+            extra_ids += [(key, i) for i in extra]
+            owners += [k] * len(extra)
+            tried[k] += len(extra)
+        if not extra_ids:
+            break
+        batch = _drive_expert(env, robot, cfg, seed, extra_ids, False)
+        owner = np.asarray(owners)
+        for k in sorted(set(owners)):
+            pools[k] = Demonstrations.concat([pools[k], batch.take(np.flatnonzero(owner == k))])
+    datasets = []
+    for k in range(len(keys)):
+        order = np.empty(n, dtype=np.int64)
+        for side in (0, 1):
+            slots = np.flatnonzero(wanted == side)
+            order[slots] = picked[k][side][: len(slots)]
+        datasets.append(pools[k].take(order))
+    return datasets
 
 
 def _drive_expert(
@@ -326,19 +359,18 @@ def _drive_expert(
     robot: RobotConfig,
     cfg: DemonstratorConfig,
     seed: int,
-    key: tuple,
-    episodes: np.ndarray,
+    episodes: Sequence[tuple[tuple, int]],
     progress: bool,
 ) -> Demonstrations:
-    """Episodes number ``episodes`` of the expert, all in one batch (sign side = number % 2)."""
+    """The expert's episodes ``(key, number)``, all in one batch (sign side = number % 2)."""
     n = len(episodes)
     sim = BatchSim(env, robot)
     expert = ScriptedExpert(sim.geometry, robot, cfg)
-    sides = balanced_sides(int(episodes.max()) + 1)[episodes] if n else np.zeros(0, np.int64)
-    obs = sim.reset(sides, [generator(seed, *key, "demo", int(i), "sim") for i in episodes])
+    sides = np.array([i % 2 for _, i in episodes], dtype=np.int64)
+    obs = sim.reset(sides, [generator(seed, *key, "demo", i, "sim") for key, i in episodes])
     expert.reset(sides)
     sigma = np.array([cfg.perturb_turn_deg, cfg.perturb_speed])
-    perturb_rngs = [generator(seed, *key, "demo", int(i), "perturb") for i in episodes]
+    perturb_rngs = [generator(seed, *key, "demo", i, "perturb") for key, i in episodes]
     perturbation = sigma * np.stack([g.standard_normal((sim.n_steps, 2)) for g in perturb_rngs])
 
     T, w = sim.n_steps, env.warmup_steps

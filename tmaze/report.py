@@ -1,7 +1,9 @@
 """Tables and figures: the paper's Tables I–II and Figs. 4–7, for datasets and test results.
 
 Figures use matplotlib's object API (``matplotlib.figure.Figure``), so no display or pyplot
-state is involved and every function writes one PNG.
+state is involved and every function writes one PNG. matplotlib is imported by the first
+figure, not with this module (it costs ~0.5 s and the tables need none of it), and layouts
+are fixed margins rather than constrained layout (which lays out every axis twice).
 """
 
 from __future__ import annotations
@@ -11,9 +13,19 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from matplotlib.figure import Figure
 
 from tmaze.sim.geometry import LEFT, MazeGeometry
+
+
+def _figure(width: float, height: float, **margins: float):
+    """A fresh ``matplotlib.figure.Figure`` of ``width`` x ``height`` inches; ``margins``
+    (left, right, bottom, top, wspace, hspace) as fractions, like ``subplots_adjust``."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height))
+    fig.subplots_adjust(**margins)
+    return fig
+
 
 SIDE_COLOURS = ("tab:orange", "tab:green")  # left goal, right goal
 SIDE_MARKERS = ("*", "o")  # the paper's Figs. 6-7: asterisk left goal, circle right goal
@@ -71,7 +83,7 @@ def plot_trajectories(
         Positions [d.u.] of each episode.
     sign_side : ndarray of int, shape (N,)
     """
-    fig = Figure(figsize=(7, 5.5), layout="constrained")
+    fig = _figure(7, 5.5, left=0.11, right=0.97, bottom=0.1, top=0.93)
     ax = fig.add_subplot()
     draw_maze(ax, geometry)
     for traj, side in zip(trajectories, sign_side, strict=True):
@@ -82,6 +94,11 @@ def plot_trajectories(
     ax.set_title(title)
     fig.savefig(path, dpi=110)
     return path
+
+
+#: Sensor positions up to which the episode figure draws one panel per reading; beyond,
+#: each column of readings is one image (thousands of axes take minutes to lay out).
+MAX_SENSOR_PANELS = 16
 
 
 def plot_episode(
@@ -114,8 +131,9 @@ def plot_episode(
         Named driving steps (e.g. ``{"cue lost": 9, "turn starts": 14}``) circled on the path
         and drawn as vertical lines on the traces (the paper's Fig. 5).
     """
-    fig = Figure(figsize=(15, 6.5), layout="constrained")
-    rows = 2 * n_sensors  # even, so the two actuator panels split the height
+    fig = _figure(15, 6.5, left=0.05, right=0.99, bottom=0.08, top=0.95, wspace=0.3, hspace=0.15)
+    panels = n_sensors if n_sensors <= MAX_SENSOR_PANELS else 1
+    rows = 2 * panels  # even, so the two actuator panels split the height
     grid = fig.add_gridspec(rows, 4, width_ratios=[1.4, 0.8, 0.8, 1])
     ax = fig.add_subplot(grid[:, 0])
     draw_maze(ax, geometry, sign_side)
@@ -133,9 +151,27 @@ def plot_episode(
     ax.legend(loc="lower right", fontsize=8)
     ax.set_title(title)
     steps = np.arange(inputs.shape[0] - warmup)
+    if panels == 1:  # many sensors: each column of readings is one image, sensor x step
+        for col, name in enumerate(("distance", "colour (hue)")):
+            a = fig.add_subplot(grid[:, 1 + col])
+            block = inputs[warmup:, col * n_sensors : (col + 1) * n_sensors].T
+            a.imshow(
+                block,
+                aspect="auto",
+                origin="lower",
+                vmin=0.0,
+                vmax=1.0,
+                cmap="Blues" if col == 0 else "Reds",
+                extent=(0, len(steps), 0, n_sensors),
+            )
+            a.set_title(name, fontsize=8)
+            a.set_xlabel("step")
+            a.set_ylabel("sensor", fontsize=7)
+            for step in (marks or {}).values():
+                a.axvline(step, color="k", lw=0.5)
     # one panel per reading, distances in the left column and colours in the right, each
     # panel two grid rows high and scaled to its own trace so small changes stay visible
-    for i in range(2 * n_sensors):
+    for i in range(2 * n_sensors if panels > 1 else 0):
         col, k = divmod(i, n_sensors)
         a = fig.add_subplot(grid[2 * k : 2 * k + 2, 1 + col])
         trace = inputs[warmup:, i]
@@ -143,6 +179,10 @@ def plot_episode(
         lo, hi = float(np.min(trace)), float(np.max(trace))
         pad = max(0.05, 0.15 * (hi - lo))
         a.set_ylim(max(-0.02, lo - pad), min(1.02, hi + pad))
+        # ticks at the trace's own range, given outright: automatic tick placement and
+        # formatting of 14 small panels is most of this figure's drawing time
+        ticks = sorted({round(lo, 2), round(hi, 2)})
+        a.set_yticks(ticks, labels=[f"{v:.2f}" for v in ticks])
         a.tick_params(labelsize=6)
         a.set_ylabel(f"{'d' if col == 0 else 'c'}{k}", rotation=0, fontsize=7, labelpad=8)
         if k == 0:
@@ -150,6 +190,8 @@ def plot_episode(
         if k < n_sensors - 1:
             a.set_xticks([])
         else:
+            every = range(0, len(steps), 10)
+            a.set_xticks(list(every), labels=[str(v) for v in every])
             a.set_xlabel("step")
         for step in (marks or {}).values():
             a.axvline(step, color="tab:red", lw=0.5)
@@ -177,7 +219,7 @@ def plot_final_positions(
     final_xy : ndarray, shape (N, 2)  [d.u.]
     sign_side : ndarray of int, shape (N,)
     """
-    fig = Figure(figsize=(7, 5.5), layout="constrained")
+    fig = _figure(7, 5.5, left=0.11, right=0.97, bottom=0.1, top=0.93)
     ax = fig.add_subplot()
     draw_maze(ax, geometry)
     for side, label in ((LEFT, "left goal"), (1 - LEFT, "right goal")):

@@ -6,20 +6,24 @@ them directly. Each writes its outputs into ``out`` and returns the metrics it m
 
 from __future__ import annotations
 
+import copy
 import json
-import pickle
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from tmaze.app import CONF_DIR
+from tmaze.app import CONF_DIR, compose_config
 from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object, validate
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
+from tmaze.models.store import load_controllers, save_controllers
+from tmaze.parallel import available_workers, run_unordered
+from tmaze.products import ProductError, read_manifest, write_manifest
 from tmaze.protocol import (
     TrainedController,
     cell_summary,
@@ -35,11 +39,13 @@ from tmaze.report import (
     table_markdown,
 )
 from tmaze.sim.geometry import MazeGeometry
+from tmaze.tracking.provenance import CONTROLLERS, DEMOS
 
 
 def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, float]:
-    """Collect ``demonstrator.n_demos`` expert episodes; write ``demos.npz``, ``summary.json``
-    and two figures (all trajectories; one episode's traces in the paper's Fig. 4 layout).
+    """Collect ``demonstrator.n_demos`` expert episodes; write the dataset product ``demos/``
+    (``demos.npz`` + checksummed manifest), ``summary.json`` and two figures (all
+    trajectories; one episode's traces in the paper's Fig. 4 layout).
 
     Returns
     -------
@@ -56,10 +62,78 @@ def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, 
     geometry = MazeGeometry.from_config(env)
     summary = demos.summary(geometry, env.warmup_steps)
     out.mkdir(parents=True, exist_ok=True)
-    demos.save(out / "demos.npz", config=np.array(OmegaConf.to_yaml(cfg, resolve=True)))
+    save_dataset(demos, cfg, out / DATASET_DIR)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     write_demo_figures(geometry, robot, env, demos, out)
     return summary
+
+
+DATASET_DIR = DEMOS.name
+"""Folder of the demonstrate stage's product (and its MLflow artifact path)."""
+DATASET_FILE = "demos.npz"
+DATASET_KIND, DATASET_FORMAT = "demonstrations", "tmaze.demonstrations/1"
+CONTROLLERS_DIR = CONTROLLERS.name
+"""Folder of the train stage's product (and its MLflow artifact path)."""
+
+
+def save_dataset(demos: Demonstrations, cfg: DictConfig, directory: Path) -> str:
+    """Write ``demos`` as a dataset product: ``demos.npz`` (with the composed config inside)
+    and a checksummed ``manifest.json``; return the manifest's sha256."""
+    directory.mkdir(parents=True, exist_ok=True)
+    demos.save(directory / DATASET_FILE, config=np.array(OmegaConf.to_yaml(cfg, resolve=True)))
+    meta = {
+        "n_demos": int(demos.sign_side.shape[0]),
+        "n_inputs": int(demos.inputs.shape[2]),
+        "steps": int(demos.inputs.shape[1]),
+        "env": str(cfg.env.name),
+        "sensors": int(cfg.robot.n_sensors),
+        "seed": int(cfg.seed),
+    }
+    return write_manifest(directory, DATASET_KIND, DATASET_FORMAT, [DATASET_FILE], meta)
+
+
+def load_dataset(path: Path, expected_sha256: str | None = None) -> Demonstrations:
+    """Read a dataset product (its folder, or the ``demos.npz`` inside it) after verifying
+    its checksums; :class:`~tmaze.products.ProductError` if anything does not match."""
+    path = Path(path)
+    directory = path if path.is_dir() else path.parent
+    read_manifest(directory, DATASET_KIND, (DATASET_FORMAT,), expected_sha256)
+    return Demonstrations.load(directory / DATASET_FILE)
+
+
+def check_dataset_fits(demos: Demonstrations, cfg: DictConfig, source: str) -> None:
+    """Refuse a dataset recorded with another sensor count or episode length than ``cfg``."""
+    robot = to_object(cfg.robot, RobotConfig)
+    env = to_object(cfg.env, EnvConfig)
+    steps = env.warmup_steps + env.horizon
+    _, got_steps, got_inputs = demos.inputs.shape
+    if got_inputs != robot.n_inputs or got_steps != steps:
+        raise ProductError(
+            f"{source}: dataset has {got_inputs} inputs x {got_steps} steps; this config needs "
+            f"{robot.n_inputs} inputs ({robot.n_sensors} sensors) x {steps} steps"
+        )
+
+
+def load_demos_input(
+    path: Path, expected_sha256: str | None, cfg: DictConfig, source: str
+) -> Demonstrations:
+    """The ``demos`` a stage consumes: checksums verified, then fitted to ``cfg``.
+
+    The loader :func:`tmaze.app.stage_main` calls before any run starts, so a truncated,
+    swapped or mismatched dataset is one line of error, never a training run.
+    """
+    demos = load_dataset(path, expected_sha256)
+    check_dataset_fits(demos, cfg, source)
+    return demos
+
+
+def load_controllers_input(
+    path: Path, expected_sha256: str | None, cfg: DictConfig, source: str
+) -> list[Controller]:
+    """The ``controllers`` a stage consumes: checksums verified, rebuilt, fitted to ``cfg``."""
+    controllers = load_controllers(path, expected_sha256)
+    check_controllers_fit(controllers, cfg, source)
+    return controllers
 
 
 def write_demo_figures(
@@ -90,24 +164,29 @@ def write_demo_figures(
     ]
 
 
-def save_controllers(controllers: list[Controller], path: Path) -> Path:
-    """Pickle trained controllers (reservoirpy nodes pickle with their weights)."""
-    path.write_bytes(pickle.dumps(list(controllers)))
-    return path
-
-
-def load_controllers(path: Path) -> list[Controller]:
-    """Inverse of :func:`save_controllers` (a single pickled Controller is accepted too);
-    only load files this project wrote."""
-    loaded = pickle.loads(Path(path).read_bytes())
-    return loaded if isinstance(loaded, list) else [loaded]
+def check_controllers_fit(controllers: list[Controller], cfg: DictConfig, source: str) -> None:
+    """Refuse controllers that read another sensor count than ``cfg``'s robot, or that are
+    fewer than ``protocol.reservoirs`` (a cell tests exactly that many)."""
+    robot = to_object(cfg.robot, RobotConfig)
+    wrong = {c.n_inputs for c in controllers} - {robot.n_inputs}
+    if wrong:
+        raise ProductError(
+            f"{source}: controllers read {sorted(wrong)} inputs; this config's robot gives "
+            f"{robot.n_inputs} ({robot.n_sensors} sensors)"
+        )
+    if len(controllers) != int(cfg.protocol.reservoirs):
+        raise ProductError(
+            f"{source}: {len(controllers)} controllers; protocol.reservoirs is "
+            f"{cfg.protocol.reservoirs}"
+        )
 
 
 def train(
     cfg: DictConfig, demos: Demonstrations | None, out: Path, progress: bool = True
 ) -> tuple[list[TrainedController], dict[str, float]]:
     """Train the ``protocol.reservoirs`` controllers of the config's (env, sensors) pair, the
-    first on ``demos`` (if given); write ``controllers.pkl`` and ``metrics.json``.
+    first on ``demos`` (if given); write the controllers product ``controllers/`` (weights as
+    arrays + the graph config, checksummed; :mod:`tmaze.models.store`) and ``metrics.json``.
 
     Returns
     -------
@@ -116,13 +195,20 @@ def train(
         Mean over controllers of ``nrmse_turn``, ``nrmse_speed`` (training NRMSE per output).
     """
     trained = train_controllers(cfg, progress=progress, first_demos=demos)
-    metrics = {
-        key: float(np.mean([t.metrics[key] for t in trained]))
-        for key in ("nrmse_turn", "nrmse_speed")
-    }
+    metrics = training_means([t.metrics for t in trained])
     out.mkdir(parents=True, exist_ok=True)
-    save_controllers([t.controller for t in trained], out / "controllers.pkl")
     per_controller = [t.metrics for t in trained]
+    save_controllers(
+        [t.controller for t in trained],
+        cfg.model,
+        out / CONTROLLERS_DIR,
+        {
+            "env": str(cfg.env.name),
+            "sensors": int(cfg.robot.n_sensors),
+            "seed": int(cfg.seed),
+            "training": per_controller,
+        },
+    )
     (out / "metrics.json").write_text(
         json.dumps({"mean": metrics, "controllers": per_controller}, indent=2)
     )
@@ -132,19 +218,42 @@ def train(
 def evaluate(
     cfg: DictConfig, controllers: list[Controller], out: Path, progress: bool = True
 ) -> tuple[dict, EpisodeResults]:
-    """Closed-loop test of ``controllers`` in the config's cell; write ``tables.json``,
-    ``episodes.npz`` and the figures (an episode in Fig. 4 layout, final positions).
-    """
+    """Closed-loop test of ``controllers`` in the config's cell; write its outputs
+    (:func:`write_cell_outputs`) into ``out``."""
     env = to_object(cfg.env, EnvConfig)
     robot = to_object(cfg.robot, RobotConfig)
     results = evaluate_controllers(cfg, controllers, progress=progress)
     cell = cell_summary(env.name, robot.n_sensors, cfg.evaluator.sensor_noise, results)
+    write_cell_outputs(cell, results, cfg, out)
+    return cell, results
+
+
+CELL_OUTPUTS = ("tables.json", "tables.md", "episodes.npz", "episode.png", "final_positions.png")
+"""What :func:`write_cell_outputs` writes (an evaluate run's and a paper cell run's artifacts)."""
+
+
+def write_cell_outputs(
+    cell: dict, results: EpisodeResults, cfg: DictConfig, out: Path, episode_figure: bool = True
+) -> Path:
+    """One cell's outputs: ``tables.json`` / ``tables.md`` (the cell), ``episodes.npz`` and
+    the figures: final positions of every run and, if ``episode_figure``, episode 0 in the
+    Fig. 4 layout (the paper stage's cells leave it out: Figs. 4-5 show its chosen episodes,
+    and eight more trace figures would cost seconds).
+
+    Returns
+    -------
+    Path
+        ``out``.
+    """
+    env = to_object(cfg.env, EnvConfig)
+    robot = to_object(cfg.robot, RobotConfig)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "tables.json").write_text(json.dumps({"cells": [cell]}, indent=2))
+    write_tables([cell], out)
     save_episodes(results, out / "episodes.npz")
     geometry = MazeGeometry.from_config(env)
     tag = cell_name(cell)
-    plot_episode_of(geometry, robot, results, 0, out / "episode.png", f"{tag}: episode 0")
+    if episode_figure:
+        plot_episode_of(geometry, robot, results, 0, out / "episode.png", f"{tag}: episode 0")
     plot_final_positions(
         geometry,
         results.trajectory[:, -1, :2],
@@ -152,13 +261,31 @@ def evaluate(
         out / "final_positions.png",
         f"{tag}: final positions of {len(results.outcome)} runs",
     )
-    return cell, results
+    return out
+
+
+def write_tables(cells: list[dict], out: Path) -> list[Path]:
+    """``tables.json`` (every cell) and ``tables.md`` (the paper's table per noise level, then
+    how hard each cell's world was)."""
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "tables.json", out / "tables.md"]
+    paths[0].write_text(json.dumps({"cells": cells}, indent=2))
+    noises = sorted({c["noise"] for c in cells})
+    numbers = {0.01: "I", 0.05: "II"}
+    md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
+    md.append(difficulty_markdown(cells))
+    paths[1].write_text("\n\n".join(md) + "\n")
+    return paths
 
 
 def save_episodes(results: EpisodeResults, path: Path) -> Path:
-    """Write every array of ``results`` (plus the derived cue/turn steps) to ``.npz``."""
+    """Write every array of ``results`` (plus the derived cue/turn steps) to ``.npz``.
+
+    Uncompressed: deflate saves ~14 % of a cell's 2.7 MB (float poses and readings) at
+    ~35x the time (0.1 s a cell).
+    """
     arrays = {k: v for k, v in vars(results).items() if isinstance(v, np.ndarray)}
-    np.savez_compressed(
+    np.savez(
         path,
         **arrays,
         warmup=np.array(results.warmup),
@@ -172,6 +299,20 @@ def save_episodes(results: EpisodeResults, path: Path) -> Path:
 def cell_name(cell: dict) -> str:
     """Short human name of a table cell, e.g. ``A sensors7 noise0.01``."""
     return f"{cell['env']} sensors{cell['sensors']} noise{cell['noise']:g}"
+
+
+def cell_folder(cell: dict) -> str:
+    """Folder of a paper cell's outputs, e.g. ``cells/A_sensors7_noise0.01``."""
+    return "cells/" + cell_name(cell).replace(" ", "_")
+
+
+def cell_of(configs: list[DictConfig], cell: dict) -> DictConfig:
+    """The composed config of ``cell`` among a run's cell ``configs``."""
+    key = (cell["env"], cell["sensors"], cell["noise"])
+    for c in configs:
+        if (str(c.env.name), int(c.robot.n_sensors), float(c.evaluator.sensor_noise)) == key:
+            return c
+    raise KeyError(f"no config of cell {cell_name(cell)}")
 
 
 def plot_episode_of(
@@ -216,17 +357,42 @@ def plot_episode_of(
     )
 
 
-def cell_configs(cfg: DictConfig, overrides: list[str]) -> list[DictConfig]:
-    """One composed config per (env, sensors, noise) cell.
+@dataclass(frozen=True)
+class PairPlan:
+    """One (env, sensors) pair of a protocol run: what to compose and which noise cells.
+
+    Attributes
+    ----------
+    env : str
+    sensors : int
+    stage : str
+        The primary config (``paper``).
+    overrides : tuple of str
+        The user's overrides that apply to every cell, plus this pair's env and robot.
+    noises : tuple of float
+        The test sensor noise of each of its cells.
+    """
+
+    env: str
+    sensors: int
+    stage: str
+    overrides: tuple[str, ...]
+    noises: tuple[float, ...]
+
+    def cells(self) -> list[tuple[str, int, float]]:
+        """(env, sensors, noise) of each cell."""
+        return [(self.env, self.sensors, n) for n in self.noises]
+
+
+def protocol_plan(cfg: DictConfig, overrides: list[str]) -> list[PairPlan]:
+    """The (env, sensors) pairs and noise cells a protocol run covers (nothing composed).
 
     The cells are ``protocol.envs × protocol.sensors × protocol.noises``, except that an
     explicit ``env=…``, ``robot=…`` / ``robot.n_sensors=…`` or ``evaluator.sensor_noise=…``
     override pins that axis to the chosen value — so ``-m env=A,B robot=sensors3,sensors7``
     sweeps run one cell per job. Each cell is the stage's primary config composed with the
     user's other overrides (a model, demonstrator or ``env.*`` change applies to every cell).
-    Needs an initialised Hydra (inside a stage, or a test's ``initialize_config_dir``).
     """
-    from hydra import compose
 
     def key(override: str) -> str:
         return override.lstrip("+~").split("=")[0]
@@ -238,128 +404,144 @@ def cell_configs(cfg: DictConfig, overrides: list[str]) -> list[DictConfig]:
     pinned_noise = "evaluator.sensor_noise" in chosen
     noises = [cfg.evaluator.sensor_noise] if pinned_noise else list(cfg.protocol.noises)
     cell_axes = {"env", "robot", "evaluator.sensor_noise"}
-    kept = [o for o in overrides if key(o) not in cell_axes and not key(o).startswith("hydra")]
-    configs = []
+    # hydra.* overrides belong to the launch, except the search path the cells compose from
+    kept = [
+        o
+        for o in overrides
+        if key(o) not in cell_axes
+        and (not key(o).startswith("hydra") or key(o) == "hydra.searchpath")
+    ]
+    plans = []
     for env_name in envs:
         for n in sensors:
             robot = [f"robot=sensors{n}"]
             if not (CONF_DIR / "robot" / f"sensors{n}.yaml").exists():
                 robot = ["robot=sensors7", f"robot.n_sensors={n}"]
-            for noise in noises:
-                cell = [*kept, f"env={env_name}", *robot, f"evaluator.sensor_noise={noise}"]
-                composed = compose(config_name=str(cfg.stage), overrides=cell)
-                validate(composed)
-                configs.append(composed)
+            plans.append(
+                PairPlan(
+                    str(env_name),
+                    int(n),
+                    str(cfg.stage),
+                    (*kept, f"env={env_name}", *robot),
+                    tuple(float(s) for s in noises),
+                )
+            )
+    return plans
+
+
+def compose_pair(plan: PairPlan) -> list[DictConfig]:
+    """The validated config of each of a pair's cells.
+
+    Composed once: the noise cells differ in one value only, set as a command-line override
+    sets it (over any config file), so each equals composing its own full override list.
+    """
+    pair = compose_config(plan.stage, plan.overrides)
+    configs = []
+    for noise in plan.noises:
+        composed = copy.deepcopy(pair)
+        composed.evaluator.sensor_noise = noise
+        validate(composed)
+        configs.append(composed)
     return configs
 
 
-def write_paper_outputs(
-    cells: list[dict],
-    results: dict[str, EpisodeResults],
-    demos: dict[str, Demonstrations],
-    cfgs: dict[str, DictConfig],
-    out: Path,
-) -> list[Path]:
-    """``tables.json``, ``tables.md`` and the paper's Figs. 4–7 for a finished protocol.
+def cell_configs(cfg: DictConfig, overrides: list[str]) -> list[DictConfig]:
+    """One composed config per (env, sensors, noise) cell of :func:`protocol_plan`, in its
+    order (pair by pair, noise by noise)."""
+    return [c for plan in protocol_plan(cfg, overrides) for c in compose_pair(plan)]
+
+
+FIGURES = {
+    "A": ("fig4_episode_A.png", "fig6_final_positions_A.png"),
+    "B": ("fig5_time_gap_B.png", "fig7_final_positions_B.png"),
+}
+"""The paper's Figs. 4-7: an episode and the final positions of every run, per env."""
+
+
+def figure_cells(cells: list[tuple[str, int, float]]) -> dict[tuple[str, int, float], str]:
+    """Which cell each env's figures show: the paper's (7 sensors at the lowest noise),
+    else the richest cell of that env.
 
     Parameters
     ----------
-    cells : list of dict
-        :func:`tmaze.protocol.cell_summary` of every cell.
-    results, demos, cfgs : dict keyed by :func:`cell_name`
-        Episodes, the first controller's demonstrations and the composed config of each cell.
-    """
-    out.mkdir(parents=True, exist_ok=True)
-    written = [out / "tables.json", out / "tables.md"]
-    written[0].write_text(json.dumps({"cells": cells}, indent=2))
-    noises = sorted({c["noise"] for c in cells})
-    numbers = {0.01: "I", 0.05: "II"}
-    md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
-    md.append(difficulty_markdown(cells))
-    written[1].write_text("\n\n".join(md) + "\n")
-    for name, res in results.items():
-        save_episodes(res, out / f"episodes_{name.replace(' ', '_')}.npz")
-
-    def pick(env: str) -> str | None:
-        # the paper's figures show 7 sensors at 1 % noise; fall back to the richest cell
-        mine = [c for c in cells if c["env"] == env]
-        if not mine:
-            return None
-        best = max(mine, key=lambda c: (c["sensors"] == 7, -c["noise"], c["sensors"]))
-        return cell_name(best)
-
-    figure_of = {"A": ("fig4_episode_A.png", "fig6_final_positions_A.png")}
-    figure_of["B"] = ("fig5_time_gap_B.png", "fig7_final_positions_B.png")
-    for env, (episode_png, final_png) in figure_of.items():
-        name = pick(env)
-        if name is None:
-            continue
-        res, c = results[name], cfgs[name]
-        geometry = MazeGeometry.from_config(to_object(c.env, EnvConfig))
-        robot = to_object(c.robot, RobotConfig)
-        ok = np.flatnonzero(res.success & (res.sign_side == 0))
-        j = int(ok[0]) if ok.size else 0
-        gap = res.turn_start[j] - res.cue_lost[j]
-        title = f"{name}: run {j}" + (f", time gap {gap:.0f} steps" if np.isfinite(gap) else "")
-        written.append(
-            plot_episode_of(
-                geometry, robot, res, j, out / episode_png, title, demos.get(name), env == "B"
-            )
-        )
-        written.append(
-            plot_final_positions(
-                geometry,
-                res.trajectory[:, -1, :2],
-                res.sign_side,
-                out / final_png,
-                f"{name}: final positions of {len(res.outcome)} runs (* left goal, o right goal)",
-            )
-        )
-    return written
-
-
-# Config keys that determine a stage's product: a train run looks for the demonstrate run
-# whose dataset hash matches its own, an evaluate run for the matching controller.
-DATASET_KEYS = ("seed", "env", "robot", "demonstrator")
-CONTROLLER_KEYS = (*DATASET_KEYS, "model", "trainer")
-PRODUCT_TAGS = {"demonstrate": ("tmaze.dataset_hash", DATASET_KEYS)}
-PRODUCT_TAGS["train"] = ("tmaze.controller_hash", CONTROLLER_KEYS)
-
-
-def product_tags(cfg: DictConfig, stage: str) -> dict[str, str]:
-    """The tag by which later stages find this stage's product (empty for other stages)."""
-    from tmaze import tracking
-
-    if stage not in PRODUCT_TAGS:
-        return {}
-    tag, keys = PRODUCT_TAGS[stage]
-    return {tag: tracking.config_hash(cfg, keys=keys)}
-
-
-def upstream_artifact(cfg: DictConfig, spec: str | None, stage: str, rel_path: str) -> Path | None:
-    """Locate the artifact ``rel_path`` a previous ``stage`` produced for this config.
-
-    Parameters
-    ----------
-    spec : str or None
-        A local file path, an MLflow run id, or None for the latest finished ``stage`` run
-        whose product hash matches ``cfg``.
+    cells : list of (env, sensors, noise)
 
     Returns
     -------
-    Path or None
-        None when ``spec`` is None and no matching run exists (or tracking is off).
+    dict
+        (env, sensors, noise) of the chosen cell -> its env (a key of :data:`FIGURES`).
     """
-    from tmaze import tracking
+    chosen = {}
+    for env in FIGURES:
+        mine = [c for c in cells if c[0] == env]
+        if mine:
+            chosen[max(mine, key=lambda c: (c[1] == 7, -c[2], c[1]))] = env
+    return chosen
 
-    if spec is not None and Path(str(spec)).exists():
-        return Path(str(spec))
-    if spec is not None:
-        return tracking.download_artifact(str(spec), rel_path)
-    if not cfg.tracking.enabled:
-        return None
-    run_id = tracking.find_latest_finished(stage, tags=product_tags(cfg, stage))
-    return None if run_id is None else tracking.download_artifact(run_id, rel_path)
+
+def write_paper_figures(
+    cell: dict, results: EpisodeResults, demos: Demonstrations, cfg: DictConfig, out: Path, env: str
+) -> list[Path]:
+    """The paper's figures of ``env`` (:data:`FIGURES`) from the cell that shows them
+    (:func:`figure_cells`): a successful left run in the Fig. 4 layout (with the time gap
+    marked in env B) and the final positions of every run.
+
+    ``demos`` are the first controller's demonstrations (the dashed reference of Fig. 4).
+    """
+    name = cell_name(cell)
+    written = []
+    episode_png, final_png = FIGURES[env]
+    geometry = MazeGeometry.from_config(to_object(cfg.env, EnvConfig))
+    robot = to_object(cfg.robot, RobotConfig)
+    ok = np.flatnonzero(results.success & (results.sign_side == 0))
+    j = int(ok[0]) if ok.size else 0
+    gap = results.turn_start[j] - results.cue_lost[j]
+    title = f"{name}: run {j}" + (f", time gap {gap:.0f} steps" if np.isfinite(gap) else "")
+    written.append(
+        plot_episode_of(geometry, robot, results, j, out / episode_png, title, demos, env == "B")
+    )
+    written.append(
+        plot_final_positions(
+            geometry,
+            results.trajectory[:, -1, :2],
+            results.sign_side,
+            out / final_png,
+            f"{name}: final positions of {len(results.outcome)} runs (* left goal, o right goal)",
+        )
+    )
+    return written
+
+
+@dataclass
+class PairOutcome:
+    """What one (env, sensors) pair of the protocol gives back: its controllers and the
+    summary of each of its cells (every cell's outputs are already written)."""
+
+    trained: list[TrainedController]
+    cells: list[dict]
+
+
+def run_pair(
+    cfgs: list[DictConfig] | PairPlan, out: Path, figures: dict[float, str]
+) -> PairOutcome:
+    """One (env, sensors) pair: its cells' configs (composed here from a :class:`PairPlan`
+    if not given), its controllers trained once and tested in each cell; every cell's
+    outputs (:func:`write_cell_outputs`, in ``out / cell_folder(cell)``) and the paper
+    figures of the cells in ``figures`` (noise -> the env of :data:`FIGURES` they show)."""
+    cfgs = compose_pair(cfgs) if isinstance(cfgs, PairPlan) else cfgs
+    trained = train_controllers(cfgs[0], progress=False)
+    controllers = [t.controller for t in trained]
+    cells = []
+    for cell_cfg in cfgs:
+        res = evaluate_controllers(cell_cfg, controllers, progress=False)
+        noise = float(cell_cfg.evaluator.sensor_noise)
+        cell = cell_summary(str(cell_cfg.env.name), int(cell_cfg.robot.n_sensors), noise, res)
+        cell["demos"] = demos_summary(cell_cfg, trained)
+        write_cell_outputs(cell, res, cell_cfg, out / cell_folder(cell), episode_figure=False)
+        if noise in figures:
+            write_paper_figures(cell, res, trained[0].demos, cell_cfg, out, figures[noise])
+        cells.append(cell)
+    return PairOutcome(trained, cells)
 
 
 def run_protocol(
@@ -368,39 +550,69 @@ def run_protocol(
     out: Path,
     on_cell: Callable[[dict, list[TrainedController], bool], None] | None = None,
     progress: bool = True,
+    configs: list[DictConfig] | None = None,
 ) -> list[dict]:
     """The ``paper`` stage: every cell of ``cfg.protocol``, then tables and figures.
+
+    The (env, sensors) pairs run in ``protocol.workers`` processes (0: one per core); each
+    composes its cells, trains its controllers once and tests them at every noise level.
+    Results do not depend on the number of workers.
 
     Parameters
     ----------
     overrides : list of str
-        The user's Hydra overrides, applied to every cell (see :func:`cell_configs`).
+        The user's Hydra overrides, applied to every cell (see :func:`protocol_plan`).
     on_cell : callable, optional
-        Called after each cell with its summary, its controllers and whether they were
-        trained for this cell (False when an earlier noise level trained them).
+        Called in this process for each cell with its summary, its controllers and whether
+        they were trained for this cell (False for the pair's later noise levels, which
+        test the same controllers); pair by pair in the order they start (7-sensor pairs
+        first), each pair's cells by noise. The cell's outputs (:func:`write_cell_outputs`)
+        are in ``out / cell_folder(cell)`` by then.
+    configs : list of DictConfig, optional
+        The cell configs, if the caller composed them already (``cell_configs(cfg,
+        overrides)``, in its order); else each worker composes its pair's.
 
     Returns
     -------
     list of dict
-        :func:`tmaze.protocol.cell_summary` of every cell.
+        :func:`tmaze.protocol.cell_summary` of every cell, in the order of
+        :func:`cell_configs`.
     """
-    trained: dict[tuple, list[TrainedController]] = {}
-    cells, results, demos, cfgs = [], {}, {}, {}
-    for cell_cfg in tqdm(cell_configs(cfg, overrides), desc="cells", disable=not progress):
-        pair = (str(cell_cfg.env.name), int(cell_cfg.robot.n_sensors))
-        fresh = pair not in trained
-        if fresh:  # both noise levels test the same controllers
-            trained[pair] = train_controllers(cell_cfg, progress=progress)
-        controllers = [t.controller for t in trained[pair]]
-        res = evaluate_controllers(cell_cfg, controllers, progress=progress)
-        cell = cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res)
-        cell["demos"] = demos_summary(cell_cfg, trained[pair])
-        if on_cell is not None:
-            on_cell(cell, trained[pair], fresh)
-        name = cell_name(cell)
-        cells.append(cell)
-        results[name], demos[name], cfgs[name] = res, trained[pair][0].demos, cell_cfg
-    write_paper_outputs(cells, results, demos, cfgs, out)
+    plans = protocol_plan(cfg, overrides)
+    shown = figure_cells([c for p in plans for c in p.cells()])
+    out.mkdir(parents=True, exist_ok=True)
+    # the 7-sensor pairs cast more rays and draw the figures: start them first
+    order = sorted(range(len(plans)), key=lambda i: -plans[i].sensors)
+    given: dict[tuple[str, int], list[DictConfig]] = {}
+    for c in configs or []:
+        given.setdefault((str(c.env.name), int(c.robot.n_sensors)), []).append(c)
+    tasks = [
+        (
+            given.get((plans[i].env, plans[i].sensors), plans[i]),
+            out,
+            {c[2]: shown[c] for c in plans[i].cells() if c in shown},
+        )
+        for i in order
+    ]
+    workers = available_workers(int(cfg.protocol.workers), len(tasks))
+    done: dict[int, PairOutcome] = {}
+    reported = 0  # on_cell sees the pairs in the order they start: the first ones finish
+    # first, so their logging overlaps the others' work
+    with tqdm(total=sum(len(p.noises) for p in plans), desc="cells", disable=not progress) as bar:
+        for t, outcome in run_unordered(run_pair, tasks, workers):
+            done[t] = outcome
+            bar.update(len(outcome.cells))
+            while reported in done:
+                finished = done[reported]
+                for j, cell in enumerate(finished.cells):
+                    if on_cell is not None:
+                        on_cell(cell, finished.trained, j == 0)
+                finished.trained = []  # logged: the parent need not keep the models
+                reported += 1
+    cells = [
+        cell for t in sorted(range(len(order)), key=order.__getitem__) for cell in done[t].cells
+    ]
+    write_tables(cells, out)
     return cells
 
 
@@ -415,3 +627,78 @@ def demos_summary(cfg: DictConfig, trained: list[TrainedController]) -> dict[str
 def mean_success(cells: list[dict]) -> float:
     """Mean of the table entries (left and right of every cell): the sweep objective."""
     return sum(c["left"] + c["right"] for c in cells) / (2 * len(cells))
+
+
+def paper_metrics(cells: list[dict], nrmse: list[dict[str, float]]) -> dict[str, float]:
+    """The headline metrics of a paper run (each cell's own are on its cell run).
+
+    Parameters
+    ----------
+    cells : list of dict
+        Every cell's summary.
+    nrmse : list of dict
+        The training metrics of every controller.
+
+    Returns
+    -------
+    dict
+        ``success_mean`` / ``success_min`` (over the table entries, left and right of every
+        cell), ``neither_mean`` (runs ending in no arm), ``nrmse_turn``, ``nrmse_speed``
+        (training NRMSE, mean over controllers).
+    """
+    entries = [c[side] for c in cells for side in ("left", "right")]
+    out = {
+        "success_mean": mean_success(cells),
+        "success_min": float(min(entries)),
+        "neither_mean": float(np.mean([c["neither"] for c in cells])),
+    }
+    return {**out, **training_means(nrmse)}
+
+
+def training_means(metrics: list[dict[str, float]]) -> dict[str, float]:
+    """Each training metric (``nrmse_turn``, ``nrmse_speed``, ``n_samples``), mean over the
+    given controllers: a run's value of the metric its controllers' models carry."""
+    return {k: float(np.mean([m[k] for m in metrics])) for k in metrics[0]} if metrics else {}
+
+
+def describe(stage: str, cfg: DictConfig, cells: list[DictConfig] | None = None) -> str:
+    """One sentence on what a stage run does (its MLflow description, before the result)."""
+    env, n = cfg.env.name, cfg.robot.n_sensors
+    if stage == "demonstrate":
+        return f"demonstrate: {cfg.demonstrator.n_demos} expert episodes, env {env}, {n} sensors, seed {cfg.seed}."
+    per_cell = f"{cfg.protocol.reservoirs} controllers ({cfg.model.get('name')})"
+    if stage == "train":
+        return f"train: {per_cell}, env {env}, {n} sensors, seed {cfg.seed}."
+    runs = f"{cfg.protocol.reservoirs} controllers ({cfg.model.get('name')}) x {cfg.protocol.runs_per_reservoir} runs"
+    if stage in ("evaluate", "cell"):
+        return f"{stage}: env {env}, {n} sensors, test noise {cfg.evaluator.sensor_noise:g}; {runs}, seed {cfg.seed}."
+    if stage == "paper" and cells:
+        names = ", ".join(
+            dict.fromkeys(
+                f"{c.env.name}{c.robot.n_sensors}@{c.evaluator.sensor_noise:g}" for c in cells
+            )
+        )
+        return f"paper: {len(cells)} cells ({names}); {runs} each, seed {cfg.seed}."
+    return f"{stage}: seed {cfg.seed}."
+
+
+def result_text(stage: str, out: Path) -> str:
+    """What a stage prints when it ends: its result, read from its output folder."""
+    if stage in ("paper", "evaluate"):
+        path = out / "tables.md"
+        return path.read_text().strip() if path.is_file() else ""
+    if stage == "demonstrate":
+        s = json.loads((out / "summary.json").read_text())
+        return (
+            f"demonstrations: {s['n_demos']} episodes, success {s['success_rate']:.0%}, "
+            f"steps to goal {s['steps_mean']:.1f} ± {s['steps_sd']:.1f}, "
+            f"collisions {s['collision_rate']:.0%}"
+        )
+    if stage == "train":
+        m = json.loads((out / "metrics.json").read_text())
+        n = len(m["controllers"])
+        return (
+            f"trained {n} controllers: training NRMSE turn {m['mean']['nrmse_turn']:.3f}, "
+            f"speed {m['mean']['nrmse_speed']:.3f} (mean over controllers)"
+        )
+    return ""
