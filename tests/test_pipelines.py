@@ -111,6 +111,9 @@ def test_stages_chained_through_mlflow_equal_the_paper_cell(tmp_path):
     mine = json.loads((evaluated / "tables.json").read_text())["cells"][0]
     cells = json.loads((paper / "tables.json").read_text())["cells"]
     theirs = next(c for c in cells if (c["env"], c["sensors"], c["noise"]) == ("A", 7, 0.05))
+    # a paper cell also summarises its controllers' training data ("demos"); an evaluate run
+    # holds only the controllers, whose data the train run describes
+    assert "demos" not in mine and theirs.pop("demos")["n_demos"] == 2 * 6
     assert mine == theirs
 
     (demo,), (train,), (evaluate,) = (
