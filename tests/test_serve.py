@@ -254,9 +254,9 @@ def test_remote_closed_loop_equals_both_in_process_engines(serve, controllers, k
     reference = evaluate_closed_loop(controllers, *args, engine="reference", progress=False)
     batched = evaluate_closed_loop(controllers, *args, engine="batched", progress=False)
     for key, value in vars(remote).items():
-        assert np.array_equal(value, getattr(reference, key)), key
-        assert np.array_equal(value, getattr(batched, key)), key
-        assert np.array_equal(value, getattr(again, key)), key
+        nan = isinstance(value, np.ndarray) and value.dtype.kind == "f"  # steps_to_goal: NaN
+        for other in (reference, batched, again):
+            assert np.array_equal(value, getattr(other, key), equal_nan=nan), key
     assert served.server.stats.step_requests == 2 * remote.inputs.shape[1]  # 1 message/step
     assert served.server.stats.sessions_opened == 12  # reset re-used the sessions
 

@@ -71,7 +71,7 @@ NAMED = [
     ("env.name=../x", "env.name"),
     ("+env.horizn=100", "env.horizn"),
     ("+foo=1", "foo"),
-    ("robot.n_sensors=10000", "limits.max_memory_gb"),
+    ("robot.n_sensors=10001", "limits.max_memory_gb"),
     ("env.horizon=1000000", "limits.max_robot_steps"),
     ("protocol.reservoirs=100000", "limits.max_robot_steps"),
     ("model.nodes.reservoir.units=10000000", "limits.max_operations"),
@@ -104,7 +104,7 @@ def test_paper_protocol_envs_must_be_env_configs() -> None:
 def test_paper_cells_are_checked_before_the_run() -> None:
     # a pinned sensor count reaches every cell; each cell is composed and validated up front
     checked("paper", "robot.n_sensors=5", precheck=check_paper_cells)
-    message = rejected("paper", "robot.n_sensors=10000", precheck=check_paper_cells)
+    message = rejected("paper", "robot.n_sensors=10001", precheck=check_paper_cells)
     assert message.startswith("limits.")
 
 
@@ -142,7 +142,7 @@ def test_input_specs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     def dataset(folder: str, steps: int = steps) -> Path:
         shapes = {"inputs": (2, steps, readings), "targets": (2, steps, 2)}
         shapes |= {"poses": (2, steps, 3), "final_poses": (2, 3), "sign_side": (2,)}
-        shapes |= {"steps_to_goal": (2,), "collisions": (2, steps)}
+        shapes |= {"steps_to_goal": (2,), "collisions": (2, steps), "sees_sign": (2, steps)}
         demos = Demonstrations(**{k: np.zeros(v) for k, v in shapes.items()})
         save_dataset(demos, cfg, tmp_path / folder)
         return tmp_path / folder
@@ -200,7 +200,8 @@ def test_shipped_paper_runs_fit_the_default_limits_with_headroom(experiment) -> 
     limits = cfg.limits
     assert work.robot_steps * 20 < limits.max_robot_steps
     assert work.operations * 20 < limits.max_operations
-    assert work.memory_bytes * 20 < limits.max_memory_gb * 1e9
+    # memory: 10x, as `best` keeps 400 demonstrations for each of its 40 controllers (0.5 GB)
+    assert work.memory_bytes * 10 < limits.max_memory_gb * 1e9
 
 
 def test_a_raised_limit_lets_a_big_run_pass() -> None:
@@ -216,7 +217,7 @@ def test_a_raised_limit_lets_a_big_run_pass() -> None:
     "overrides",
     [
         ["model.nodes.reservoir.units=300", "demonstrator.n_demos=10"],
-        ["robot.n_sensors=120", "protocol.runs_per_reservoir=30", "model.nodes.reservoir.units=50"],
+        ["robot.n_sensors=121", "protocol.runs_per_reservoir=30", "model.nodes.reservoir.units=50"],
     ],
     ids=["reservoir", "sensors"],
 )

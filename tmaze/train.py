@@ -193,7 +193,7 @@ def _fit_readout(
         scale = controller.output_scale
         pred = np.concatenate([controller.run(u)[warmup:] / scale for u in inputs])[keep]
     model.reset()  # leave x = 0 (fit leaves the last episode's state) for the first step
-    return controller, _metrics(pred, y_fit[keep], len(y_fit))
+    return controller, _metrics(pred, y_fit[keep], int(keep.sum()))
 
 
 def fit_controller(
