@@ -99,8 +99,8 @@ def serve_until_signal(
     """Serve until SIGTERM or SIGINT (Ctrl-C), then stop cleanly.
 
     The calling thread runs the event loop, ``SCHED_FIFO`` if ``serve.realtime_priority``
-    is set. While serving, ``out/endpoint`` holds the server's address (for scripts that started it
-    on port 0). Returns the final counters and the signal that stopped it (``""`` if
+    is set. While serving, ``out/endpoint`` holds the server's address (for scripts that
+    started it on port 0). Returns the final counters and the signal that stopped it (``""`` if
     :meth:`ControllerServer.stop` was called otherwise).
     """
     stopped_by: list[str] = []
