@@ -402,8 +402,17 @@ def main(argv: list[str] | None = None) -> dict:
         },
         "many_robots_same_outcomes": {"met": bool(cl["identical_arrays"])},
     }
+    if results["one_robot_realtime"]["permitted"]:  # the same targets, both ends SCHED_FIFO
+        fifo = results["one_robot_realtime"]["round_trip"]
+        for name, key in [("p50", "p50_ms"), ("p99", "p99_ms")]:
+            target = results["targets"][f"one_robot_round_trip_{name}_ms"]
+            target["measured_realtime"] = fifo[key]
+            target["met_realtime"] = fifo[key] <= target["target"]
     for name, t in results["targets"].items():
-        print(f"  target {name}: {'met' if t['met'] else 'NOT met'}")
+        note = ""
+        if "met_realtime" in t:
+            note = f" ({'met' if t['met_realtime'] else 'NOT met'} with SCHED_FIFO)"
+        print(f"  target {name}: {'met' if t['met'] else 'NOT met'}{note}")
     with contextlib.suppress(OSError):
         results["machine"]["load_average_at_end"] = list(os.getloadavg())
     args.output.write_text(json.dumps(results, indent=2) + "\n")
