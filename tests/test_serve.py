@@ -781,7 +781,11 @@ def test_the_realtime_benchmark_runs_and_writes_its_figures(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads(out.read_text())
-    assert {"command", "machine", "config", "one_robot", "many_robots", "targets"} <= set(results)
+    sections = {"one_robot", "one_robot_polling", "one_robot_realtime", "many_robots"}
+    assert {"command", "machine", "config", "targets", *sections} <= set(results)
+    assert results["one_robot_polling"]["round_trip"]["p50_ms"] > 0
+    fifo = results["one_robot_realtime"]
+    assert not fifo["permitted"] or fifo["round_trip"]["p50_ms"] > 0
     assert results["many_robots"]["closed_loop"]["identical_arrays"] is True
     assert results["one_robot"]["round_trip"]["p50_ms"] > 0
     assert results["many_robots"]["server"]["robot_steps"] > 0
