@@ -433,7 +433,8 @@ def report_whole_process(whole: dict) -> None:
     print(
         f"  tracking costs {whole['tracking_cost_this']:.0%} of the untracked run"
         f" ({BASELINE_COMMIT}: {whole['tracking_cost_baseline']:.0%}); tables identical"
-        f" to {BASELINE_COMMIT}: {whole['tables_identical_to_baseline']}"
+        f" to {BASELINE_COMMIT}: {whole['tables_identical_to_baseline']} (its world is not the"
+        " calibrated one of issue 8)"
     )
     for mode in ("off", "on"):
         ph = whole["phases"][mode]

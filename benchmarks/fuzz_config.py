@@ -323,9 +323,16 @@ def oracle(cfg: DictConfig) -> str | None:
     trained = train_controllers(cfg, progress=False)
     for t in trained:
         d = t.demos
-        for name in ("inputs", "targets", "poses", "final_poses"):
+        for name in ("inputs", "poses", "final_poses"):
             if not np.all(np.isfinite(getattr(d, name))):
                 return f"non-finite demonstration {name}"
+        # demonstrations that end at the goal (demonstrator.end_at_goal) label no step after it
+        steps = d.targets.shape[1]
+        until_goal = np.arange(steps) < (
+            env.warmup_steps + np.nan_to_num(d.steps_to_goal, nan=steps)[:, None]
+        )
+        if not np.all(np.isfinite(d.targets[until_goal])):
+            return "non-finite demonstration targets before the goal"
         poses = np.concatenate([d.poses.reshape(-1, 3), d.final_poses])
         outside = ~_free(geometry, robot.radius, poses[:, :2])
         if outside.any():

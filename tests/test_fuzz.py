@@ -1,10 +1,7 @@
 """The config fuzz (``benchmarks/fuzz_config.py``, issue 12): every bad value is rejected up
-front with one line, or gives a sensible result; never a traceback, a hang or nonsense.
-
-Geometry that does not fit the robot (zero-length walls, start or goal outside the free
-space, arms narrower than the robot, a robot that cannot make the turn or reach the goal in
-time) is issue 8's to refuse; until it does, those keys may still come out as nonsense, and
-only those.
+front with one line, or gives a sensible result; never a traceback, a hang or nonsense
+(geometry that does not fit the robot included: the env and robot checks refuse it, and a
+maze the scripted expert cannot solve stops its demonstrations with one line).
 """
 
 from __future__ import annotations
@@ -29,38 +26,10 @@ from benchmarks.fuzz_config import (
 from tests.conftest import compose_config
 from tmaze.config import ConfigError, validate
 
-#: Leaves whose bad values only a geometry-fit check (issue 8) can refuse.
-GEOMETRY_KEYS = {
-    "env.sign_y_min",
-    "env.sign_y_max",
-    "env.arm_width",
-    "env.goal_depth",
-    "env.start_x",
-    "env.start_y",
-    "env.start_jitter_xy",
-    "env.corridor_left_x",
-    "env.corridor_right_x",
-    "env.corridor_length",
-    "env.corridor_scale",
-    "env.arm_left_end_x",
-    "env.arm_right_end_x",
-    "env.horizon",
-    "robot.radius",
-    "robot.max_turn_deg",
-    "robot.max_speed",
-    "demonstrator.cruise_speed",
-    "demonstrator.turn_speed",
-    "demonstrator.turn_lead",
-    "demonstrator.heading_gain",
-}
-
 
 def assert_clean(outcomes) -> None:
-    bad = [o for o in outcomes if o.kind in ("traceback", "hang")]
-    assert not bad, [(o.override, o.detail) for o in bad]
-    nonsense = [o for o in outcomes if o.kind == "nonsense"]
-    unguarded = [o for o in nonsense if o.override.partition("=")[0] not in GEOMETRY_KEYS]
-    assert not unguarded, [(o.override, o.detail) for o in unguarded]
+    bad = [o for o in outcomes if o.kind in ("traceback", "hang", "nonsense")]
+    assert not bad, [(o.override, o.kind, o.detail) for o in bad]
 
 
 def test_the_issues_named_inputs_in_process() -> None:

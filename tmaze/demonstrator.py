@@ -33,6 +33,7 @@ from tqdm.auto import tqdm
 
 from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig
 from tmaze.difficulty import difficulty_stats
+from tmaze.errors import ConfigError
 from tmaze.rng import generator
 from tmaze.sim.batch import BatchSim
 from tmaze.sim.geometry import LEFT, MazeGeometry
@@ -330,9 +331,12 @@ def collect_demonstration_sets(
             if short <= 0:
                 continue
             if tried[k] >= _MAX_ATTEMPTS_PER_DEMO * n:
-                raise RuntimeError(
-                    f"the expert reached its goal in only {int(correct.sum())} of {tried[k]} "
-                    "episodes"
+                raise ConfigError(
+                    "env",
+                    f"a maze in which the scripted expert reached its goal in only "
+                    f"{int(correct.sum())} of {tried[k]} episodes",
+                    "a maze the expert solves (check the geometry and the robot's limits), "
+                    "or demonstrator.only_correct=false to keep its failed runs",
                 )
             extra = range(tried[k], tried[k] + 2 * short + 2)
             extra_ids += [(key, i) for i in extra]
