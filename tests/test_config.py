@@ -93,6 +93,20 @@ def test_bad_values_name_the_key_and_what_is_allowed(override, key):
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.parametrize(
+    "override",
+    [
+        "env.goal_depth=0",  # a goal on the arm's end wall: unreachable for the robot's body
+        "env.start_heading_deg=0",  # facing a side wall, the front sensor reads "the T" at once
+        "robot.max_turn_deg=1.9",  # cannot make the turn
+    ],
+)
+def test_a_maze_the_expert_cannot_solve_is_refused_before_any_work(override):
+    with pytest.raises(ConfigError, match=r"^env: a maze in which the scripted expert reached"):
+        validate(compose_config("demonstrate", [override]))
+    validate(compose_config("demonstrate", []))  # the shipped world passes the same probe
+
+
 def test_a_mistyped_value_fails_at_composition():
     with pytest.raises(Exception, match="n_sensors"):
         compose_config("paper", ["robot.n_sensors=seven"])

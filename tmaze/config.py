@@ -657,8 +657,10 @@ def validate(cfg: DictConfig) -> None:
     ``seed``, ``study``, ``env.name``, ``experiment``), each group's ``validate``, the model
     graph (:func:`tmaze.models.graph.validate_model`), the readout's target scale, the
     ``inputs`` (a local product is verified against its manifest and must fit the config) and
-    the work budget (:func:`tmaze.budget.check_budget`). Imports reservoirpy (for the model's
-    node classes) but draws no weight; the only data it reads is a local ``inputs.*`` product.
+    the work budget (:func:`tmaze.budget.check_budget`), then a probe of the scripted expert
+    (:func:`tmaze.demonstrator.check_expert_solves`: a few episodes, ~20 ms). Imports
+    reservoirpy (for the model's node classes) but draws no weight; the only data it reads is a
+    local ``inputs.*`` product.
     """
     check_leaves(cfg, Config)
     _check_run_keys(cfg)
@@ -681,6 +683,16 @@ def validate(cfg: DictConfig) -> None:
         from tmaze.budget import check_budget
 
         check_budget(cfg)
+    if all(cfg.get(k) is not None for k in ("env", "robot", "demonstrator", "seed")):
+        # last: the only check that simulates (a few expert episodes, within the budget)
+        from tmaze.demonstrator import check_expert_solves
+
+        check_expert_solves(
+            to_object(cfg.env, EnvConfig),
+            to_object(cfg.robot, RobotConfig),
+            to_object(cfg.demonstrator, DemonstratorConfig),
+            int(cfg.seed),
+        )
 
 
 def validate_choices(cfg: DictConfig, choices: Mapping[str, Any]) -> None:

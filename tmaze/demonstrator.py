@@ -296,6 +296,40 @@ def collect_demonstrations(
 # give up when fewer than one in this many expert episodes is correct
 _MAX_ATTEMPTS_PER_DEMO = 4
 
+# episodes of validation's probe of the expert (half per sign side): ~20 ms
+_PROBE_EPISODES = 8
+_probed: dict[str, int] = {}
+
+
+def unsolvable_maze(correct: int, tried: int) -> ConfigError:
+    """The one-line error of a world in which the scripted expert (nearly) never reaches its
+    goal: ``correct`` of ``tried`` episodes did."""
+    return ConfigError(
+        "env",
+        f"a maze in which the scripted expert reached its goal in only {correct} of {tried} "
+        "episodes",
+        "a maze the expert solves (check the geometry, the robot's limits and the "
+        "demonstrator's cues)",
+    )
+
+
+def check_expert_solves(
+    env: EnvConfig, robot: RobotConfig, cfg: DemonstratorConfig, seed: int
+) -> None:
+    """Up-front check that the expert can demonstrate this world: it drives
+    ``_PROBE_EPISODES`` episodes on their own stream key and must reach its goal in at least
+    one (else :func:`unsolvable_maze`). A cheap stand-in, before any work, for the
+    demonstrations' own check (a quarter of the episodes correct with ``only_correct``);
+    remembered per configuration, as a paper run validates each cell of a pair.
+    """
+    key = repr((env, robot, cfg, seed))
+    if key not in _probed:
+        episodes = [(("probe",), i) for i in range(_PROBE_EPISODES)]
+        probe = _drive_expert(env, robot, cfg, seed, episodes, False)
+        _probed[key] = int(probe.correct(MazeGeometry.from_config(env)).sum())
+    if _probed[key] == 0:
+        raise unsolvable_maze(0, _PROBE_EPISODES)
+
 
 def collect_demonstration_sets(
     env: EnvConfig,
@@ -331,13 +365,7 @@ def collect_demonstration_sets(
             if short <= 0:
                 continue
             if tried[k] >= _MAX_ATTEMPTS_PER_DEMO * n:
-                raise ConfigError(
-                    "env",
-                    f"a maze in which the scripted expert reached its goal in only "
-                    f"{int(correct.sum())} of {tried[k]} episodes",
-                    "a maze the expert solves (check the geometry and the robot's limits), "
-                    "or demonstrator.only_correct=false to keep its failed runs",
-                )
+                raise unsolvable_maze(int(correct.sum()), tried[k])
             extra = range(tried[k], tried[k] + 2 * short + 2)
             extra_ids += [(key, i) for i in extra]
             owners += [k] * len(extra)
