@@ -273,6 +273,57 @@ def log_controllers(
     return logged
 
 
+@dataclass(frozen=True)
+class _ModelTemplate:
+    """A pyfunc model folder that ``mlflow.pyfunc.save_model`` wrote for one controller,
+    reused for the other controllers of the same graph and input size.
+
+    Their folders differ only in the controller artifact and in the MLmodel's identity
+    (model id, artifact location, creation time, the artifact's source and the folder
+    size). ``save_model`` would check every pinned requirement against the installed
+    packages and copy the project's code again for each of them (~0.15 s a model, most of
+    the logging of forty controllers); the copy is made here from MLflow's own output, and
+    the MLmodel is rewritten through MLflow's :class:`~mlflow.models.Model`.
+    """
+
+    path: Path  # the saved folder without the controller artifact
+    artifact: str  # where the artifact sits inside a model folder (``artifacts/controller``)
+    n_inputs: int
+    base_size: int  # MLflow's ``model_size_bytes`` less the artifact's size
+
+    @classmethod
+    def keep(cls, saved: Path, path: Path, n_inputs: int) -> _ModelTemplate:
+        """Keep the model folder ``saved`` (just written by ``save_model``) at ``path``."""
+        import shutil
+
+        from mlflow.models import Model
+        from mlflow.utils.file_utils import get_total_file_size
+
+        model = Model.load(str(saved / "MLmodel"))
+        artifact = model.flavors["python_function"]["artifacts"][MODEL_ARTIFACT]["path"]
+        shutil.copytree(saved, path)
+        shutil.rmtree(path / artifact)
+        size = (model.model_size_bytes or 0) - (get_total_file_size(saved / artifact) or 0)
+        return cls(path, artifact, n_inputs, size)
+
+    def write(self, local: Path, folder: Path, identity: Any) -> None:
+        """The model folder of the controller product ``folder`` at ``local``, with the
+        identity (model id, run, artifact location, time) of the ``Model`` ``identity``."""
+        import shutil
+
+        from mlflow.models import Model
+        from mlflow.utils.file_utils import get_total_file_size
+
+        shutil.copytree(self.path, local)
+        shutil.copytree(folder, local / self.artifact)
+        model = Model.load(str(self.path / "MLmodel"))
+        for key in ("artifact_path", "run_id", "model_uuid", "model_id", "utc_time_created"):
+            setattr(model, key, getattr(identity, key))
+        model.flavors["python_function"]["artifacts"][MODEL_ARTIFACT]["uri"] = str(folder)
+        model.model_size_bytes = self.base_size + (get_total_file_size(folder) or 0)
+        model.save(str(local / "MLmodel"))
+
+
 def _log_each(
     client: Any, run_id: str, experiment_id: str, cfg: DictConfig, trained: Sequence[Any]
 ) -> list[LoggedController]:
@@ -285,6 +336,8 @@ def _log_each(
     requirements = _pip_requirements()
     paths = code_paths(cfg.model)
     logged = []
+    template: _ModelTemplate | None = None
+    spare = tempfile.TemporaryDirectory(prefix="tmaze-model-template-")
     for reservoir, item in enumerate(trained):
         controller = item.controller
         name = model_name(cfg, reservoir, run_id)
@@ -314,20 +367,27 @@ def _log_each(
                 model_type=MODEL_TYPE,
             )
             local = Path(tmp) / "model"
-            mlflow.pyfunc.save_model(
-                str(local),
-                python_model=pyfunc_code_path(),
-                artifacts={MODEL_ARTIFACT: str(folder)},
-                signature=_signature(controller.n_inputs),
-                pip_requirements=requirements,
-                code_paths=paths,
-                mlflow_model=Model(
-                    artifact_path=model.artifact_location,
-                    run_id=run_id,
-                    model_uuid=model.model_id,
-                    model_id=model.model_id,
-                ),
+            mlflow_model = Model(
+                artifact_path=model.artifact_location,
+                run_id=run_id,
+                model_uuid=model.model_id,
+                model_id=model.model_id,
             )
+            if template is not None and template.n_inputs == controller.n_inputs:
+                template.write(local, folder, mlflow_model)
+            else:
+                mlflow.pyfunc.save_model(
+                    str(local),
+                    python_model=pyfunc_code_path(),
+                    artifacts={MODEL_ARTIFACT: str(folder)},
+                    signature=_signature(controller.n_inputs),
+                    pip_requirements=requirements,
+                    code_paths=paths,
+                    mlflow_model=mlflow_model,
+                )
+                template = _ModelTemplate.keep(
+                    local, Path(spare.name) / f"r{reservoir}", controller.n_inputs
+                )
             client.log_model_artifacts(model.model_id, str(local))
         client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
         client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=reservoir)])
@@ -340,6 +400,7 @@ def _log_each(
             ],
         )
         logged.append(LoggedController(model.model_id, name, f"models:/{model.model_id}"))
+    spare.cleanup()
     return logged
 
 
