@@ -56,10 +56,20 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
 
 def draw_maze(ax, geometry: MazeGeometry, sign_side: int | None = None) -> None:
     """Draw the maze walls (blue) and, if ``sign_side`` is given, that side's sign (red)."""
-    for k in range(geometry.n_segments):
-        (x0, y0), (x1, y1) = geometry.starts[k], geometry.ends[k]
-        sign = sign_side is not None and geometry.is_sign[sign_side, k]
-        ax.plot([x0, x1], [y0, y1], color="red" if sign else "tab:blue", lw=4 if sign else 1.5)
+    from matplotlib.collections import LineCollection
+
+    sign = np.zeros(geometry.n_segments, bool)
+    if sign_side is not None:
+        sign = np.asarray(geometry.is_sign[sign_side], bool)
+    # one collection, not a line per wall: each artist costs its share of every draw
+    walls = LineCollection(
+        np.stack([geometry.starts, geometry.ends], axis=1),
+        colors=np.where(sign, "red", "tab:blue"),
+        linewidths=np.where(sign, 4.0, 1.5),
+        capstyle="projecting",
+    )
+    ax.add_collection(walls)
+    ax.autoscale_view()
     e = geometry.env
     ax.axvline(e.corridor_left_x, color="grey", lw=0.5, ls=":")
     ax.axvline(e.corridor_right_x, color="grey", lw=0.5, ls=":")

@@ -246,6 +246,13 @@ def code_version() -> tuple[str, bool, str]:
 
 def package_versions() -> dict[str, str]:
     """Installed versions of the packages that change results, as ``tmaze.version.<pkg>`` tags."""
+    return dict(_package_versions())
+
+
+@functools.lru_cache(maxsize=1)
+def _package_versions() -> dict[str, str]:
+    # once a process: every run of a paper stage carries them, and each look-up scans
+    # the installed distributions
     from importlib.metadata import PackageNotFoundError, version
 
     out = {}
