@@ -386,11 +386,22 @@ class Layout:
         """``features @ Wout + bias`` from (G, R, F) C-ordered features, in layout form."""
         raise NotImplementedError
 
-    def features(self, inputs: list[np.ndarray]) -> np.ndarray:
-        """A node's input pieces concatenated per robot, (G, R, F), C-ordered (a readout
-        then reads each robot's features as one contiguous vector, as reservoirpy does)."""
-        # concatenate keeps the inputs' stride order (features-fastest only if they were)
-        return np.ascontiguousarray(np.concatenate([self.to_rows(u) for u in inputs], axis=2))
+    def features(self, inputs: list[np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
+        """A node's input pieces concatenated per robot, (G, R, F), features contiguous (a
+        readout then reads each robot's features as one contiguous vector, as reservoirpy
+        does); written into ``out`` if given (any (G, R, F) array whose last axis is
+        contiguous)."""
+        rows = [self.to_rows(u) for u in inputs]
+        if out is None:
+            width = sum(r.shape[2] for r in rows)
+            out = np.empty((*rows[0].shape[:2], width), rows[0].dtype)
+        # one (transposing) copy per piece; concatenate would keep the pieces' stride order
+        # and need a second copy to make the features contiguous
+        k = 0
+        for r in rows:
+            out[:, :, k : k + r.shape[2]] = r
+            k += r.shape[2]
+        return out
 
 
 class SparseColumns(Layout):
@@ -680,7 +691,12 @@ class Engine:
     # --- the op loop --------------------------------------------------------------------------
 
     def forward(
-        self, weights: Weights, state: BatchState, x: np.ndarray, features_only: bool = False
+        self,
+        weights: Weights,
+        state: BatchState,
+        x: np.ndarray,
+        features_only: bool = False,
+        features_out: np.ndarray | None = None,
     ) -> np.ndarray:
         """Advance a batch by one step; ``state`` is updated in place.
 
@@ -694,6 +710,8 @@ class Engine:
             Model input of every robot.
         features_only : bool
             Stop at the output readout and return its input features instead (training).
+        features_out : ndarray, shape (G, R, F), optional
+            Where to write those features (last axis contiguous).
 
         Returns
         -------
@@ -720,7 +738,7 @@ class Engine:
                 new = layout.reservoir(op, weights[op.index], state.nodes[op.index], inputs)
                 state.nodes[op.index] = outs[op.index] = new
             elif features_only and op.index == self.out_index:
-                result = layout.features(inputs)
+                result = layout.features(inputs, features_out)
             else:
                 outs[op.index] = layout.readout(weights[op.index], layout.features(inputs))
         # the one place the delay lines move: each shifts by one and takes this step's value
@@ -1177,7 +1195,6 @@ def collect_states(
     x_all = x_all.astype(engine.dtype)
     feats = np.empty((len(group), n, t_len - start, engine.out_op.input_dim), engine.dtype)
     for t in range(t_len):
-        step_features = engine.forward(weights, state, x_all[:, :, t], features_only=True)
-        if t >= start:
-            feats[:, :, t - start] = step_features
+        out = feats[:, :, t - start] if t >= start else None
+        engine.forward(weights, state, x_all[:, :, t], features_only=True, features_out=out)
     return feats[0] if single else feats
