@@ -31,7 +31,13 @@ from tmaze.protocol import (
     train_controllers,
     training_key,
 )
-from tmaze.report import plot_episode, plot_final_positions, plot_trajectories, table_markdown
+from tmaze.report import (
+    difficulty_markdown,
+    plot_episode,
+    plot_final_positions,
+    plot_trajectories,
+    table_markdown,
+)
 from tmaze.sim.geometry import MazeGeometry
 from tmaze.tracking.provenance import CONTROLLERS, DEMOS
 
@@ -54,7 +60,7 @@ def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, 
     key = training_key(env, robot, 0)
     demos = collect_demonstrations(env, robot, demo_cfg, cfg.seed, key=key, progress=progress)
     geometry = MazeGeometry.from_config(env)
-    summary = demos.summary(geometry)
+    summary = demos.summary(geometry, env.warmup_steps)
     out.mkdir(parents=True, exist_ok=True)
     save_dataset(demos, cfg, out / DATASET_DIR)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -259,13 +265,15 @@ def write_cell_outputs(
 
 
 def write_tables(cells: list[dict], out: Path) -> list[Path]:
-    """``tables.json`` (every cell) and ``tables.md`` (the paper's table per noise level)."""
+    """``tables.json`` (every cell) and ``tables.md`` (the paper's table per noise level, then
+    how hard each cell's world was)."""
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "tables.json", out / "tables.md"]
     paths[0].write_text(json.dumps({"cells": cells}, indent=2))
     noises = sorted({c["noise"] for c in cells})
     numbers = {0.01: "I", 0.05: "II"}
     md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
+    md.append(difficulty_markdown(cells))
     paths[1].write_text("\n\n".join(md) + "\n")
     return paths
 
@@ -528,6 +536,7 @@ def run_pair(
         res = evaluate_controllers(cell_cfg, controllers, progress=False)
         noise = float(cell_cfg.evaluator.sensor_noise)
         cell = cell_summary(str(cell_cfg.env.name), int(cell_cfg.robot.n_sensors), noise, res)
+        cell["demos"] = demos_summary(cell_cfg, trained)
         write_cell_outputs(cell, res, cell_cfg, out / cell_folder(cell), episode_figure=False)
         if noise in figures:
             write_paper_figures(cell, res, trained[0].demos, cell_cfg, out, figures[noise])
@@ -605,6 +614,14 @@ def run_protocol(
     ]
     write_tables(cells, out)
     return cells
+
+
+def demos_summary(cfg: DictConfig, trained: list[TrainedController]) -> dict[str, float]:
+    """:meth:`Demonstrations.summary` of every controller's training data pooled: how long the
+    expert's runs are and how hard its world is (the cell's ``demos`` entry)."""
+    env = to_object(cfg.env, EnvConfig)
+    pooled = Demonstrations.concat([t.demos for t in trained])
+    return pooled.summary(MazeGeometry.from_config(env), env.warmup_steps)
 
 
 def mean_success(cells: list[dict]) -> float:

@@ -4,4 +4,5 @@ runs_per_reservoir: 30
 envs: [A, B]
 sensors: [3, 7]
 noises: [0.01, 0.05]
-workers: 0               # processes running the (env, sensors) pairs side by side; 0 = one per core (results do not depend on it)
+split: test                # test | validation: validation episodes have their own seed stream (tuning)
+workers: 0                #  processes running the (env, sensors) pairs side by side; 0 = one per core (results do not depend on it)
