@@ -13,8 +13,9 @@ It
    agree;
 2. runs ``python -m pipelines.paper`` as a user does -- whole processes, tracking off and on
    (SQLite) -- for this tree and for commit 1510f7c (a temporary ``git worktree``, or
-   ``--baseline``) side by side, interleaved, median of 3; checks that both give the same
-   ``tables.json`` byte for byte; and reports where this tree's seconds go
+   ``--baseline``) side by side, interleaved, median of 3; checks that this tree gives the
+   ``tables.json`` of :data:`TABLES_COMMIT` (the world's last intended change) byte for
+   byte; and reports where this tree's seconds go
    (:mod:`benchmarks.phases`: imports, composition, training, closed loop, figures,
    logging);
 3. measures batched throughput against batch size (robots) and reservoir size (units).
@@ -207,16 +208,22 @@ def _paper_run(tree: Path, overrides: list[str], run_dir: Path) -> tuple[float, 
     return wall, cpu
 
 
+TABLES_COMMIT = "a8a895b"
+"""The last commit that changed the tables on purpose (the calibrated world, issue 8): this
+tree must give its ``tables.json`` byte for byte. A change to the world that changes the
+tables moves this constant; a speed-up never does."""
+
+
 @contextlib.contextmanager
-def _baseline_tree(path: Path | None, scratch: Path):
-    """``path``, or a temporary ``git worktree`` of :data:`BASELINE_COMMIT` (removed after)."""
+def _baseline_tree(path: Path | None, scratch: Path, commit: str = BASELINE_COMMIT):
+    """``path``, or a temporary ``git worktree`` of ``commit`` (removed after)."""
     if path is not None:
         yield path.resolve()
         return
-    tree = scratch / f"baseline-{BASELINE_COMMIT}"
+    tree = scratch / f"baseline-{commit}"
     git = ["git", "-C", str(REPO)]
     subprocess.run(
-        [*git, "worktree", "add", "--detach", str(tree), BASELINE_COMMIT],
+        [*git, "worktree", "add", "--detach", str(tree), commit],
         check=True,
         capture_output=True,
     )
@@ -229,8 +236,9 @@ def _baseline_tree(path: Path | None, scratch: Path):
 def bench_whole_process(baseline: Path | None, repeats: int, quick: bool) -> dict:
     """Section 2: ``python -m pipelines.paper`` as a user runs it, whole process, tracking
     off and on (a SQLite store warmed by one untimed run), this tree and the baseline
-    side by side in one session (interleaved, median of ``repeats``); the tables of the two
-    trees compared byte for byte; and where this tree's seconds go
+    side by side in one session (interleaved, median of ``repeats``); this tree's tables
+    compared byte for byte with those of :data:`TABLES_COMMIT` (one untimed run) and of the
+    baseline; and where this tree's seconds go
     (:mod:`benchmarks.phases`)."""
     extra = QUICK_PROTOCOL[1:] if quick else []
     with tempfile.TemporaryDirectory(prefix="tmaze-bench-") as tmp:
@@ -254,6 +262,9 @@ def bench_whole_process(baseline: Path | None, repeats: int, quick: bool) -> dic
             tables = {
                 name: (scratch / name / "off0" / "tables.json").read_bytes() for name in trees
             }
+            with _baseline_tree(None, scratch, TABLES_COMMIT) as reference:  # untimed
+                _paper_run(reference, ["tracking=off", *extra], scratch / "reference")
+                tables["reference"] = (scratch / "reference" / "tables.json").read_bytes()
             same_runs = all(
                 (scratch / "this" / f"{mode}{r}" / "tables.json").read_bytes() == tables["this"]
                 for mode in ("off", "on")
@@ -299,6 +310,8 @@ def bench_whole_process(baseline: Path | None, repeats: int, quick: bool) -> dic
         "speedup_on": med["baseline"]["on"] / med["this"]["on"],
         "tracking_cost_this": med["this"]["on"] / med["this"]["off"] - 1,
         "tracking_cost_baseline": med["baseline"]["on"] / med["baseline"]["off"] - 1,
+        "tables_reference": TABLES_COMMIT,
+        "tables_identical_to_reference": tables["this"] == tables["reference"],
         "tables_identical_to_baseline": tables["this"] == tables["baseline"],
         "tables_identical_across_runs": same_runs,
         "phases": phases,
@@ -433,7 +446,8 @@ def report_whole_process(whole: dict) -> None:
     print(
         f"  tracking costs {whole['tracking_cost_this']:.0%} of the untracked run"
         f" ({BASELINE_COMMIT}: {whole['tracking_cost_baseline']:.0%}); tables identical"
-        f" to {BASELINE_COMMIT}: {whole['tables_identical_to_baseline']}"
+        f" to {TABLES_COMMIT}'s: {whole['tables_identical_to_reference']}"
+        f" (to {BASELINE_COMMIT}'s, an older world: {whole['tables_identical_to_baseline']})"
     )
     for mode in ("off", "on"):
         ph = whole["phases"][mode]

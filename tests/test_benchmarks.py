@@ -58,8 +58,8 @@ def test_quick_benchmark_writes_results_and_plot(tmp_path: Path) -> None:
     assert whole["baseline"]["commit"] == "1510f7c"
     for tree in ("this", "baseline"):
         assert all(w > 0 for mode in ("off", "on") for w in whole["wall_s"][tree][mode])
-    # the same seed gives the same tables in this tree and in the baseline, every run
-    assert whole["tables_identical_to_baseline"] and whole["tables_identical_across_runs"]
+    # the same seed gives the same tables as the world's reference commit, every run
+    assert whole["tables_identical_to_reference"] and whole["tables_identical_across_runs"]
     for mode in ("off", "on"):
         phases = whole["phases"][mode]["phases_cpu_s"]
         assert phases["closed loop"] > 0 and phases["reservoir init (spectral radius)"] > 0
