@@ -62,6 +62,10 @@ REQUIREMENTS = (
 own code travels with the model (``code_paths``), so no unresolvable ``tmaze`` line."""
 
 
+METRICS_PER_BATCH = 1000
+"""MLflow's limit of metrics in one ``log_batch`` call."""
+
+
 @dataclass(frozen=True)
 class LoggedController:
     """A controller logged as an MLflow model."""
@@ -335,7 +339,7 @@ def _log_each(
 
     requirements = _pip_requirements()
     paths = code_paths(cfg.model)
-    logged = []
+    logged, outputs, metrics = [], [], []
     template: _ModelTemplate | None = None
     spare = tempfile.TemporaryDirectory(prefix="tmaze-model-template-")
     for reservoir, item in enumerate(trained):
@@ -390,17 +394,19 @@ def _log_each(
                 )
             client.log_model_artifacts(model.model_id, str(local))
         client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
-        client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=reservoir)])
+        outputs.append(LoggedModelOutput(model.model_id, step=reservoir))
         now = int(time.time() * 1000)
-        client.log_batch(
-            run_id,
-            metrics=[
-                Metric(k, float(v), now, 0, model_id=model.model_id, run_id=run_id)
-                for k, v in item.metrics.items()
-            ],
-        )
+        metrics += [
+            Metric(k, float(v), now, 0, model_id=model.model_id, run_id=run_id)
+            for k, v in item.metrics.items()
+        ]
         logged.append(LoggedController(model.model_id, name, f"models:/{model.model_id}"))
     spare.cleanup()
+    # one write each for every model's link to the run and metrics (each still carries its
+    # model id), not one per model
+    client.log_outputs(run_id, outputs)
+    for start in range(0, len(metrics), METRICS_PER_BATCH):
+        client.log_batch(run_id, metrics=metrics[start : start + METRICS_PER_BATCH])
     return logged
 
 
