@@ -428,26 +428,27 @@ def plot(results: dict, path: Path) -> None:
 
 def report_whole_process(whole: dict) -> None:
     med = whole["median_wall_s"]
+    base = whole["baseline"]["path"] or BASELINE_COMMIT  # --baseline: that checkout
     for mode, label in (("off", "tracking=off"), ("on", "tracking=sqlite")):
         print(
-            f"  {label:16s} this {med['this'][mode]:6.2f} s   {BASELINE_COMMIT}"
+            f"  {label:16s} this {med['this'][mode]:6.2f} s   {base}"
             f" {med['baseline'][mode]:6.2f} s   speed-up"
             f" {whole['speedup_' + mode]:4.2f} x   (CPU s: this"
-            f" {whole['median_cpu_s']['this'][mode]:.1f}, {BASELINE_COMMIT}"
+            f" {whole['median_cpu_s']['this'][mode]:.1f}, {base}"
             f" {whole['median_cpu_s']['baseline'][mode]:.1f})"
         )
     cp = whole["critical_path_cpu_s"]
     for mode in ("off", "on"):
         print(
             f"  critical path, tracking {mode}: this {cp['this'][mode]:.2f} CPU s"
-            f" (serial + pool + tail), {BASELINE_COMMIT} {cp['baseline'][mode]:.2f}"
+            f" (serial + pool + tail), {base} {cp['baseline'][mode]:.2f}"
             f" (one process): {whole['speedup_critical_path_' + mode]:.2f} x"
         )
     print(
         f"  tracking costs {whole['tracking_cost_this']:.0%} of the untracked run"
-        f" ({BASELINE_COMMIT}: {whole['tracking_cost_baseline']:.0%}); tables identical"
+        f" ({base}: {whole['tracking_cost_baseline']:.0%}); tables identical"
         f" to {TABLES_COMMIT}'s: {whole['tables_identical_to_reference']}"
-        f" (to {BASELINE_COMMIT}'s, an older world: {whole['tables_identical_to_baseline']})"
+        f" (to {base}'s: {whole['tables_identical_to_baseline']})"
     )
     for mode in ("off", "on"):
         ph = whole["phases"][mode]
