@@ -448,7 +448,8 @@ def report_whole_process(whole: dict) -> None:
         f"  tracking costs {whole['tracking_cost_this']:.0%} of the untracked run"
         f" ({base}: {whole['tracking_cost_baseline']:.0%}); tables identical"
         f" to {TABLES_COMMIT}'s: {whole['tables_identical_to_reference']}"
-        f" (to {base}'s: {whole['tables_identical_to_baseline']})"
+        f" (to {base}'s: {whole['tables_identical_to_baseline']}; 1510f7c's world is not"
+        " the calibrated one of issue 8)"
     )
     for mode in ("off", "on"):
         ph = whole["phases"][mode]
