@@ -301,13 +301,12 @@ _PROBE_EPISODES = 8
 _probed: dict[str, int] = {}
 
 
-def unsolvable_maze(correct: int, tried: int) -> ConfigError:
-    """The one-line error of a world in which the scripted expert (nearly) never reaches its
-    goal: ``correct`` of ``tried`` episodes did."""
+def unsolvable_maze(correct: int, tried: int, what: str = "reached its goal") -> ConfigError:
+    """The one-line error of a world in which the scripted expert (nearly) never solves the
+    task: only ``correct`` of ``tried`` episodes did ``what``."""
     return ConfigError(
         "env",
-        f"a maze in which the scripted expert reached its goal in only {correct} of {tried} "
-        "episodes",
+        f"a maze in which the scripted expert {what} in only {correct} of {tried} episodes",
         "a maze the expert solves (check the geometry, the robot's limits and the "
         "demonstrator's cues)",
     )
@@ -317,18 +316,25 @@ def check_expert_solves(
     env: EnvConfig, robot: RobotConfig, cfg: DemonstratorConfig, seed: int
 ) -> None:
     """Up-front check that the expert can demonstrate this world: it drives
-    ``_PROBE_EPISODES`` episodes on their own stream key and must reach its goal in at least
-    one (else :func:`unsolvable_maze`). A cheap stand-in, before any work, for the
-    demonstrations' own check (a quarter of the episodes correct with ``only_correct``);
-    remembered per configuration, as a paper run validates each cell of a pair.
+    ``_PROBE_EPISODES`` episodes on their own stream key, and in at least one it must reach
+    its goal (with ``only_correct``, whose demonstrations need a quarter of the episodes to)
+    or at least end in the signalled arm (without: a horizon too short for the goal still
+    demonstrates the turn); else :func:`unsolvable_maze`. Remembered per configuration, as a
+    paper run validates each cell of a pair.
     """
     key = repr((env, robot, cfg, seed))
     if key not in _probed:
         episodes = [(("probe",), i) for i in range(_PROBE_EPISODES)]
         probe = _drive_expert(env, robot, cfg, seed, episodes, False)
-        _probed[key] = int(probe.correct(MazeGeometry.from_config(env)).sum())
+        geometry = MazeGeometry.from_config(env)
+        if cfg.only_correct:
+            solved = probe.correct(geometry)
+        else:
+            solved = geometry.classify(probe.final_poses[:, :2]) == probe.sign_side
+        _probed[key] = int(solved.sum())
     if _probed[key] == 0:
-        raise unsolvable_maze(0, _PROBE_EPISODES)
+        what = "reached its goal" if cfg.only_correct else "ended in the signalled arm"
+        raise unsolvable_maze(0, _PROBE_EPISODES, what)
 
 
 def collect_demonstration_sets(
