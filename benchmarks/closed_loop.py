@@ -46,6 +46,7 @@ from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
 from threadpoolctl import threadpool_info, threadpool_limits  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,6 +68,17 @@ QUICK_PROTOCOL = [
     "demonstrator.n_demos=6",
     "model.nodes.reservoir.units=60",
 ]
+
+
+def cell_description(cfg: DictConfig) -> dict:
+    """The cell a benchmark runs: env, sensor count, reservoir size and protocol size."""
+    return {
+        "env": cfg.env.name,
+        "sensors": int(cfg.robot.n_sensors),
+        "units": int(cfg.model.nodes.reservoir.units),
+        "reservoirs": int(cfg.protocol.reservoirs),
+        "runs_per_reservoir": int(cfg.protocol.runs_per_reservoir),
+    }
 
 
 def machine_info() -> dict:
@@ -155,11 +167,7 @@ def bench_cell(compose, repeats: int, quick: bool) -> dict:
     rate = lambda ts: steps / min(ts)  # noqa: E731  best of the repeats: least disturbed
     out = {
         "config": {
-            "env": cfg.env.name,
-            "sensors": int(cfg.robot.n_sensors),
-            "units": int(cfg.model.nodes.reservoir.units),
-            "reservoirs": int(cfg.protocol.reservoirs),
-            "runs_per_reservoir": int(cfg.protocol.runs_per_reservoir),
+            **cell_description(cfg),
             "episodes": len(fast.outcome),
             "steps_per_episode": int(fast.outputs.shape[1]),
             "robot_steps": steps,

@@ -49,7 +49,12 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
 
-from benchmarks.closed_loop import compare, machine_info, robot_steps  # noqa: E402
+from benchmarks.closed_loop import (  # noqa: E402
+    cell_description,
+    compare,
+    machine_info,
+    robot_steps,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
@@ -308,11 +313,7 @@ def main(argv: list[str] | None = None) -> dict:
         "command": "python -m benchmarks.realtime" + (" --quick" if args.quick else ""),
         "machine": machine_info(),
         "config": {
-            "env": cfg.env.name,
-            "sensors": int(cfg.robot.n_sensors),
-            "units": int(cfg.model.nodes.reservoir.units),
-            "reservoirs": int(cfg.protocol.reservoirs),
-            "runs_per_reservoir": int(cfg.protocol.runs_per_reservoir),
+            **cell_description(cfg),
             "server_engine": args.engine,
             "transport": "TCP, localhost, wire protocol v1",
             "repeats": repeats,
