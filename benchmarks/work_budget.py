@@ -19,6 +19,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import tracemalloc  # noqa: E402
 from collections.abc import Sequence  # noqa: E402
 
+from omegaconf import DictConfig  # noqa: E402
+
 SHIPPED = (
     ("demonstrate", ()),
     ("train", ()),
@@ -33,7 +35,7 @@ SHIPPED = (
 MEASURED = (
     ("protocol.reservoirs=2", "demonstrator.n_demos=10", "model.nodes.reservoir.units=200"),
     ("protocol.reservoirs=3", "demonstrator.n_demos=20", "model.nodes.reservoir.units=600"),
-    ("protocol.reservoirs=2", "robot.n_sensors=200", "protocol.runs_per_reservoir=40"),
+    ("protocol.reservoirs=2", "robot.n_sensors=201", "protocol.runs_per_reservoir=40"),
     ("protocol.reservoirs=1", "demonstrator.n_demos=60", "env.horizon=400"),
 )
 
@@ -42,7 +44,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     from tmaze.app import compose_config
     from tmaze.budget import estimate_work
     from tmaze.config import validate
-    from tmaze.protocol import evaluate_controllers, train_controllers
 
     print("stage overrides: robot-steps, operations, memory [GB] (limits)")
     for stage, overrides in SHIPPED:
@@ -56,20 +57,30 @@ def main(argv: Sequence[str] | None = None) -> None:
         )
     print("evaluate, tracking off: memory estimate vs tracemalloc peak [MB]")
     for overrides in MEASURED:
-        cfg = compose_config("evaluate", ["tracking=off", *overrides])
-        validate(cfg)
-        estimate = estimate_work(cfg).memory_bytes
-        tracemalloc.start()
-        try:
-            trained = train_controllers(cfg, progress=False)
-            evaluate_controllers(cfg, [t.controller for t in trained], progress=False)
-            peak = tracemalloc.get_traced_memory()[1]
-        finally:
-            tracemalloc.stop()
+        estimate, peak = estimate_and_peak(compose_config("evaluate", ["tracking=off", *overrides]))
         print(
             f"  {' '.join(overrides)}: {estimate / 1e6:.1f} vs {peak / 1e6:.1f} "
             f"(ratio {estimate / peak:.2f})"
         )
+
+
+def estimate_and_peak(cfg: DictConfig) -> tuple[float, float]:
+    """The memory estimate of a (validated) evaluate config and the ``tracemalloc`` peak
+    [bytes] while its controllers are trained and tested."""
+    from tmaze.budget import estimate_work
+    from tmaze.config import validate
+    from tmaze.protocol import evaluate_controllers, train_controllers
+
+    validate(cfg)
+    estimate = estimate_work(cfg).memory_bytes
+    tracemalloc.start()
+    try:
+        trained = train_controllers(cfg, progress=False)
+        evaluate_controllers(cfg, [t.controller for t in trained], progress=False)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    return estimate, peak
 
 
 if __name__ == "__main__":

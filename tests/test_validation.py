@@ -222,18 +222,10 @@ def test_a_raised_limit_lets_a_big_run_pass() -> None:
     ids=["reservoir", "sensors"],
 )
 def test_the_memory_estimate_is_close_to_the_measured_peak(overrides) -> None:
-    from tmaze.protocol import evaluate_controllers, train_controllers
+    from benchmarks.work_budget import estimate_and_peak
 
     cfg = compose_config("evaluate", ["tracking=off", "protocol.reservoirs=2", *overrides])
-    validate(cfg)
-    estimate = estimate_work(cfg).memory_bytes
-    tracemalloc.start()
-    try:
-        trained = train_controllers(cfg, progress=False)
-        evaluate_controllers(cfg, [t.controller for t in trained], progress=False)
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
+    estimate, peak = estimate_and_peak(cfg)
     assert 0.5 < estimate / peak < 3, (estimate, peak)
 
 
