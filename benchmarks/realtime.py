@@ -12,7 +12,7 @@ per section, so each section's server counters are its own. Then:
    session, one round trip per control step; the round-trip time of every step (after one
    warm-up episode) gives p50 / p90 / p99 / max, beside what the controller costs in process
    (reservoirpy ``Model.step`` and the batched engine on one robot, same inputs). The same
-   again with both ends polling for 1 ms before they sleep (``serve.busy_poll_s``), and
+   again with both ends sleeping at once instead of polling 1 ms (``serve.busy_poll_s=0``), and
    with both ends ``SCHED_FIFO`` (``serve.realtime_priority``; where permitted): on a busy
    machine the default scheduler makes a woken process wait for a core now and then.
 2. **300 robots, one client**: the cell's 300 test episodes with ``evaluator.engine=remote``
@@ -165,10 +165,14 @@ def in_process_step_times(controller, inputs: np.ndarray) -> dict:
 
 
 def bench_one_robot(
-    endpoint: str, controllers, cfg, episodes: int, repeats: int, busy_poll_s: float = 0.0
+    endpoint: str, controllers, cfg, episodes: int, repeats: int, busy_poll_s: float | None = None
 ) -> dict:
+    """One robot's round trips through ``endpoint`` (the client polls ``busy_poll_s``; None:
+    the client's default)."""
     from tmaze.serve import connect
+    from tmaze.serve.client import DEFAULT_BUSY_POLL_S
 
+    busy_poll_s = DEFAULT_BUSY_POLL_S if busy_poll_s is None else busy_poll_s
     runs, sent = [], None
     with connect(endpoint, busy_poll_s=busy_poll_s) as server:
         session = server.open(0)
@@ -329,15 +333,15 @@ def main(argv: list[str] | None = None) -> dict:
             one = bench_one_robot(endpoint, controllers, cfg, episodes, repeats)
         one["server"] = stats
         results["one_robot"] = one
-        # the same with both ends polling for 1 ms before they sleep (serve.busy_poll_s):
-        # faster only where each end has a core to itself (docs/serve.md)
-        poll = ("serve.busy_poll_s=0.001",)
-        with served(product, Path(tmp) / "serve-poll", args.engine, *poll) as (endpoint, stats):
-            polling = bench_one_robot(endpoint, controllers, cfg, episodes, repeats, 0.001)
-        results["one_robot_polling"] = {
-            "busy_poll_s": 0.001,
-            "round_trip": polling["round_trip"],
-            "round_trip_repeats": polling["round_trip_repeats"],
+        # the same with both ends sleeping at once (serve.busy_poll_s=0): better only where
+        # more processes want the cores than there are (docs/serve.md)
+        sleep = ("serve.busy_poll_s=0",)
+        with served(product, Path(tmp) / "serve-sleep", args.engine, *sleep) as (endpoint, stats):
+            sleeping = bench_one_robot(endpoint, controllers, cfg, episodes, repeats, 0.0)
+        results["one_robot_sleeping"] = {
+            "busy_poll_s": 0.0,
+            "round_trip": sleeping["round_trip"],
+            "round_trip_repeats": sleeping["round_trip_repeats"],
             "server": stats,
         }
         results["one_robot_realtime"] = bench_one_robot_realtime(
@@ -350,8 +354,8 @@ def main(argv: list[str] | None = None) -> dict:
             f" (in process, same inputs: Model.step p50 {ref['p50_ms']:.3f} ms,"
             f" p99 {ref['p99_ms']:.3f} ms)"
         )
-        pt = results["one_robot_polling"]["round_trip"]
-        print(f"  polling both ends: p50 {pt['p50_ms']:.3f} ms, p99 {pt['p99_ms']:.3f} ms")
+        st = results["one_robot_sleeping"]["round_trip"]
+        print(f"  both ends sleeping at once: p50 {st['p50_ms']:.3f} ms, p99 {st['p99_ms']:.3f} ms")
         if results["one_robot_realtime"]["permitted"]:
             ft = results["one_robot_realtime"]["round_trip"]
             print(f"  both ends SCHED_FIFO: p50 {ft['p50_ms']:.3f} ms, p99 {ft['p99_ms']:.3f} ms")

@@ -46,4 +46,4 @@ serve:
   require_token: false     # true: refuse to start unless that variable is set
   report_interval_s: 60    # [s] log the counters to MLflow this often while serving (0 = only at stop)
   realtime_priority: 0     # 0 = the default scheduler; 1..99 = run the server SCHED_FIFO at this priority (needs CAP_SYS_NICE or ulimit -r): no waiting for a busy core
-  busy_poll_s: 0.0         # [s] keep polling this long after each request before sleeping (0 = sleep at once). Only on a core of its own: on a shared one a polling process misses its reply by up to a scheduler tick (docs/serve.md)
+  busy_poll_s: 0.001       # [s] keep polling this long after each request before sleeping (0 = sleep at once): a quiet machine wakes a sleeping process in ~0.3 ms; where more processes want the cores than there are, 0 may do better (docs/serve.md)

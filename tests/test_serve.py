@@ -781,9 +781,9 @@ def test_the_realtime_benchmark_runs_and_writes_its_figures(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads(out.read_text())
-    sections = {"one_robot", "one_robot_polling", "one_robot_realtime", "many_robots"}
+    sections = {"one_robot", "one_robot_sleeping", "one_robot_realtime", "many_robots"}
     assert {"command", "machine", "config", "targets", *sections} <= set(results)
-    assert results["one_robot_polling"]["round_trip"]["p50_ms"] > 0
+    assert results["one_robot_sleeping"]["round_trip"]["p50_ms"] > 0
     fifo = results["one_robot_realtime"]
     assert not fifo["permitted"] or fifo["round_trip"]["p50_ms"] > 0
     assert results["many_robots"]["closed_loop"]["identical_arrays"] is True

@@ -43,7 +43,7 @@ TOKEN_ENV = "TMAZE_SERVE_TOKEN"
 default ``serve.token_env``)."""
 
 DEFAULT_TIMEOUT_S = 30.0
-DEFAULT_BUSY_POLL_S = 0.0  # [s] sleep at once (see Client)
+DEFAULT_BUSY_POLL_S = 0.001  # [s] poll 1 ms for a reply before sleeping (see Client)
 RECV_BYTES = 1 << 16  # [bytes] read per recv call
 
 
@@ -91,9 +91,9 @@ class Client:
     timeout : float
         [s] longest wait for the connection and for any reply before :class:`ServerGone`.
     busy_poll_s : float
-        [s] how long to poll for a reply before sleeping; 0 (default): sleep at once. Polling
-        saves the tens of µs a sleeping CPU takes to wake, but only on a core nothing else
-        wants: where other processes compete, a polling client is runnable rather than
+        [s] how long to poll for a reply before sleeping (default 1 ms; 0: sleep at once).
+        Polling saves the ~0.3 ms a sleeping CPU of a quiet machine takes to wake, but only on
+        a core nothing else wants: where other processes compete, a polling client is runnable rather than
         asleep, so the kernel does not wake it when the reply arrives and it waits for the
         next scheduler tick (up to 4 ms at 250 Hz) instead (docs/serve.md).
 
