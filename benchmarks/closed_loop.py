@@ -86,6 +86,8 @@ def machine_info() -> dict:
     import reservoirpy
     import scipy
 
+    from tmaze.models.sparse import kernel_isa
+
     cpu = platform.processor()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -106,6 +108,7 @@ def machine_info() -> dict:
         "numpy": np.__version__,
         "scipy": scipy.__version__,
         "reservoirpy": reservoirpy.__version__,
+        "sparse_kernel": kernel_isa(),
         "blas": [
             {k: v for k, v in lib.items() if k in ("internal_api", "version", "num_threads")}
             | {"architecture": lib.get("architecture")}

@@ -57,6 +57,7 @@ from reservoirpy.node import Node, TrainableNode
 from reservoirpy.nodes import Input, Output, Reservoir, Ridge
 
 from tmaze.models.controller import Controller
+from tmaze.models.sparse import CsrOperator
 from tmaze.rng import generator
 
 logger = logging.getLogger(__name__)
@@ -273,8 +274,8 @@ class ReservoirWeights:
     Attributes
     ----------
     recurrent : list of CSR, CSR or ndarray
-        Sparse layout: ``W`` per controller (stacked form) or block-diagonal over the
-        batch's groups.  Dense layout: ``[W.T; Win.T]``, shape (G, N + F_in, N).
+        Sparse layout: ``W`` per controller (stacked form, CSR) or block-diagonal over the
+        batch's groups (a :class:`~tmaze.models.sparse.CsrOperator`).  Dense layout: ``[W.T; Win.T]``, shape (G, N + F_in, N).
     inputs : list of CSR, CSR or None
         Sparse layout: ``Win`` likewise; dense layout: None (inside ``recurrent``).
     bias : ndarray
@@ -441,8 +442,8 @@ class SparseColumns(Layout):
             return None if v is None else v[groups].reshape(-1, 1)
 
         return ReservoirWeights(
-            recurrent=_block_diag([w.recurrent[g] for g in groups]),
-            inputs=_block_diag([w.inputs[g] for g in groups]),
+            recurrent=CsrOperator(_block_diag([w.recurrent[g] for g in groups])),
+            inputs=CsrOperator(_block_diag([w.inputs[g] for g in groups])),
             bias=rows(w.bias),
             leak=rows(w.leak),
             keep=rows(w.keep),
@@ -454,8 +455,8 @@ class SparseColumns(Layout):
         n_groups, n, n_rows = prev.shape
         u = inputs[0] if len(inputs) == 1 else np.concatenate(inputs, axis=1)
         x = prev.reshape(n_groups * n, n_rows)
-        pre = w.recurrent @ x
-        pre += w.inputs @ u.reshape(-1, n_rows)
+        pre = w.recurrent.matmul(x)
+        pre += w.inputs.matmul(np.ascontiguousarray(u.reshape(-1, n_rows)))
         pre += w.bias
         pre = _activate(op.activation, pre)
         if w.leak is not None:

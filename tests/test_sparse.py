@@ -1,0 +1,143 @@
+"""The engine's sparse product (tmaze.models.sparse, the C kernel _csr.c) against scipy's:
+the same bits for every column, every instruction-set path, float64 and float32."""
+
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import scipy.sparse
+
+from tmaze.models import sparse
+from tmaze.models.sparse import CsrOperator, kernel_isa
+
+COLUMNS = (1, 7, 8, 9, 16, 30, 31, 32, 33, 64, 65, 300)
+
+
+def random_csr(rng: np.random.Generator, n_rows: int, n_cols: int, dtype) -> scipy.sparse.csr_array:
+    """Rows of very different lengths (some empty), entries in shuffled (unsorted) order and
+    a few duplicated columns: scipy sums such rows as stored, and so must the kernel."""
+    indptr, indices = [0], []
+    for _ in range(n_rows):
+        k = int(rng.choice([0, 1, 2, rng.integers(3, max(4, 3 * n_cols // 4))]))
+        cols = rng.integers(0, n_cols, k)
+        indices.extend(cols.tolist())
+        indptr.append(indptr[-1] + k)
+    data = rng.standard_normal(len(indices)) * rng.choice([1e-3, 1.0, 1e3], len(indices))
+    return scipy.sparse.csr_array(
+        (data.astype(dtype), np.array(indices), np.array(indptr)), shape=(n_rows, n_cols)
+    )
+
+
+def bits(a: np.ndarray) -> np.ndarray:
+    return a.view(np.uint64 if a.dtype == np.float64 else np.uint32)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("n_vecs", COLUMNS)
+def test_kernel_sums_every_column_as_scipy_does(dtype, n_vecs):
+    rng = np.random.default_rng(n_vecs)
+    a = random_csr(rng, 97, 83, dtype)
+    x = rng.standard_normal((83, n_vecs)).astype(dtype)
+    x[rng.random(x.shape) < 0.05] = -0.0
+    got = CsrOperator(a).matmul(x)
+    assert got.dtype == dtype and got.shape == (97, n_vecs) and got.flags.c_contiguous
+    np.testing.assert_array_equal(bits(got), bits(a @ x))
+    # and each column as reservoirpy computes one robot: W @ x with a 1-D x (csr_matvec)
+    for k in (0, n_vecs - 1):
+        np.testing.assert_array_equal(bits(got[:, k].copy()), bits(a @ x[:, k].copy()))
+
+
+def test_non_finite_values_propagate_as_in_scipy():
+    rng = np.random.default_rng(1)
+    a = random_csr(rng, 40, 40, np.float64)
+    x = rng.standard_normal((40, 30))
+    x[3, 4], x[7, 9], x[11, 29] = np.nan, np.inf, -np.inf
+    np.testing.assert_array_equal(CsrOperator(a).matmul(x), a @ x)  # NaN == NaN here
+
+
+def test_blocks_the_kernel_cannot_take_go_through_scipy():
+    rng = np.random.default_rng(2)
+    a = random_csr(rng, 20, 10, np.float64)
+    op = CsrOperator(a)
+    for x in (
+        rng.standard_normal((10, 40))[:, ::2],  # not contiguous
+        rng.standard_normal((10, 20)).astype(np.float32),  # other dtype
+        rng.standard_normal(10),  # a vector
+    ):
+        np.testing.assert_array_equal(op.matmul(x), a @ x)
+
+
+@pytest.mark.skipif(sparse._csr is None, reason="extension not built")
+def test_extension_refuses_inconsistent_buffers():
+    rng = np.random.default_rng(3)
+    a = random_csr(rng, 6, 5, np.float64)
+    indptr, indices = a.indptr.astype(np.int32), a.indices.astype(np.int32)
+    x, out = np.ones((5, 8)), np.empty((6, 8))
+    sparse._csr.matmat(indptr, indices, a.data, 5, x, out)
+    np.testing.assert_array_equal(out, a @ x)
+    with pytest.raises(TypeError, match="int32"):
+        sparse._csr.matmat(a.indptr.astype(np.int64), indices, a.data, 5, x, out)
+    with pytest.raises(TypeError, match="float64 or all float32"):
+        sparse._csr.matmat(indptr, indices, a.data, 5, x.astype(np.float32), out)
+    with pytest.raises(ValueError, match="n_rows"):
+        sparse._csr.matmat(indptr, indices, a.data, 5, x, np.empty((5, 8)))
+    with pytest.raises(ValueError, match="n_cols"):
+        sparse._csr.matmat(indptr, indices, a.data, 3, x, out)
+    with pytest.raises(ValueError, match="inconsistent"):
+        sparse._csr.matmat(indptr, indices, a.data[:-1], 5, x, out)
+    with pytest.raises(ValueError, match="run from 0"):
+        sparse._csr.matmat(indptr + 1, indices, a.data, 5, x, out)
+    with pytest.raises(ValueError, match=r"writable|read-only"):
+        ro = np.empty((6, 8))
+        ro.flags.writeable = False
+        sparse._csr.matmat(indptr, indices, a.data, 5, x, ro)
+
+
+def test_malformed_index_arrays_are_refused_once():
+    if sparse._csr is None:
+        pytest.skip("extension not built: scipy checks its own arrays")
+    a = scipy.sparse.csr_array(np.eye(4))
+    a.indices[2] = 7  # past the last column
+    with pytest.raises(ValueError, match="malformed"):
+        CsrOperator(a)
+
+
+def test_the_extension_is_built_where_a_compiler_is():
+    """`pip install` builds it on x86-64 Linux with gcc (CI's machine): a silent fallback to
+    scipy would halve the engine's speed unnoticed."""
+    if platform.system() != "Linux" or platform.machine() != "x86_64" or not shutil.which("gcc"):
+        pytest.skip("no toolchain the build is known to work with")
+    assert kernel_isa() in ("avx512f", "avx2", "generic")
+
+
+@pytest.mark.parametrize("isa", ["avx2", "generic"])
+def test_every_instruction_set_path_gives_scipys_bits(isa):
+    """The narrower kernels (what a laptop without AVX-512 runs) on this CPU, in a process
+    that asked for them at import."""
+    if sparse._csr is None:
+        pytest.skip("extension not built")
+    code = textwrap.dedent(
+        f"""
+        import numpy as np
+        from tests.test_sparse import COLUMNS, bits, random_csr
+        from tmaze.models.sparse import CsrOperator, kernel_isa
+        assert kernel_isa() in ({isa!r}, "generic"), kernel_isa()
+        for dtype in (np.float64, np.float32):
+            for n in COLUMNS:
+                rng = np.random.default_rng(n)
+                a = random_csr(rng, 61, 53, dtype)
+                x = rng.standard_normal((53, n)).astype(dtype)
+                assert np.array_equal(bits(CsrOperator(a).matmul(x)), bits(a @ x)), (dtype, n)
+        print(kernel_isa())
+        """
+    )
+    env = {**os.environ, "TMAZE_CSR_ISA": isa}
+    done = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr

@@ -1,0 +1,93 @@
+"""The batched engine's sparse product: ``A @ X`` for a CSR ``A`` and a block of robot columns,
+summed in scipy's order.
+
+reservoirpy steps a reservoir with ``W @ x`` (scipy's ``csr_matvec``): each output is the sum
+of its row's products in stored order, from 0, without fused multiply-adds.  The batched
+engine's columns are robots, and scipy's ``csr_matvecs`` keeps that order for every column,
+so float64 states equal reservoirpy's bit for bit -- but it computes one column at a time.
+The compiled kernel :mod:`tmaze.models._csr` (``_csr.c``) adds the same products in the same
+order with the robots side by side in SIMD lanes (AVX-512 or AVX2, chosen at import), about
+twice scipy's speed on a 500-unit reservoir; :func:`kernel_isa` says which one runs.  Where
+the extension was not built (it is optional: ``pip install`` skips it without a C compiler),
+or for a block too narrow to gain from lanes, :class:`CsrOperator` falls back to scipy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse
+
+try:
+    from tmaze.models import _csr
+except ImportError:  # built without a C compiler: scipy's kernel, same sums
+    _csr = None
+
+#: Blocks narrower than this many robots go through scipy (a lane-parallel row of 1-3
+#: robots costs the kernel more than scipy's scalar loop).
+MIN_KERNEL_COLUMNS = 8
+
+_KERNEL_DTYPES = (np.dtype(np.float64), np.dtype(np.float32))
+
+
+def kernel_isa() -> str:
+    """The instruction set of the compiled kernel on this CPU (``"avx512f"``, ``"avx2"`` or
+    ``"generic"``), or ``"scipy"`` where the extension is not built."""
+    return "scipy" if _csr is None else str(_csr.isa())
+
+
+class CsrOperator:
+    """A CSR matrix prepared once for many products with (n_cols, n_vecs) blocks.
+
+    Parameters
+    ----------
+    matrix : scipy sparse matrix or array
+        Converted to CSR with its entries in their stored order (no sorting, no summing of
+        duplicates: that would change reservoirpy's sums).
+
+    Notes
+    -----
+    The index arrays are checked once here (every column index in range, ``indptr`` rising
+    from 0 to nnz) and kept as private read-only copies, so the compiled kernel can trust them
+    on every product.
+    """
+
+    def __init__(self, matrix: scipy.sparse.sparray | scipy.sparse.spmatrix) -> None:
+        csr = scipy.sparse.csr_array(matrix)
+        self.matrix = csr
+        self.shape: tuple[int, int] = (int(csr.shape[0]), int(csr.shape[1]))
+        self.dtype = csr.dtype
+        fits = max(self.shape[1], csr.nnz) < 2**31 and self.dtype in _KERNEL_DTYPES
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        if _csr is not None and fits and self.shape[0] > 0 and self.shape[1] > 0:
+            indptr = np.array(csr.indptr, dtype=np.int32)
+            indices = np.array(csr.indices, dtype=np.int32)
+            data = np.array(csr.data, dtype=self.dtype)
+            rising = indptr[0] == 0 and indptr[-1] == indices.size and np.all(np.diff(indptr) >= 0)
+            in_range = indices.size == 0 or (indices.min() >= 0 and indices.max() < self.shape[1])
+            if not (rising and in_range):
+                raise ValueError("CsrOperator: malformed CSR index arrays")
+            for a in (indptr, indices, data):
+                a.flags.writeable = False
+            self._arrays = (indptr, indices, data)
+
+    def matmul(self, x: np.ndarray) -> np.ndarray:
+        """``matrix @ x`` for ``x`` of shape (n_cols, n_vecs), each column summed exactly as
+        scipy sums ``matrix @ x[:, k]``.
+
+        Returns
+        -------
+        ndarray, shape (n_rows, n_vecs), a new C-ordered array of ``x``'s dtype
+        """
+        use_kernel = (
+            self._arrays is not None
+            and x.ndim == 2
+            and x.shape[0] == self.shape[1]
+            and x.shape[1] >= MIN_KERNEL_COLUMNS
+            and x.dtype == self.dtype
+            and x.flags.c_contiguous
+        )
+        if not use_kernel:
+            return self.matrix @ x
+        out = np.empty((self.shape[0], x.shape[1]), self.dtype)
+        _csr.matmat(*self._arrays[:2], self._arrays[2], self.shape[1], x, out)
+        return out
