@@ -517,3 +517,47 @@ def test_reversing_into_a_wall_steps_away_from_it(geometry_a, robot7) -> None:
     new, collided = move(geometry_a, robot7, poses, np.array([[0.0, -2.0]]))
     assert collided[0]
     assert new[0, 1] > y  # stepped back away from the bottom wall it backed into
+
+
+@pytest.mark.parametrize("env_name", ["A", "B"])
+def test_compiled_ray_caster_gives_the_numpy_casters_bits(env_name, env_a, env_b) -> None:
+    """The C loop (_rays.c) and the numpy one: the same distances and segments, bit for bit,
+    on rays from anywhere (inside walls, on segment ends, along walls, parallel to them)."""
+    from tmaze.sim import sensors
+
+    if sensors._rays is None:
+        pytest.skip("extension not built")
+    geometry = MazeGeometry.from_config(env_a if env_name == "A" else env_b)
+    rng = np.random.default_rng(7)
+    c = geometry.columns
+    ends = np.column_stack([c.ax[:, 0], c.ay[:, 0]])
+    origins = np.concatenate(
+        [rng.uniform(-60, 460, (250, 2)), ends, ends + np.column_stack([c.ex, c.ey])[:, :]]
+    )
+    angles = rng.uniform(-2 * np.pi, 2 * np.pi, (9, len(origins)))
+    angles[0] = 0.0  # along the horizontal walls
+    angles[1] = np.pi / 2  # along the vertical ones
+    angles[2] = np.arctan2(c.ey[0, 0], c.ex[0, 0])  # parallel to segment 0
+    for max_length in (0.0, 35.0, 1e4):
+        compiled = sensors._nearest_hits_compiled(geometry, origins, angles, max_length)
+        reference = sensors._nearest_hits_numpy(geometry, origins, angles, max_length)
+        np.testing.assert_array_equal(compiled[0].view(np.uint64), reference[0].view(np.uint64))
+        np.testing.assert_array_equal(compiled[1], reference[1])
+        assert compiled[1].dtype == reference[1].dtype
+
+
+def test_compiled_ray_caster_refuses_wrong_buffers(geometry_a) -> None:
+    from tmaze.sim import sensors
+
+    if sensors._rays is None:
+        pytest.skip("extension not built")
+    c = geometry_a.columns
+    o, d = np.zeros(4), np.zeros((3, 4))
+    args = [c.ax, c.ay, c.ex, c.ey, o, o, d, d, 10.0]
+    sensors._rays.nearest_hits(*args, np.empty((3, 4)), np.empty((3, 4), np.int64))
+    with pytest.raises(ValueError, match="segment"):
+        sensors._rays.nearest_hits(*args, np.empty((3, 4)), np.empty((3, 4)))
+    with pytest.raises(ValueError, match="wrong dtype or size"):
+        sensors._rays.nearest_hits(*args, np.empty((3, 5)), np.empty((3, 4), np.int64))
+    with pytest.raises(ValueError, match="dx of R"):
+        sensors._rays.nearest_hits(*args[:6], np.zeros(5), np.zeros(5), 10.0, o, o)

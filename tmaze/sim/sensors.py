@@ -24,6 +24,11 @@ import numpy as np
 from tmaze.config import RobotConfig
 from tmaze.sim.geometry import MazeGeometry, first_argmin
 
+try:
+    from tmaze.sim import _rays
+except ImportError:  # built without a C compiler: the numpy path, same results
+    _rays = None
+
 
 def sensor_angles(robot: RobotConfig) -> np.ndarray:
     """Centre angle of every sensor position relative to the heading [deg], shape (n,)."""
@@ -73,10 +78,43 @@ def _nearest_hits(
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`cast_rays` with the rays laid out ``(R, B)`` (robots last), same results.
 
-    The work runs on ``(S, R, B)`` arrays, so every ufunc loops over the long robots axis,
-    and whatever depends on the origin only is computed once per (segment, robot). The
+    The compiled loop (``_rays.c``, about 5x faster) and the numpy one below do the same
+    IEEE operations on the same operands; numpy's ``cos``/``sin`` give both their directions.
+    The numpy work runs on ``(S, R, B)`` arrays, so every ufunc loops over the long robots
+    axis, and whatever depends on the origin only is computed once per (segment, robot). The
     arithmetic is the textbook form of :func:`cast_rays`, operand for operand.
     """
+    if _rays is not None:
+        return _nearest_hits_compiled(geometry, origins, angles_rad, max_length)
+    return _nearest_hits_numpy(geometry, origins, angles_rad, max_length)
+
+
+def _nearest_hits_compiled(
+    geometry: MazeGeometry, origins: np.ndarray, angles_rad: np.ndarray, max_length: float
+) -> tuple[np.ndarray, np.ndarray]:
+    c = geometry.columns
+    angles = np.ascontiguousarray(angles_rad, dtype=np.float64)
+    distance = np.empty(angles.shape)
+    segment = np.empty(angles.shape, np.int64)
+    _rays.nearest_hits(
+        c.ax,
+        c.ay,
+        c.ex,
+        c.ey,
+        np.ascontiguousarray(origins[:, 0], dtype=np.float64),
+        np.ascontiguousarray(origins[:, 1], dtype=np.float64),
+        np.cos(angles),
+        np.sin(angles),
+        float(max_length),
+        distance,
+        segment,
+    )
+    return distance, segment
+
+
+def _nearest_hits_numpy(
+    geometry: MazeGeometry, origins: np.ndarray, angles_rad: np.ndarray, max_length: float
+) -> tuple[np.ndarray, np.ndarray]:
     c = geometry.columns
     n_seg = c.ax.shape[0]
     f0, f1, f2, f3, v0, v1 = _workspace((n_seg, *angles_rad.shape))
