@@ -14,8 +14,8 @@ they agree (but for I/O waits); under load the CPU seconds are the steadier figu
 normal run the middle phases are shared among the workers.
 
 ``--critical-path`` instead runs the stage as it is normally run (its worker processes) and
-measures CPU seconds per process: this process before, during (MLflow logging of finished
-pairs) and after the pool, and every worker's share of the (env, sensors) pairs. On a
+measures CPU seconds per process: this process before the pool starts, during it (opening
+the MLflow run, which the pairs' workers overlap, and logging finished pairs) and after it, and every worker's share of the (env, sensors) pairs. On a
 machine whose cores are free, the wall of the run is about ``serial + pool + tail`` with
 ``pool = max(slowest worker, (workers + during) / cores)``: a figure that does not depend
 on what else the machine is doing, unlike the wall measured under load.
@@ -150,13 +150,18 @@ def critical_path(overrides: list[str]) -> dict:
 
     global _RUN_PAIR
     _RUN_PAIR = stages.run_pair
-    run_unordered = stages.run_unordered
     marks: dict[str, float] = {}
 
-    def timed_pool(*args: Any) -> Any:
-        marks["serial_s"] = _cpu()
-        yield from run_unordered(*args)
-        marks["pool_done_s"] = _cpu()
+    class TimedPool(stages.TaskPool):
+        """The pool, with this process's CPU seconds when it starts and when it is drained."""
+
+        def __init__(self, *args: Any) -> None:
+            marks["serial_s"] = _cpu()
+            super().__init__(*args)
+
+        def results(self) -> Any:
+            yield from super().results()
+            marks["pool_done_s"] = _cpu()
 
     workers: dict[int, float] = {}
     write_tables = stages.write_tables
@@ -168,7 +173,7 @@ def critical_path(overrides: list[str]) -> dict:
                 workers[pid] = workers.get(pid, 0.0) + seconds
         return write_tables(cells, out)
 
-    stages.run_pair, stages.run_unordered, stages.write_tables = _timed_pair, timed_pool, untagged
+    stages.run_pair, stages.TaskPool, stages.write_tables = _timed_pair, TimedPool, untagged
     sys.argv = ["pipelines.paper", *overrides]
     pipelines.paper.main()
     from tmaze.parallel import available_workers

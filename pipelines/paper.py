@@ -9,16 +9,17 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from tmaze.app import progress_enabled, stage_main, task_overrides
+from tmaze.app import progress_enabled, stage_main
 from tmaze.protocol import cell_metrics
 from tmaze.stages import (
+    ProtocolRun,
     cell_configs,
     cell_folder,
     cell_name,
     cell_of,
     describe,
     paper_metrics,
-    run_protocol,
+    start_protocol,
     training_means,
 )
 from tmaze.tracking import StageRun
@@ -32,9 +33,13 @@ FIGURES = (
 
 
 @stage_main(
-    "paper", objective="success_mean", covers=cell_configs, results=["tables.json", "tables.md"]
+    "paper",
+    objective="success_mean",
+    covers=cell_configs,
+    results=["tables.json", "tables.md"],
+    prestart=start_protocol,  # the pairs run while the MLflow run opens
 )
-def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
+def main(cfg: DictConfig, run: StageRun, out: Path, started: ProtocolRun) -> float:
     models: dict[tuple, list] = {}
     nrmse = []
 
@@ -52,7 +57,7 @@ def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
             child.log_table([cell], "tables/success.json")
             child.log_artifacts(out / cell_folder(cell))
 
-    cells = run_protocol(cfg, task_overrides(), out, log_cell, progress_enabled(), run.cells)
+    cells = started.collect(log_cell, progress_enabled())
     for name in ("tables.json", "tables.md", *FIGURES):
         if (out / name).exists():
             run.log_artifacts(out / name)

@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+import time
+from pathlib import Path
 
 import pytest
 
 from tmaze.config import ConfigError
-from tmaze.parallel import WorkerError, available_workers, run_unordered
+from tmaze.parallel import TaskPool, WorkerError, available_workers, run_unordered
 
 
 def square_and_pid(x: int) -> tuple[int, int]:
     return x * x, os.getpid()
+
+
+def touch_after(path: str, seconds: float) -> str:
+    time.sleep(seconds)
+    Path(path).touch()
+    return path
 
 
 def fail_with(kind: str) -> None:
@@ -46,3 +55,34 @@ def test_available_workers_is_one_per_core_at_most_one_per_task() -> None:
     assert available_workers(3, 2) == 2
     assert available_workers(1, 8) == 1
     assert 1 <= available_workers(0, 8) <= 8
+
+
+def test_a_started_pool_runs_before_its_results_are_asked_for(tmp_path):
+    marks = [tmp_path / f"{i}.done" for i in range(3)]
+    pool = TaskPool(touch_after, [(str(m), 0.0) for m in marks], 2)
+    deadline = time.monotonic() + 60
+    while not all(m.exists() for m in marks) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert all(m.exists() for m in marks)  # nobody has taken a result yet
+    assert sorted(i for i, _ in pool.results()) == [0, 1, 2]
+
+
+def test_cancel_stops_the_workers_and_refuses_results(tmp_path):
+    marks = [tmp_path / f"{i}.done" for i in range(2)]
+    pool = TaskPool(touch_after, [(str(m), 30.0) for m in marks], 2)
+    workers = [p.pid for p in multiprocessing.active_children()]
+    assert len(workers) == 2
+    pool.cancel()
+    pool.cancel()  # idempotent
+    assert not any(m.exists() for m in marks)
+    assert all(not Path(f"/proc/{pid}").exists() for pid in workers)
+    with pytest.raises(RuntimeError, match="cancel"):
+        list(pool.results())
+
+
+def test_one_worker_runs_the_tasks_here_when_results_are_taken(tmp_path):
+    mark = tmp_path / "here.done"
+    pool = TaskPool(touch_after, [(str(mark), 0.0)], 1)
+    assert not mark.exists()
+    assert [i for i, _ in pool.results()] == [0]
+    assert mark.exists()

@@ -198,6 +198,43 @@ def test_a_paper_run_logs_its_cells_and_each_controller_with_its_own_cell(tmp_pa
     assert len({m.name for m in models}) == len(models) == 4
 
 
+def _processes_mentioning(text: str) -> list[str]:
+    """Command lines of this machine's processes that contain ``text``."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            cmdline = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if text in cmdline:
+            found.append(cmdline)
+    return found
+
+
+def test_a_paper_run_whose_store_fails_leaves_no_folder_and_no_workers(tmp_path):
+    """The pairs start before the MLflow run opens; when the store then turns out corrupt,
+    their workers are stopped and what they wrote goes with the run folder."""
+    (tmp_path / "mlruns").mkdir()
+    (tmp_path / "mlruns" / "mlflow.db").write_bytes(b"not a database" * 4096)
+    proc = stage("paper", tmp_path, *QUICK, name="broken")
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert "tracking error" in proc.stderr
+    assert not (tmp_path / "broken").exists()
+    assert _processes_mentioning(str(tmp_path / "broken")) == []
+
+
+def test_a_reused_paper_run_stops_its_early_workers_and_keeps_only_the_reused_results(tmp_path):
+    first = stage("paper", tmp_path, *QUICK, "protocol.envs=[A]", name="first")
+    assert first.returncode == 0, first.stderr[-3000:]
+    again = stage("paper", tmp_path, *QUICK, "protocol.envs=[A]", name="again")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "(reused" in again.stdout
+    out = tmp_path / "again"
+    assert (out / "tables.json").read_bytes() == (tmp_path / "first" / "tables.json").read_bytes()
+    assert not (out / ".pending").exists() and not (out / "cells").exists()
+    assert _processes_mentioning(str(out)) == []
+
+
 def test_a_three_reservoir_train_is_not_what_a_ten_reservoir_evaluate_tests(tmp_path):
     small = [a for a in QUICK if not a.startswith("protocol.reservoirs")]
     run_stage("train", tmp_path, *small, "protocol.reservoirs=3", name="train")

@@ -273,6 +273,9 @@ def _store_line(cfg: DictConfig) -> str:
 StageTask = Callable[[DictConfig, Any, Path], float]
 Precheck = Callable[[DictConfig, list[str]], None]
 Covers = Callable[[DictConfig, list[str]], list[DictConfig]]
+#: ``prestart(cfg, overrides, out, cells) -> work``: work started before the stage's run opens
+#: (``work.cancel()`` stops it), handed to the task as ``started=work``.
+Prestart = Callable[[DictConfig, list[str], Path, "list[DictConfig] | None"], Any]
 
 
 def check_stage(
@@ -348,6 +351,7 @@ def stage_main(
     produces: str | None = None,
     covers: Covers | None = None,
     results: Sequence[str] = (),
+    prestart: Prestart | None = None,
 ) -> Callable[[StageTask], Callable[[], Any]]:
     """Decorate a stage ``task(cfg, run, out) -> metric`` into a Hydra application.
 
@@ -371,6 +375,11 @@ def stage_main(
         ``covers(cfg, overrides) -> cell configs`` for a stage that covers several cells.
     results : sequence of str
         Output files that hold the stage's result (copied from a reused run; printed).
+    prestart : callable, optional
+        ``prestart(cfg, overrides, out, cells)`` starts the stage's work once the config and
+        its cells are checked, so that it runs while the MLflow run opens (seconds of
+        imports and store access); the task gets it as ``started=``. Its ``cancel()`` is
+        called when the run fails to open, when a finished run is reused, and on any error.
     """
 
     def decorate(task: StageTask) -> Callable[[], Any]:
@@ -385,6 +394,7 @@ def stage_main(
 
             hydra_cfg = HydraConfig.get()
             out = output_dir()
+            started = None
             with contextlib.ExitStack() as stack:
                 try:
                     check_stage(cfg, config_name, dict(hydra_cfg.runtime.choices), task_overrides())
@@ -400,6 +410,9 @@ def stage_main(
                                 raise
                             raise bad_input from err
                         check_cells(cells)
+                    if prestart is not None:
+                        started = prestart(cfg, task_overrides(), out, cells)
+                        stack.callback(started.cancel)
                     log.info("%s", _store_line(cfg))
                     run = stack.enter_context(
                         tracking.stage_run(
@@ -414,6 +427,8 @@ def stage_main(
                         )
                     )
                 except (ConfigError, ProductError, tracking.StoreError) as err:
+                    if started is not None:
+                        started.cancel()  # its outputs go before the folder does
                     _discard_output_dir()
                     kind = {ConfigError: "config", ProductError: "input"}.get(type(err), "tracking")
                     print(f"{kind} error: {err}", file=sys.stderr)
@@ -422,7 +437,14 @@ def stage_main(
                         raise  # a failed job: Hydra runs the rest of the sweep, then reports it
                     sys.exit(2)
                 with console():
-                    value = run.metrics()[objective] if run.reused else task(cfg, run, out)
+                    if run.reused:
+                        if started is not None:
+                            started.cancel()
+                        value = run.metrics()[objective]
+                    elif prestart is not None:
+                        value = task(cfg, run, out, started=started)
+                    else:
+                        value = task(cfg, run, out)
             print(report(config_name, out, run, stages.result_text(config_name, out)), flush=True)
             return value
 

@@ -54,10 +54,12 @@ def _call(job: tuple[int, Callable[..., Any], tuple]) -> tuple[int, Any, Excepti
         return index, None, exc, trace
 
 
-def run_unordered(
-    fn: Callable[..., R], tasks: Sequence[tuple], workers: int
-) -> Iterator[tuple[int, R]]:
-    """Yield ``(i, fn(*tasks[i]))`` for every task, as each finishes.
+class TaskPool:
+    """``fn`` over ``tasks`` in worker processes: started here, results taken later.
+
+    A caller can start the work, do something else (open an MLflow store, say) while the
+    workers run, then take the results, or :meth:`cancel` them. With one worker (or one
+    task) nothing starts here: :meth:`results` runs the tasks in this process, in order.
 
     Parameters
     ----------
@@ -68,27 +70,65 @@ def run_unordered(
         the workers best).
     workers : int
         Processes; 1 runs every task here, in order.
+    """
+
+    def __init__(self, fn: Callable[..., R], tasks: Sequence[tuple], workers: int) -> None:
+        self._fn, self._tasks = fn, list(tasks)
+        self._pool: Any = None
+        self._pending: Iterator | None = None
+        self._here = workers <= 1 or len(self._tasks) <= 1
+        if not self._here:
+            # fork: the workers start with this process's imports and configs, in milliseconds
+            method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+            self._pool = multiprocessing.get_context(method).Pool(workers, initializer=_init_worker)
+            self._pending = self._pool.imap_unordered(
+                _call, [(i, fn, a) for i, a in enumerate(self._tasks)]
+            )
+
+    def results(self) -> Iterator[tuple[int, R]]:
+        """Yield ``(i, fn(*tasks[i]))`` for every task, as each finishes.
+
+        Raises
+        ------
+        Exception
+            The first exception of any task, after the other workers are stopped.
+        """
+        if self._here:
+            for i, args in enumerate(self._tasks):
+                yield i, self._fn(*args)
+            return
+        if self._pool is None:
+            raise RuntimeError("TaskPool.results after cancel")
+        try:
+            for i, result, error, trace in self._pending:
+                if error is not None:
+                    raise error from WorkerError(f"in a worker process:\n{trace}")
+                yield i, result
+            self._pool.close()
+        finally:
+            self.cancel()
+
+    def cancel(self) -> None:
+        """Stop the workers (whatever they are doing) and wait for them; idempotent."""
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+
+def run_unordered(
+    fn: Callable[..., R], tasks: Sequence[tuple], workers: int
+) -> Iterator[tuple[int, R]]:
+    """Yield ``(i, fn(*tasks[i]))`` for every task, as each finishes (a :class:`TaskPool`
+    started and drained at once).
 
     Raises
     ------
     Exception
         The first exception of any task, after the other workers are stopped.
     """
-    if workers <= 1 or len(tasks) <= 1:
-        for i, args in enumerate(tasks):
-            yield i, fn(*args)
-        return
-    # fork: the workers start with this process's imports and configs, in milliseconds
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    pool = multiprocessing.get_context(method).Pool(workers, initializer=_init_worker)
+    pool = TaskPool(fn, tasks, workers)
     try:
-        for i, result, error, trace in pool.imap_unordered(
-            _call, [(i, fn, a) for i, a in enumerate(tasks)]
-        ):
-            if error is not None:
-                raise error from WorkerError(f"in a worker process:\n{trace}")
-            yield i, result
-        pool.close()
+        yield from pool.results()
     finally:
-        pool.terminate()
-        pool.join()
+        pool.cancel()

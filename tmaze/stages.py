@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
 from tmaze.models.store import load_controllers, save_controllers
-from tmaze.parallel import available_workers, run_unordered
+from tmaze.parallel import TaskPool, available_workers
 from tmaze.products import ProductError, read_manifest, write_manifest
 from tmaze.protocol import (
     TrainedController,
@@ -544,6 +545,111 @@ def run_pair(
     return PairOutcome(trained, cells)
 
 
+PENDING = ".pending"
+"""Where the pairs' workers write (one folder per pair) until their outputs are adopted."""
+
+
+class ProtocolRun:
+    """The ``paper`` stage's pairs, started in worker processes: :meth:`collect` takes their
+    results (and writes the tables), :meth:`cancel` stops them and removes what they wrote.
+
+    Starting is cheap and early: the stage starts its pairs before it opens its MLflow run
+    (importing MLflow and opening the store take seconds), and cancels them if the store
+    fails or holds a finished run to reuse. Each pair writes into its own folder under
+    ``out / PENDING``; a finished pair's outputs move into ``out`` before anyone sees them,
+    so a cancelled run leaves nothing behind.
+
+    Parameters
+    ----------
+    cfg, overrides, out, configs
+        As in :func:`run_protocol`.
+    """
+
+    def __init__(
+        self,
+        cfg: DictConfig,
+        overrides: list[str],
+        out: Path,
+        configs: list[DictConfig] | None = None,
+    ) -> None:
+        self.out = out
+        self.plans = protocol_plan(cfg, overrides)
+        shown = figure_cells([c for p in self.plans for c in p.cells()])
+        # the 7-sensor pairs cast more rays and draw the figures: start them first
+        self.order = sorted(range(len(self.plans)), key=lambda i: -self.plans[i].sensors)
+        given: dict[tuple[str, int], list[DictConfig]] = {}
+        for c in configs or []:
+            given.setdefault((str(c.env.name), int(c.robot.n_sensors)), []).append(c)
+        out.mkdir(parents=True, exist_ok=True)
+        self.pending = out / PENDING
+        tasks = []
+        for t, i in enumerate(self.order):
+            plan = self.plans[i]
+            pair_cfgs = given.get((plan.env, plan.sensors), plan)
+            figures = {c[2]: shown[c] for c in plan.cells() if c in shown}
+            tasks.append((pair_cfgs, self.pending / str(t), figures))
+        workers = available_workers(int(cfg.protocol.workers), len(tasks))
+        self._pool = TaskPool(run_pair, tasks, workers)
+
+    def collect(
+        self,
+        on_cell: Callable[[dict, list[TrainedController], bool], None] | None = None,
+        progress: bool = True,
+    ) -> list[dict]:
+        """Every pair's cells, as :func:`run_protocol` returns them (``on_cell`` as there)."""
+        done: dict[int, PairOutcome] = {}
+        reported = 0  # on_cell sees the pairs in the order they start: the first ones finish
+        # first, so their logging overlaps the others' work
+        total = sum(len(p.noises) for p in self.plans)
+        try:
+            with tqdm(total=total, desc="cells", disable=not progress) as bar:
+                for t, outcome in self._pool.results():
+                    _adopt(self.pending / str(t), self.out)
+                    done[t] = outcome
+                    bar.update(len(outcome.cells))
+                    while reported in done:
+                        finished = done[reported]
+                        for j, cell in enumerate(finished.cells):
+                            if on_cell is not None:
+                                on_cell(cell, finished.trained, j == 0)
+                        finished.trained = []  # logged: the parent need not keep the models
+                        reported += 1
+        finally:
+            self.cancel()
+        order = self.order
+        cells = [
+            cell for t in sorted(range(len(order)), key=order.__getitem__) for cell in done[t].cells
+        ]
+        write_tables(cells, self.out)
+        return cells
+
+    def cancel(self) -> None:
+        """Stop the workers and remove what they have not handed over; idempotent."""
+        self._pool.cancel()
+        shutil.rmtree(self.pending, ignore_errors=True)
+
+
+def _adopt(source: Path, out: Path) -> None:
+    """Move a finished pair's outputs from its folder ``source`` into ``out`` (folders that
+    several pairs fill, like ``cells/``, entry by entry)."""
+    if not source.exists():
+        return
+    for entry in sorted(source.iterdir()):
+        target = out / entry.name
+        if entry.is_dir() and target.is_dir():
+            _adopt(entry, target)
+        else:
+            entry.replace(target)
+    source.rmdir()
+
+
+def start_protocol(
+    cfg: DictConfig, overrides: list[str], out: Path, configs: list[DictConfig] | None = None
+) -> ProtocolRun:
+    """Start the ``paper`` stage's pairs (:class:`ProtocolRun`); a stage's ``prestart``."""
+    return ProtocolRun(cfg, overrides, out, configs)
+
+
 def run_protocol(
     cfg: DictConfig,
     overrides: list[str],
@@ -556,7 +662,8 @@ def run_protocol(
 
     The (env, sensors) pairs run in ``protocol.workers`` processes (0: one per core); each
     composes its cells, trains its controllers once and tests them at every noise level.
-    Results do not depend on the number of workers.
+    Results do not depend on the number of workers. (:class:`ProtocolRun` started and
+    collected at once.)
 
     Parameters
     ----------
@@ -578,42 +685,7 @@ def run_protocol(
         :func:`tmaze.protocol.cell_summary` of every cell, in the order of
         :func:`cell_configs`.
     """
-    plans = protocol_plan(cfg, overrides)
-    shown = figure_cells([c for p in plans for c in p.cells()])
-    out.mkdir(parents=True, exist_ok=True)
-    # the 7-sensor pairs cast more rays and draw the figures: start them first
-    order = sorted(range(len(plans)), key=lambda i: -plans[i].sensors)
-    given: dict[tuple[str, int], list[DictConfig]] = {}
-    for c in configs or []:
-        given.setdefault((str(c.env.name), int(c.robot.n_sensors)), []).append(c)
-    tasks = [
-        (
-            given.get((plans[i].env, plans[i].sensors), plans[i]),
-            out,
-            {c[2]: shown[c] for c in plans[i].cells() if c in shown},
-        )
-        for i in order
-    ]
-    workers = available_workers(int(cfg.protocol.workers), len(tasks))
-    done: dict[int, PairOutcome] = {}
-    reported = 0  # on_cell sees the pairs in the order they start: the first ones finish
-    # first, so their logging overlaps the others' work
-    with tqdm(total=sum(len(p.noises) for p in plans), desc="cells", disable=not progress) as bar:
-        for t, outcome in run_unordered(run_pair, tasks, workers):
-            done[t] = outcome
-            bar.update(len(outcome.cells))
-            while reported in done:
-                finished = done[reported]
-                for j, cell in enumerate(finished.cells):
-                    if on_cell is not None:
-                        on_cell(cell, finished.trained, j == 0)
-                finished.trained = []  # logged: the parent need not keep the models
-                reported += 1
-    cells = [
-        cell for t in sorted(range(len(order)), key=order.__getitem__) for cell in done[t].cells
-    ]
-    write_tables(cells, out)
-    return cells
+    return ProtocolRun(cfg, overrides, out, configs).collect(on_cell, progress)
 
 
 def demos_summary(cfg: DictConfig, trained: list[TrainedController]) -> dict[str, float]:
