@@ -13,14 +13,17 @@ RAY_STAMP := $(RAY_VENV)/.installed
 
 .PHONY: paper best test test-slow test-ray wheel-check lint benchmark clean
 
-$(STAMP): pyproject.toml
+# the C kernels are built by the install (pip install -e . compiles them in place)
+KERNELS := tmaze/models/_csr.c tmaze/sim/_rays.c
+
+$(STAMP): pyproject.toml $(KERNELS)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[test]"
 	touch $(STAMP)
 
 # Ray's launcher pins cloudpickle<3 and ray itself is ~250 MB: a venv of its own
-$(RAY_STAMP): pyproject.toml
+$(RAY_STAMP): pyproject.toml $(KERNELS)
 	$(PYTHON) -m venv $(RAY_VENV)
 	$(RAY_VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(RAY_VENV)/bin/python -m pip install --quiet -e ".[test,ray]"
@@ -54,4 +57,4 @@ benchmark: $(STAMP)
 	$(PY) -m benchmarks.closed_loop $(ARGS)
 
 clean:
-	rm -rf $(VENV) $(RAY_VENV) outputs multirun dist build
+	rm -rf $(VENV) $(RAY_VENV) outputs multirun dist build tmaze/models/*.so tmaze/sim/*.so
