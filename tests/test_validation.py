@@ -367,10 +367,10 @@ def test_an_episode_of_many_sensors_plots_as_images(tmp_path: Path) -> None:
     import numpy as np
 
     from tests.conftest import load_env
-    from tmaze.report import MAX_SENSOR_PANELS, plot_episode
+    from tmaze.report import MAX_SENSOR_TRACES, plot_episode
     from tmaze.sim.geometry import MazeGeometry
 
-    n, steps = 50 * MAX_SENSOR_PANELS, 30
+    n, steps = 50 * MAX_SENSOR_TRACES, 30
     rng = np.random.default_rng(0)
     path = plot_episode(
         MazeGeometry.from_config(load_env("A")),

@@ -106,9 +106,9 @@ def plot_trajectories(
     return path
 
 
-#: Sensor positions up to which the episode figure draws one panel per reading; beyond,
-#: each column of readings is one image (thousands of axes take minutes to lay out).
-MAX_SENSOR_PANELS = 16
+#: Sensor positions up to which the episode figure draws one trace per reading; beyond,
+#: each column of readings is one image (thousands of traces are unreadable and slow).
+MAX_SENSOR_TRACES = 16
 
 
 def plot_episode(
@@ -142,9 +142,7 @@ def plot_episode(
         and drawn as vertical lines on the traces (the paper's Fig. 5).
     """
     fig = _figure(15, 6.5, left=0.05, right=0.99, bottom=0.08, top=0.95, wspace=0.3, hspace=0.15)
-    panels = n_sensors if n_sensors <= MAX_SENSOR_PANELS else 1
-    rows = 2 * panels  # even, so the two actuator panels split the height
-    grid = fig.add_gridspec(rows, 4, width_ratios=[1.4, 0.8, 0.8, 1])
+    grid = fig.add_gridspec(2, 4, width_ratios=[1.4, 0.8, 0.8, 1])
     ax = fig.add_subplot(grid[:, 0])
     draw_maze(ax, geometry, sign_side)
     drive = trajectory[warmup:]
@@ -161,53 +159,33 @@ def plot_episode(
     ax.legend(loc="lower right", fontsize=8)
     ax.set_title(title)
     steps = np.arange(inputs.shape[0] - warmup)
-    if panels == 1:  # many sensors: each column of readings is one image, sensor x step
-        for col, name in enumerate(("distance", "colour (hue)")):
-            a = fig.add_subplot(grid[:, 1 + col])
-            block = inputs[warmup:, col * n_sensors : (col + 1) * n_sensors].T
+    columns = (("distance", "d", "tab:blue", "Blues"), ("colour (hue)", "c", "tab:red", "Reds"))
+    for col, (name, short, colour, cmap) in enumerate(columns):
+        a = fig.add_subplot(grid[:, 1 + col])
+        block = inputs[warmup:, col * n_sensors : (col + 1) * n_sensors]
+        if n_sensors <= MAX_SENSOR_TRACES:
+            _stacked_traces(a, block, short, colour)
+        else:  # many sensors: the column of readings is one image, sensor x step
             a.imshow(
-                block,
+                block.T,
                 aspect="auto",
                 origin="lower",
                 vmin=0.0,
                 vmax=1.0,
-                cmap="Blues" if col == 0 else "Reds",
+                cmap=cmap,
                 extent=(0, len(steps), 0, n_sensors),
             )
-            a.set_title(name, fontsize=8)
-            a.set_xlabel("step")
             a.set_ylabel("sensor", fontsize=7)
-            for step in (marks or {}).values():
-                a.axvline(step, color="k", lw=0.5)
-    # one panel per reading, distances in the left column and colours in the right, each
-    # panel two grid rows high and scaled to its own trace so small changes stay visible
-    for i in range(2 * n_sensors if panels > 1 else 0):
-        col, k = divmod(i, n_sensors)
-        a = fig.add_subplot(grid[2 * k : 2 * k + 2, 1 + col])
-        trace = inputs[warmup:, i]
-        a.plot(steps, trace, lw=1, color="tab:blue" if col == 0 else "tab:red")
-        lo, hi = float(np.min(trace)), float(np.max(trace))
-        pad = max(0.05, 0.15 * (hi - lo))
-        a.set_ylim(max(-0.02, lo - pad), min(1.02, hi + pad))
-        # ticks at the trace's own range, given outright: automatic tick placement and
-        # formatting of 14 small panels is most of this figure's drawing time
-        ticks = sorted({round(lo, 2), round(hi, 2)})
-        a.set_yticks(ticks, labels=[f"{v:.2f}" for v in ticks])
-        a.tick_params(labelsize=6)
-        a.set_ylabel(f"{'d' if col == 0 else 'c'}{k}", rotation=0, fontsize=7, labelpad=8)
-        if k == 0:
-            a.set_title("distance" if col == 0 else "colour (hue)", fontsize=8)
-        if k < n_sensors - 1:
-            a.set_xticks([])
-        else:
-            every = range(0, len(steps), 10)
-            a.set_xticks(list(every), labels=[str(v) for v in every])
-            a.set_xlabel("step")
-        for step in (marks or {}).values():
-            a.axvline(step, color="tab:red", lw=0.5)
-    half = rows // 2
+        a.set_title(name, fontsize=8)
+        every = range(0, len(steps), 10)
+        a.set_xticks(list(every), labels=[str(v) for v in every])
+        a.set_xlabel("step")
+        if marks:
+            a.vlines(
+                list(marks.values()), 0, 1, transform=a.get_xaxis_transform(), colors="k", lw=0.5
+            )
     for j, (quantity, unit) in enumerate((("turn", "deg"), ("speed", "d.u."))):
-        a = fig.add_subplot(grid[j * half : (j + 1) * half, 3])
+        a = fig.add_subplot(grid[j, 3])
         a.plot(steps, commands[warmup:, j], lw=1.2, color="k", label=label)
         if reference_commands is not None:
             ref = reference_commands[warmup:, j]
@@ -217,6 +195,41 @@ def plot_episode(
     a.set_xlabel("step")
     fig.savefig(path, dpi=110)
     return path
+
+
+def _stacked_traces(ax, traces: np.ndarray, prefix: str, colour: str) -> None:
+    """Draw each column of ``traces`` (shape (T, n), readings in [0, 1]) in a band of its own
+    in ``ax``, the first on top, each on its own scale so that small changes stay visible:
+    its range plus a margin (at least 0.05) fills the middle 80 % of the band, and the
+    range's ends are written left of the band beside its label (``prefix`` and the index).
+
+    One axes with a band per reading rather than an axes per reading: the axes' ticks, spines
+    and labels were most of the episode figure's drawing time.
+    """
+    from matplotlib.collections import LineCollection
+
+    n = traces.shape[1]
+    lo, hi = np.min(traces, axis=0), np.max(traces, axis=0)
+    pad = np.maximum(0.05, 0.15 * (hi - lo))
+    bottom, top = np.maximum(-0.02, lo - pad), np.minimum(1.02, hi + pad)
+    band = n - 1 - np.arange(n)  # the band of each reading, 0 at the bottom
+
+    def height(value: np.ndarray, i: slice | int = slice(None)) -> np.ndarray:
+        return band[i] + 0.1 + 0.8 * (value - bottom[i]) / (top[i] - bottom[i])
+
+    steps = np.broadcast_to(np.arange(traces.shape[0]), (n, traces.shape[0]))
+    ax.add_collection(
+        LineCollection(np.stack([steps, height(traces).T], axis=-1), colors=colour, lw=1)
+    )
+    ax.hlines(np.arange(1, n), 0, 1, transform=ax.get_yaxis_transform(), colors="0.6", lw=0.5)
+    ax.set_xlim(-0.5, traces.shape[0] - 0.5)
+    ax.set_ylim(0, n)
+    ax.set_yticks([])
+    text = {"transform": ax.get_yaxis_transform(), "ha": "right", "va": "center"}
+    for i in range(n):
+        ax.text(-0.13, band[i] + 0.5, f"{prefix}{i}", fontsize=7, **text)
+        for value in sorted({round(float(lo[i]), 2), round(float(hi[i]), 2)}):
+            ax.text(-0.01, height(value, i), f"{value:.2f}", fontsize=6, **text)
 
 
 def plot_final_positions(
