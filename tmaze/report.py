@@ -27,6 +27,13 @@ def _figure(width: float, height: float, **margins: float):
     return fig
 
 
+def _save(fig, path: Path) -> Path:
+    """Write ``fig`` as a 110-dpi PNG, deflated at level 1: ~10 % of a one-axes figure's time
+    less than matplotlib's default (6), for files 5-20 % larger."""
+    fig.savefig(path, dpi=110, pil_kwargs={"compress_level": 1})
+    return path
+
+
 SIDE_COLOURS = ("tab:orange", "tab:green")  # left goal, right goal
 SIDE_MARKERS = ("*", "o")  # the paper's Figs. 6-7: asterisk left goal, circle right goal
 
@@ -57,6 +64,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
 def draw_maze(ax, geometry: MazeGeometry, sign_side: int | None = None) -> None:
     """Draw the maze walls (blue) and, if ``sign_side`` is given, that side's sign (red)."""
     from matplotlib.collections import LineCollection
+    from matplotlib.ticker import MultipleLocator
 
     sign = np.zeros(geometry.n_segments, bool)
     if sign_side is not None:
@@ -74,6 +82,10 @@ def draw_maze(ax, geometry: MazeGeometry, sign_side: int | None = None) -> None:
     ax.axvline(e.corridor_left_x, color="grey", lw=0.5, ls=":")
     ax.axvline(e.corridor_right_x, color="grey", lw=0.5, ls=":")
     ax.set_aspect("equal")
+    # a tick every 100 d.u. rather than matplotlib's every 50 on short axes: ticks are most
+    # of a maze figure's drawing time
+    ax.xaxis.set_major_locator(MultipleLocator(100))
+    ax.yaxis.set_major_locator(MultipleLocator(100))
     ax.set_xlabel("x [d.u.]")
     ax.set_ylabel("y [d.u.]")
 
@@ -102,8 +114,7 @@ def plot_trajectories(
         ax.plot([], [], color=SIDE_COLOURS[side], label=label)
     ax.legend(loc="lower right")
     ax.set_title(title)
-    fig.savefig(path, dpi=110)
-    return path
+    return _save(fig, path)
 
 
 #: Sensor positions up to which the episode figure draws one trace per reading; beyond,
@@ -193,8 +204,7 @@ def plot_episode(
         a.set_ylabel(f"{quantity} [{unit}]")
         a.legend(fontsize=7)
     a.set_xlabel("step")
-    fig.savefig(path, dpi=110)
-    return path
+    return _save(fig, path)
 
 
 def _stacked_traces(ax, traces: np.ndarray, prefix: str, colour: str) -> None:
@@ -259,8 +269,7 @@ def plot_final_positions(
         )
     ax.legend(loc="lower right")
     ax.set_title(title)
-    fig.savefig(path, dpi=110)
-    return path
+    return _save(fig, path)
 
 
 def table_markdown(cells: Sequence[dict], noise: float, number: str) -> str:
