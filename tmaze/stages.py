@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -254,14 +255,21 @@ def write_cell_outputs(
     tag = cell_name(cell)
     if episode_figure:
         plot_episode_of(geometry, robot, results, 0, out / "episode.png", f"{tag}: episode 0")
-    plot_final_positions(
+    plot_cell_final_positions(cell, results, geometry, out / "final_positions.png")
+    return out
+
+
+def plot_cell_final_positions(
+    cell: dict, results: EpisodeResults, geometry: MazeGeometry, path: Path
+) -> Path:
+    """The final positions of every run of ``cell`` (the paper's Figs. 6-7) at ``path``."""
+    return plot_final_positions(
         geometry,
         results.trajectory[:, -1, :2],
         results.sign_side,
-        out / "final_positions.png",
-        f"{tag}: final positions of {len(results.outcome)} runs",
+        path,
+        f"{cell_name(cell)}: final positions of {len(results.outcome)} runs",
     )
-    return out
 
 
 def write_tables(cells: list[dict], out: Path) -> list[Path]:
@@ -480,13 +488,21 @@ def figure_cells(cells: list[tuple[str, int, float]]) -> dict[tuple[str, int, fl
 
 
 def write_paper_figures(
-    cell: dict, results: EpisodeResults, demos: Demonstrations, cfg: DictConfig, out: Path, env: str
+    cell: dict,
+    results: EpisodeResults,
+    demos: Demonstrations,
+    cfg: DictConfig,
+    out: Path,
+    env: str,
+    final_positions: Path | None = None,
 ) -> list[Path]:
     """The paper's figures of ``env`` (:data:`FIGURES`) from the cell that shows them
     (:func:`figure_cells`): a successful left run in the Fig. 4 layout (with the time gap
     marked in env B) and the final positions of every run.
 
     ``demos`` are the first controller's demonstrations (the dashed reference of Fig. 4).
+    ``final_positions`` is the cell's own final-positions figure (:func:`write_cell_outputs`),
+    if it is drawn already: it is the same figure, copied rather than drawn again.
     """
     name = cell_name(cell)
     written = []
@@ -500,15 +516,10 @@ def write_paper_figures(
     written.append(
         plot_episode_of(geometry, robot, results, j, out / episode_png, title, demos, env == "B")
     )
-    written.append(
-        plot_final_positions(
-            geometry,
-            results.trajectory[:, -1, :2],
-            results.sign_side,
-            out / final_png,
-            f"{name}: final positions of {len(results.outcome)} runs (* left goal, o right goal)",
-        )
-    )
+    if final_positions is not None:
+        written.append(Path(shutil.copyfile(final_positions, out / final_png)))
+    else:
+        written.append(plot_cell_final_positions(cell, results, geometry, out / final_png))
     return written
 
 
@@ -537,9 +548,19 @@ def run_pair(
         noise = float(cell_cfg.evaluator.sensor_noise)
         cell = cell_summary(str(cell_cfg.env.name), int(cell_cfg.robot.n_sensors), noise, res)
         cell["demos"] = demos_summary(cell_cfg, trained)
-        write_cell_outputs(cell, res, cell_cfg, out / cell_folder(cell), episode_figure=False)
+        cell_out = write_cell_outputs(
+            cell, res, cell_cfg, out / cell_folder(cell), episode_figure=False
+        )
         if noise in figures:
-            write_paper_figures(cell, res, trained[0].demos, cell_cfg, out, figures[noise])
+            write_paper_figures(
+                cell,
+                res,
+                trained[0].demos,
+                cell_cfg,
+                out,
+                figures[noise],
+                final_positions=cell_out / "final_positions.png",
+            )
         cells.append(cell)
     return PairOutcome(trained, cells)
 
