@@ -532,7 +532,12 @@ def test_compiled_ray_caster_gives_the_numpy_casters_bits(env_name, env_a, env_b
     c = geometry.columns
     ends = np.column_stack([c.ax[:, 0], c.ay[:, 0]])
     origins = np.concatenate(
-        [rng.uniform(-60, 460, (250, 2)), ends, ends + np.column_stack([c.ex, c.ey])[:, :]]
+        [
+            rng.uniform(-60, 460, (250, 2)),
+            ends,
+            ends + np.column_stack([c.ex, c.ey]),
+            [[np.nan, 50.0], [350.0, np.inf], [-np.inf, np.nan]],  # a broken pose hits nothing
+        ]
     )
     angles = rng.uniform(-2 * np.pi, 2 * np.pi, (9, len(origins)))
     angles[0] = 0.0  # along the horizontal walls

@@ -107,12 +107,15 @@ def test_malformed_index_arrays_are_refused_once():
         CsrOperator(a)
 
 
-def test_the_extension_is_built_where_a_compiler_is():
-    """`pip install` builds it on x86-64 Linux with gcc (CI's machine): a silent fallback to
-    scipy would halve the engine's speed unnoticed."""
+def test_the_extensions_are_built_where_a_compiler_is():
+    """`pip install` builds both kernels on x86-64 Linux with gcc (CI's machine): a silent
+    fallback to scipy and numpy would halve the engine's speed unnoticed."""
+    from tmaze.sim import sensors
+
     if platform.system() != "Linux" or platform.machine() != "x86_64" or not shutil.which("gcc"):
         pytest.skip("no toolchain the build is known to work with")
     assert kernel_isa() in ("avx512f", "avx2", "generic")
+    assert sensors._rays is not None
 
 
 @pytest.mark.parametrize("isa", ["avx2", "generic"])
