@@ -72,30 +72,64 @@ def test_blocks_the_kernel_cannot_take_go_through_scipy():
         np.testing.assert_array_equal(op.matmul(x), a @ x)
 
 
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("n_vecs", [3, 30, 65])
+def test_a_reservoirs_sum_of_products_adds_as_numpy_does(dtype, n_vecs):
+    """W @ x + Win @ u + bias: numpy's ``y = W @ x; y += Win @ u; y += bias``, bit for bit,
+    in the kernel's single pass (and through scipy for blocks it does not take)."""
+    rng = np.random.default_rng(n_vecs)
+    w, win = random_csr(rng, 70, 70, dtype), random_csr(rng, 70, 9, dtype)
+    x = rng.standard_normal((70, n_vecs)).astype(dtype)
+    u = rng.standard_normal((9, n_vecs)).astype(dtype)
+    bias = rng.standard_normal((70, 1)).astype(dtype)
+    expected = w @ x
+    expected += win @ u
+    expected += bias
+    got = sparse.sum_of_products([(CsrOperator(w), x), (CsrOperator(win), u)], bias)
+    np.testing.assert_array_equal(bits(got), bits(expected))
+    no_bias = sparse.sum_of_products([(CsrOperator(w), x), (CsrOperator(win), u)])
+    np.testing.assert_array_equal(bits(no_bias), bits(w @ x + win @ u))
+
+
+def _term(a: scipy.sparse.csr_array, x: np.ndarray) -> tuple:
+    return (a.indptr.astype(np.int32), a.indices.astype(np.int32), a.data, a.shape[1], x)
+
+
 @pytest.mark.skipif(sparse._csr is None, reason="extension not built")
 def test_extension_refuses_inconsistent_buffers():
     rng = np.random.default_rng(3)
     a = random_csr(rng, 6, 5, np.float64)
-    indptr, indices = a.indptr.astype(np.int32), a.indices.astype(np.int32)
     x, out = np.ones((5, 8)), np.empty((6, 8))
-    sparse._csr.matmat(indptr, indices, a.data, 5, x, out)
+    product = sparse._csr.product
+    product(out, None, [_term(a, x)])
     np.testing.assert_array_equal(out, a @ x)
+    good = _term(a, x)
     with pytest.raises(TypeError, match="int32"):
-        sparse._csr.matmat(a.indptr.astype(np.int64), indices, a.data, 5, x, out)
+        product(out, None, [(a.indptr.astype(np.int64), *good[1:])])
     with pytest.raises(TypeError, match="float64 or all float32"):
-        sparse._csr.matmat(indptr, indices, a.data, 5, x.astype(np.float32), out)
+        product(out, None, [(*good[:4], x.astype(np.float32))])
     with pytest.raises(ValueError, match="n_rows"):
-        sparse._csr.matmat(indptr, indices, a.data, 5, x, np.empty((5, 8)))
+        product(np.empty((5, 8)), None, [good])
     with pytest.raises(ValueError, match="n_cols"):
-        sparse._csr.matmat(indptr, indices, a.data, 3, x, out)
+        product(out, None, [(*good[:3], 3, x)])
     with pytest.raises(ValueError, match="inconsistent"):
-        sparse._csr.matmat(indptr, indices, a.data[:-1], 5, x, out)
+        product(out, None, [(good[0], good[1], a.data[:-1], 5, x)])
     with pytest.raises(ValueError, match="run from 0"):
-        sparse._csr.matmat(indptr + 1, indices, a.data, 5, x, out)
+        product(out, None, [(good[0] + 1, *good[1:])])
+    with pytest.raises(ValueError, match="one value per row"):
+        product(out, np.ones(5), [good])
+    with pytest.raises(TypeError, match="bias"):
+        product(out, np.ones(6, np.float32), [good])
+    with pytest.raises(ValueError, match="1 to 4"):
+        product(out, None, [good] * 5)
+    with pytest.raises(ValueError, match="n_cols"):  # terms of different robot counts
+        product(out, None, [good, _term(a, np.ones((5, 9)))])
+    with pytest.raises(TypeError, match="tuple"):
+        product(out, None, [list(good)])
+    ro = np.empty((6, 8))
+    ro.flags.writeable = False
     with pytest.raises(ValueError, match=r"writable|read-only"):
-        ro = np.empty((6, 8))
-        ro.flags.writeable = False
-        sparse._csr.matmat(indptr, indices, a.data, 5, x, ro)
+        product(ro, None, [good])
 
 
 def test_malformed_index_arrays_are_refused_once():
@@ -128,7 +162,7 @@ def test_every_instruction_set_path_gives_scipys_bits(isa):
         f"""
         import numpy as np
         from tests.test_sparse import COLUMNS, bits, random_csr
-        from tmaze.models.sparse import CsrOperator, kernel_isa
+        from tmaze.models.sparse import CsrOperator, kernel_isa, sum_of_products
         assert kernel_isa() in ({isa!r}, "generic"), kernel_isa()
         for dtype in (np.float64, np.float32):
             for n in COLUMNS:
@@ -136,6 +170,14 @@ def test_every_instruction_set_path_gives_scipys_bits(isa):
                 a = random_csr(rng, 61, 53, dtype)
                 x = rng.standard_normal((53, n)).astype(dtype)
                 assert np.array_equal(bits(CsrOperator(a).matmul(x)), bits(a @ x)), (dtype, n)
+                b = random_csr(rng, 61, 7, dtype)
+                u = rng.standard_normal((7, n)).astype(dtype)
+                bias = rng.standard_normal(61).astype(dtype)
+                expected = a @ x
+                expected += b @ u
+                expected += bias[:, None]
+                got = sum_of_products([(CsrOperator(a), x), (CsrOperator(b), u)], bias)
+                assert np.array_equal(bits(got), bits(expected)), (dtype, n, "sum")
         print(kernel_isa())
         """
     )

@@ -1,15 +1,18 @@
-/* The batched engine's sparse product, Y = A @ X for a CSR matrix A and a C-ordered
+/* The batched engine's sparse products, Y = A @ X for a CSR matrix A and a C-ordered
  * (n_cols, n_vecs) block X, summed exactly as scipy's csr_matvecs (and so reservoirpy's
  * W @ x) sums it: every output starts at 0 and adds its row's products a_jj * x_j in stored
  * order, each product and each sum rounded on its own (never fused into an FMA: build with
  * -ffp-contract=off). Only the robots (columns of X) are computed side by side, in SIMD
  * lanes, which changes no sum; that is the whole speed-up (about 2x on a 500-unit reservoir).
  *
- * matmat(indptr, indices, data, n_cols, x, out) -> None
- *     indptr, indices: int32 buffers; data, x, out: float64 or float32 buffers, all
- *     C-contiguous; x holds n_cols * n_vecs values and out (len(indptr) - 1) * n_vecs.
- *     Buffer sizes are checked here; that every index lies in [0, n_cols) and indptr rises
- *     from 0 to len(indices) is the caller's to check once (tmaze.models.sparse).
+ * product(out, bias, terms) -> None
+ *     out = (A_0 @ x_0 + A_1 @ x_1 + ...) + bias[:, None], in that order: what numpy computes
+ *     for `out = A_0 @ x_0; out += A_1 @ x_1; out += bias` (a reservoir's W @ x + Win @ u +
+ *     bias). terms: 1 to 4 tuples (indptr, indices, data, n_cols, x); indptr, indices int32,
+ *     data, x, out (and bias, or None) all float64 or all float32, C-contiguous; every x
+ *     holds n_cols * n_vecs values, out n_rows * n_vecs. Buffer sizes are checked here; that
+ *     every index lies in [0, n_cols) and indptr rises from 0 to len(indices) is the caller's
+ *     to check once (tmaze.models.sparse).
  * isa() -> str
  *     The instruction set the kernels use on this CPU: "avx512f", "avx2" or "generic"
  *     (TMAZE_CSR_ISA=avx2|generic in the environment at import asks for a narrower one).
@@ -25,25 +28,35 @@
 #include <immintrin.h>
 #endif
 
-typedef void (*kernel_f64)(int64_t, int64_t, const int32_t *, const int32_t *, const double *,
-                           const double *, double *);
-typedef void (*kernel_f32)(int64_t, int64_t, const int32_t *, const int32_t *, const float *,
-                           const float *, float *);
+/* One product term A @ X of a sum (X has the output's n_vecs columns). */
+typedef struct {
+    const int32_t *Ap, *Aj;
+    const void *Ax, *X;
+} term_t;
+
+/* Y = (A_0 @ X_0 + A_1 @ X_1 + ...) + bias, summed as numpy sums `y = A_0 @ X_0;
+ * y += A_1 @ X_1; y += bias[:, None]` (bias may be NULL). */
+typedef void (*kernel_f64)(int64_t, int64_t, int, const term_t *, const double *, double *);
+typedef void (*kernel_f32)(int64_t, int64_t, int, const term_t *, const float *, float *);
 
 /* Portable kernels: the same sums, one output at a time. */
 #define GENERIC(NAME, T)                                                                      \
-    static void NAME(int64_t n_rows, int64_t nv, const int32_t *Ap, const int32_t *Aj,       \
-                     const T *Ax, const T *X, T *Y) {                                         \
+    static void NAME(int64_t n_rows, int64_t nv, int n_terms, const term_t *terms,           \
+                     const T *bias, T *Y) {                                                   \
         for (int64_t i = 0; i < n_rows; i++) {                                                \
-            T *y = Y + i * nv;                                                                \
-            for (int64_t k = 0; k < nv; k++) y[k] = 0;                                       \
-            for (int32_t jj = Ap[i]; jj < Ap[i + 1]; jj++) {                                 \
-                const T a = Ax[jj];                                                           \
-                const T *x = X + (int64_t)Aj[jj] * nv;                                        \
-                for (int64_t k = 0; k < nv; k++) {                                           \
-                    const T p = a * x[k];                                                     \
-                    y[k] = y[k] + p;                                                          \
+            for (int64_t k = 0; k < nv; k++) {                                               \
+                T out = 0;                                                                    \
+                for (int q = 0; q < n_terms; q++) {                                           \
+                    const T *Ax = (const T *)terms[q].Ax, *X = (const T *)terms[q].X;         \
+                    T sum = 0;                                                                \
+                    for (int32_t jj = terms[q].Ap[i]; jj < terms[q].Ap[i + 1]; jj++) {        \
+                        const T p = Ax[jj] * X[(int64_t)terms[q].Aj[jj] * nv + k];            \
+                        sum = sum + p;                                                        \
+                    }                                                                         \
+                    out = q == 0 ? sum : out + sum;                                           \
                 }                                                                             \
+                if (bias != NULL) out = out + bias[i];                                        \
+                Y[i * nv + k] = out;                                                          \
             }                                                                                 \
         }                                                                                     \
     }
@@ -51,130 +64,86 @@ GENERIC(generic_f64, double)
 GENERIC(generic_f32, float)
 
 #ifdef TMAZE_X86
-/* AVX-512: a row's 4 accumulators hold 32 robots (float64) or 64 (float32); X rows past the
- * last robot are masked off, so no read leaves the buffer. */
-__attribute__((target("avx512f"))) static inline __mmask8 mask8(int64_t left) {
+/* SIMD kernels: a row's 4 accumulators hold 4 * LANES robots while its entries go by; lanes
+ * past the last robot are masked off, so no read leaves a buffer. One template, four
+ * instantiations (AVX-512 and AVX2, float64 and float32). */
+#define SIMD_KERNEL(NAME, TARGET, T, VEC, LANES, MASK_T, MASK, ZERO, SET1, LOAD, MUL, ADD,     \
+                    STORE)                                                                    \
+    TARGET static void NAME(int64_t n_rows, int64_t nv, int n_terms, const term_t *terms,    \
+                            const T *bias, T *Y) {                                            \
+        for (int64_t k = 0; k < nv; k += 4 * LANES) {                                        \
+            const MASK_T m0 = MASK(nv - k), m1 = MASK(nv - k - LANES),                        \
+                         m2 = MASK(nv - k - 2 * LANES), m3 = MASK(nv - k - 3 * LANES);        \
+            for (int64_t i = 0; i < n_rows; i++) {                                            \
+                VEC s0 = ZERO, s1 = s0, s2 = s0, s3 = s0;                                     \
+                for (int q = 0; q < n_terms; q++) {                                           \
+                    const T *Ax = (const T *)terms[q].Ax, *X = (const T *)terms[q].X + k;     \
+                    const int32_t *Aj = terms[q].Aj;                                          \
+                    VEC a0 = ZERO, a1 = a0, a2 = a0, a3 = a0;                                 \
+                    for (int32_t jj = terms[q].Ap[i]; jj < terms[q].Ap[i + 1]; jj++) {        \
+                        const VEC a = SET1(Ax[jj]);                                           \
+                        const T *x = X + (int64_t)Aj[jj] * nv;                                \
+                        a0 = ADD(a0, MUL(a, LOAD(m0, x)));                                    \
+                        a1 = ADD(a1, MUL(a, LOAD(m1, x + LANES)));                            \
+                        a2 = ADD(a2, MUL(a, LOAD(m2, x + 2 * LANES)));                        \
+                        a3 = ADD(a3, MUL(a, LOAD(m3, x + 3 * LANES)));                        \
+                    }                                                                         \
+                    if (q == 0) {                                                             \
+                        s0 = a0, s1 = a1, s2 = a2, s3 = a3;                                   \
+                    } else {                                                                  \
+                        s0 = ADD(s0, a0), s1 = ADD(s1, a1), s2 = ADD(s2, a2), s3 = ADD(s3, a3); \
+                    }                                                                         \
+                }                                                                             \
+                if (bias != NULL) {                                                           \
+                    const VEC b = SET1(bias[i]);                                              \
+                    s0 = ADD(s0, b), s1 = ADD(s1, b), s2 = ADD(s2, b), s3 = ADD(s3, b);       \
+                }                                                                             \
+                T *y = Y + i * nv + k;                                                        \
+                STORE(y, m0, s0);                                                             \
+                STORE(y + LANES, m1, s1);                                                     \
+                STORE(y + 2 * LANES, m2, s2);                                                 \
+                STORE(y + 3 * LANES, m3, s3);                                                 \
+            }                                                                                 \
+        }                                                                                     \
+    }
+
+#define AVX512 __attribute__((target("avx512f")))
+#define AVX2 __attribute__((target("avx2")))
+
+AVX512 static inline __mmask8 mask8(int64_t left) {
     return left >= 8 ? (__mmask8)0xFF : left <= 0 ? (__mmask8)0 : (__mmask8)((1u << left) - 1);
 }
-__attribute__((target("avx512f"))) static inline __mmask16 mask16(int64_t left) {
+AVX512 static inline __mmask16 mask16(int64_t left) {
     return left >= 16 ? (__mmask16)0xFFFF
                       : left <= 0 ? (__mmask16)0 : (__mmask16)((1u << left) - 1);
 }
-
-__attribute__((target("avx512f"))) static void avx512_f64(int64_t n_rows, int64_t nv,
-                                                          const int32_t *Ap, const int32_t *Aj,
-                                                          const double *Ax, const double *X,
-                                                          double *Y) {
-    for (int64_t k = 0; k < nv; k += 32) {
-        const __mmask8 m0 = mask8(nv - k), m1 = mask8(nv - k - 8), m2 = mask8(nv - k - 16),
-                       m3 = mask8(nv - k - 24);
-        for (int64_t i = 0; i < n_rows; i++) {
-            __m512d a0 = _mm512_setzero_pd(), a1 = a0, a2 = a0, a3 = a0;
-            for (int32_t jj = Ap[i]; jj < Ap[i + 1]; jj++) {
-                const __m512d a = _mm512_set1_pd(Ax[jj]);
-                const double *x = X + (int64_t)Aj[jj] * nv + k;
-                a0 = _mm512_add_pd(a0, _mm512_mul_pd(a, _mm512_maskz_loadu_pd(m0, x)));
-                a1 = _mm512_add_pd(a1, _mm512_mul_pd(a, _mm512_maskz_loadu_pd(m1, x + 8)));
-                a2 = _mm512_add_pd(a2, _mm512_mul_pd(a, _mm512_maskz_loadu_pd(m2, x + 16)));
-                a3 = _mm512_add_pd(a3, _mm512_mul_pd(a, _mm512_maskz_loadu_pd(m3, x + 24)));
-            }
-            double *y = Y + i * nv + k;
-            _mm512_mask_storeu_pd(y, m0, a0);
-            _mm512_mask_storeu_pd(y + 8, m1, a1);
-            _mm512_mask_storeu_pd(y + 16, m2, a2);
-            _mm512_mask_storeu_pd(y + 24, m3, a3);
-        }
-    }
-}
-
-__attribute__((target("avx512f"))) static void avx512_f32(int64_t n_rows, int64_t nv,
-                                                          const int32_t *Ap, const int32_t *Aj,
-                                                          const float *Ax, const float *X,
-                                                          float *Y) {
-    for (int64_t k = 0; k < nv; k += 64) {
-        const __mmask16 m0 = mask16(nv - k), m1 = mask16(nv - k - 16),
-                        m2 = mask16(nv - k - 32), m3 = mask16(nv - k - 48);
-        for (int64_t i = 0; i < n_rows; i++) {
-            __m512 a0 = _mm512_setzero_ps(), a1 = a0, a2 = a0, a3 = a0;
-            for (int32_t jj = Ap[i]; jj < Ap[i + 1]; jj++) {
-                const __m512 a = _mm512_set1_ps(Ax[jj]);
-                const float *x = X + (int64_t)Aj[jj] * nv + k;
-                a0 = _mm512_add_ps(a0, _mm512_mul_ps(a, _mm512_maskz_loadu_ps(m0, x)));
-                a1 = _mm512_add_ps(a1, _mm512_mul_ps(a, _mm512_maskz_loadu_ps(m1, x + 16)));
-                a2 = _mm512_add_ps(a2, _mm512_mul_ps(a, _mm512_maskz_loadu_ps(m2, x + 32)));
-                a3 = _mm512_add_ps(a3, _mm512_mul_ps(a, _mm512_maskz_loadu_ps(m3, x + 48)));
-            }
-            float *y = Y + i * nv + k;
-            _mm512_mask_storeu_ps(y, m0, a0);
-            _mm512_mask_storeu_ps(y + 16, m1, a1);
-            _mm512_mask_storeu_ps(y + 32, m2, a2);
-            _mm512_mask_storeu_ps(y + 48, m3, a3);
-        }
-    }
-}
-
-/* AVX2: 4 accumulators of 4 (float64) or 8 (float32) robots; masked loads and stores. */
-__attribute__((target("avx2"))) static inline __m256i lanes64(int64_t left) {
+AVX2 static inline __m256i lanes64(int64_t left) {
     const __m256i index = _mm256_setr_epi64x(0, 1, 2, 3);
     return _mm256_cmpgt_epi64(_mm256_set1_epi64x(left), index);
 }
-__attribute__((target("avx2"))) static inline __m256i lanes32(int64_t left) {
+AVX2 static inline __m256i lanes32(int64_t left) {
     const __m256i index = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
     const int32_t clipped = left > 8 ? 8 : left < 0 ? 0 : (int32_t)left;
     return _mm256_cmpgt_epi32(_mm256_set1_epi32(clipped), index);
 }
 
-__attribute__((target("avx2"))) static void avx2_f64(int64_t n_rows, int64_t nv,
-                                                     const int32_t *Ap, const int32_t *Aj,
-                                                     const double *Ax, const double *X,
-                                                     double *Y) {
-    for (int64_t k = 0; k < nv; k += 16) {
-        const __m256i m0 = lanes64(nv - k), m1 = lanes64(nv - k - 4), m2 = lanes64(nv - k - 8),
-                      m3 = lanes64(nv - k - 12);
-        for (int64_t i = 0; i < n_rows; i++) {
-            __m256d a0 = _mm256_setzero_pd(), a1 = a0, a2 = a0, a3 = a0;
-            for (int32_t jj = Ap[i]; jj < Ap[i + 1]; jj++) {
-                const __m256d a = _mm256_set1_pd(Ax[jj]);
-                const double *x = X + (int64_t)Aj[jj] * nv + k;
-                a0 = _mm256_add_pd(a0, _mm256_mul_pd(a, _mm256_maskload_pd(x, m0)));
-                a1 = _mm256_add_pd(a1, _mm256_mul_pd(a, _mm256_maskload_pd(x + 4, m1)));
-                a2 = _mm256_add_pd(a2, _mm256_mul_pd(a, _mm256_maskload_pd(x + 8, m2)));
-                a3 = _mm256_add_pd(a3, _mm256_mul_pd(a, _mm256_maskload_pd(x + 12, m3)));
-            }
-            double *y = Y + i * nv + k;
-            _mm256_maskstore_pd(y, m0, a0);
-            _mm256_maskstore_pd(y + 4, m1, a1);
-            _mm256_maskstore_pd(y + 8, m2, a2);
-            _mm256_maskstore_pd(y + 12, m3, a3);
-        }
-    }
-}
+#define LOAD512D(m, p) _mm512_maskz_loadu_pd(m, p)
+#define STORE512D(p, m, v) _mm512_mask_storeu_pd(p, m, v)
+#define LOAD512S(m, p) _mm512_maskz_loadu_ps(m, p)
+#define STORE512S(p, m, v) _mm512_mask_storeu_ps(p, m, v)
+#define LOAD256D(m, p) _mm256_maskload_pd(p, m)
+#define STORE256D(p, m, v) _mm256_maskstore_pd(p, m, v)
+#define LOAD256S(m, p) _mm256_maskload_ps(p, m)
+#define STORE256S(p, m, v) _mm256_maskstore_ps(p, m, v)
 
-__attribute__((target("avx2"))) static void avx2_f32(int64_t n_rows, int64_t nv,
-                                                     const int32_t *Ap, const int32_t *Aj,
-                                                     const float *Ax, const float *X,
-                                                     float *Y) {
-    for (int64_t k = 0; k < nv; k += 32) {
-        const __m256i m0 = lanes32(nv - k), m1 = lanes32(nv - k - 8), m2 = lanes32(nv - k - 16),
-                      m3 = lanes32(nv - k - 24);
-        for (int64_t i = 0; i < n_rows; i++) {
-            __m256 a0 = _mm256_setzero_ps(), a1 = a0, a2 = a0, a3 = a0;
-            for (int32_t jj = Ap[i]; jj < Ap[i + 1]; jj++) {
-                const __m256 a = _mm256_set1_ps(Ax[jj]);
-                const float *x = X + (int64_t)Aj[jj] * nv + k;
-                a0 = _mm256_add_ps(a0, _mm256_mul_ps(a, _mm256_maskload_ps(x, m0)));
-                a1 = _mm256_add_ps(a1, _mm256_mul_ps(a, _mm256_maskload_ps(x + 8, m1)));
-                a2 = _mm256_add_ps(a2, _mm256_mul_ps(a, _mm256_maskload_ps(x + 16, m2)));
-                a3 = _mm256_add_ps(a3, _mm256_mul_ps(a, _mm256_maskload_ps(x + 24, m3)));
-            }
-            float *y = Y + i * nv + k;
-            _mm256_maskstore_ps(y, m0, a0);
-            _mm256_maskstore_ps(y + 8, m1, a1);
-            _mm256_maskstore_ps(y + 16, m2, a2);
-            _mm256_maskstore_ps(y + 24, m3, a3);
-        }
-    }
-}
+SIMD_KERNEL(avx512_f64, AVX512, double, __m512d, 8, __mmask8, mask8, _mm512_setzero_pd(),
+            _mm512_set1_pd, LOAD512D, _mm512_mul_pd, _mm512_add_pd, STORE512D)
+SIMD_KERNEL(avx512_f32, AVX512, float, __m512, 16, __mmask16, mask16, _mm512_setzero_ps(),
+            _mm512_set1_ps, LOAD512S, _mm512_mul_ps, _mm512_add_ps, STORE512S)
+SIMD_KERNEL(avx2_f64, AVX2, double, __m256d, 4, __m256i, lanes64, _mm256_setzero_pd(),
+            _mm256_set1_pd, LOAD256D, _mm256_mul_pd, _mm256_add_pd, STORE256D)
+SIMD_KERNEL(avx2_f32, AVX2, float, __m256, 8, __m256i, lanes32, _mm256_setzero_ps(),
+            _mm256_set1_ps, LOAD256S, _mm256_mul_ps, _mm256_add_ps, STORE256S)
 #endif
 
 static kernel_f64 chosen_f64 = generic_f64;
@@ -216,63 +185,126 @@ static int is_int32(const Py_buffer *b) {
     return b->itemsize == 4 && (f[0] == 'i' || f[0] == 'l') && f[1] == 0;
 }
 
-static PyObject *matmat(PyObject *self, PyObject *args) {
-    PyObject *objects[5];
-    Py_ssize_t n_cols;
-    if (!PyArg_ParseTuple(args, "OOOnOO", &objects[0], &objects[1], &objects[2], &n_cols,
-                          &objects[3], &objects[4]))
-        return NULL;
-    Py_buffer views[5]; /* indptr, indices, data, x, out */
+#define MAX_TERMS 4
+
+/* Get a C-contiguous buffer of `o` with its format (writable if asked); -1 with an error set. */
+static int view_of(PyObject *o, Py_buffer *view, int writable) {
+    const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    return PyObject_GetBuffer(o, view, flags);
+}
+
+static PyObject *product(PyObject *self, PyObject *args) {
+    PyObject *out_obj, *bias_obj, *terms_obj;
+    if (!PyArg_ParseTuple(args, "OOO", &out_obj, &bias_obj, &terms_obj)) return NULL;
+    PyObject *terms_seq = PySequence_Fast(terms_obj, "terms must be a sequence");
+    if (terms_seq == NULL) return NULL;
+    const Py_ssize_t n_terms = PySequence_Fast_GET_SIZE(terms_seq);
+    Py_buffer views[2 + 4 * MAX_TERMS];
     int got = 0;
-    for (; got < 5; got++) {
-        const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (got == 4 ? PyBUF_WRITABLE : 0);
-        if (PyObject_GetBuffer(objects[got], &views[got], flags) != 0) break;
-    }
     PyObject *result = NULL;
-    if (got == 5) {
-        const Py_buffer *indptr = &views[0], *indices = &views[1], *data = &views[2],
-                        *x = &views[3], *out = &views[4];
-        const int kind = float_kind(data);
-        const Py_ssize_t n_rows = indptr->len / 4 - 1;
-        if (!is_int32(indptr) || !is_int32(indices)) {
-            PyErr_SetString(PyExc_TypeError, "indptr and indices must be int32");
-        } else if (kind == 0 || float_kind(x) != kind || float_kind(out) != kind) {
-            PyErr_SetString(PyExc_TypeError, "data, x and out must be all float64 or all float32");
-        } else if (n_rows < 1 || n_cols <= 0 || data->len / kind != indices->len / 4) {
-            PyErr_SetString(PyExc_ValueError, "inconsistent CSR arrays");
-        } else if ((x->len / kind) % n_cols != 0) {
-            PyErr_SetString(PyExc_ValueError, "x must hold n_cols * n_vecs values");
-        } else {
-            const int64_t nv = (int64_t)((x->len / kind) / n_cols);
-            const int32_t *Ap = (const int32_t *)indptr->buf;
-            const int32_t *Aj = (const int32_t *)indices->buf;
-            if ((int64_t)(out->len / kind) != (int64_t)n_rows * nv) {
-                PyErr_SetString(PyExc_ValueError, "out must hold n_rows * n_vecs values");
-            } else if (Ap[0] != 0 || (int64_t)Ap[n_rows] != (int64_t)(indices->len / 4)) {
-                PyErr_SetString(PyExc_ValueError, "indptr must run from 0 to len(indices)");
-            } else {
-                Py_BEGIN_ALLOW_THREADS;
-                if (kind == 8)
-                    chosen_f64((int64_t)n_rows, nv, Ap, Aj, (const double *)data->buf,
-                               (const double *)x->buf, (double *)out->buf);
-                else
-                    chosen_f32((int64_t)n_rows, nv, Ap, Aj, (const float *)data->buf,
-                               (const float *)x->buf, (float *)out->buf);
-                Py_END_ALLOW_THREADS;
-                result = Py_None;
-                Py_INCREF(result);
-            }
+    Py_ssize_t n_cols[MAX_TERMS];
+    if (n_terms < 1 || n_terms > MAX_TERMS) {
+        PyErr_SetString(PyExc_ValueError, "need 1 to 4 product terms");
+        goto done;
+    }
+    if (view_of(out_obj, &views[got], 1) != 0) goto done;
+    got++;
+    const int has_bias = bias_obj != Py_None;
+    if (has_bias) {
+        if (view_of(bias_obj, &views[got], 0) != 0) goto done;
+        got++;
+    }
+    for (Py_ssize_t q = 0; q < n_terms; q++) {
+        PyObject *term = PySequence_Fast_GET_ITEM(terms_seq, q);
+        PyObject *parts[5];
+        if (!PyTuple_Check(term) || PyTuple_GET_SIZE(term) != 5) {
+            PyErr_SetString(PyExc_TypeError,
+                            "a term is a tuple (indptr, indices, data, n_cols, x)");
+            goto done;
+        }
+        for (int j = 0; j < 5; j++) parts[j] = PyTuple_GET_ITEM(term, j);
+        n_cols[q] = PyLong_AsSsize_t(parts[3]);
+        if (n_cols[q] == -1 && PyErr_Occurred()) goto done;
+        const int which[4] = {0, 1, 2, 4};
+        for (int j = 0; j < 4; j++) {
+            if (view_of(parts[which[j]], &views[got], 0) != 0) goto done;
+            got++;
         }
     }
+    const Py_buffer *out = &views[0], *bias = has_bias ? &views[1] : NULL;
+    const int kind = float_kind(out);
+    if (kind == 0) {
+        PyErr_SetString(PyExc_TypeError, "out must be float64 or float32");
+        goto done;
+    }
+    if (bias != NULL && float_kind(bias) != kind) {
+        PyErr_SetString(PyExc_TypeError, "bias must have out's dtype");
+        goto done;
+    }
+    term_t terms[MAX_TERMS];
+    Py_ssize_t n_rows = -1;
+    int64_t nv = -1;
+    for (Py_ssize_t q = 0; q < n_terms; q++) {
+        const Py_buffer *indptr = &views[(has_bias ? 2 : 1) + 4 * q];
+        const Py_buffer *indices = indptr + 1, *data = indptr + 2, *x = indptr + 3;
+        const Py_ssize_t rows = indptr->len / 4 - 1;
+        if (!is_int32(indptr) || !is_int32(indices)) {
+            PyErr_SetString(PyExc_TypeError, "indptr and indices must be int32");
+            goto done;
+        }
+        if (float_kind(data) != kind || float_kind(x) != kind) {
+            PyErr_SetString(PyExc_TypeError, "data, x and out must be all float64 or all float32");
+            goto done;
+        }
+        if (rows < 1 || n_cols[q] <= 0 || data->len / kind != indices->len / 4 ||
+            (n_rows >= 0 && rows != n_rows)) {
+            PyErr_SetString(PyExc_ValueError, "inconsistent CSR arrays");
+            goto done;
+        }
+        n_rows = rows;
+        if ((x->len / kind) % n_cols[q] != 0 ||
+            (nv >= 0 && (int64_t)((x->len / kind) / n_cols[q]) != nv)) {
+            PyErr_SetString(PyExc_ValueError, "x must hold n_cols * n_vecs values");
+            goto done;
+        }
+        nv = (int64_t)((x->len / kind) / n_cols[q]);
+        const int32_t *Ap = (const int32_t *)indptr->buf;
+        if (Ap[0] != 0 || (int64_t)Ap[rows] != (int64_t)(indices->len / 4)) {
+            PyErr_SetString(PyExc_ValueError, "indptr must run from 0 to len(indices)");
+            goto done;
+        }
+        terms[q] = (term_t){Ap, (const int32_t *)indices->buf, data->buf, x->buf};
+    }
+    if ((int64_t)(out->len / kind) != (int64_t)n_rows * nv) {
+        PyErr_SetString(PyExc_ValueError, "out must hold n_rows * n_vecs values");
+        goto done;
+    }
+    if (bias != NULL && bias->len / kind != n_rows) {
+        PyErr_SetString(PyExc_ValueError, "bias must hold one value per row");
+        goto done;
+    }
+    Py_BEGIN_ALLOW_THREADS;
+    if (kind == 8)
+        chosen_f64((int64_t)n_rows, nv, (int)n_terms, terms,
+                   bias ? (const double *)bias->buf : NULL, (double *)out->buf);
+    else
+        chosen_f32((int64_t)n_rows, nv, (int)n_terms, terms,
+                   bias ? (const float *)bias->buf : NULL, (float *)out->buf);
+    Py_END_ALLOW_THREADS;
+    result = Py_None;
+    Py_INCREF(result);
+done:
     for (int i = 0; i < got; i++) PyBuffer_Release(&views[i]);
+    Py_DECREF(terms_seq);
     return result;
 }
 
 static PyObject *isa(PyObject *self, PyObject *noargs) { return PyUnicode_FromString(chosen_isa); }
 
 static PyMethodDef methods[] = {
-    {"matmat", matmat, METH_VARARGS,
-     "matmat(indptr, indices, data, n_cols, x, out): out = A @ x in scipy's summation order."},
+    {"product", product, METH_VARARGS,
+     "product(out, bias, terms): out = (A0 @ x0 + A1 @ x1 + ...) + bias in numpy's and "
+     "scipy's summation order; a term is (indptr, indices, data, n_cols, x)."},
     {"isa", isa, METH_NOARGS, "isa() -> the instruction set the kernels use on this CPU."},
     {NULL, NULL, 0, NULL}};
 

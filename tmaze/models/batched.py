@@ -57,7 +57,7 @@ from reservoirpy.node import Node, TrainableNode
 from reservoirpy.nodes import Input, Output, Reservoir, Ridge
 
 from tmaze.models.controller import Controller
-from tmaze.models.sparse import CsrOperator
+from tmaze.models.sparse import CsrOperator, sum_of_products
 from tmaze.rng import generator
 
 logger = logging.getLogger(__name__)
@@ -455,9 +455,10 @@ class SparseColumns(Layout):
         n_groups, n, n_rows = prev.shape
         u = inputs[0] if len(inputs) == 1 else np.concatenate(inputs, axis=1)
         x = prev.reshape(n_groups * n, n_rows)
-        pre = w.recurrent.matmul(x)
-        pre += w.inputs.matmul(np.ascontiguousarray(u.reshape(-1, n_rows)))
-        pre += w.bias
+        # reservoirpy's W @ x + Win @ u + bias, summed in its order, in one pass
+        pre = sum_of_products(
+            [(w.recurrent, x), (w.inputs, np.ascontiguousarray(u.reshape(-1, n_rows)))], w.bias
+        )
         pre = _activate(op.activation, pre)
         if w.leak is not None:
             # reservoirpy: (1 - lr) * x + lr * f; same products, same (commutative) sum

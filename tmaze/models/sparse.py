@@ -70,6 +70,20 @@ class CsrOperator:
                 a.flags.writeable = False
             self._arrays = (indptr, indices, data)
 
+    def _kernel_term(self, x: np.ndarray) -> tuple | None:
+        """The kernel's ``(indptr, indices, data, n_cols, x)`` for ``self @ x``, or None if
+        the kernel cannot take ``x``."""
+        if (
+            self._arrays is None
+            or x.ndim != 2
+            or x.shape[0] != self.shape[1]
+            or x.shape[1] < MIN_KERNEL_COLUMNS
+            or x.dtype != self.dtype
+            or not x.flags.c_contiguous
+        ):
+            return None
+        return (*self._arrays, self.shape[1], x)
+
     def matmul(self, x: np.ndarray) -> np.ndarray:
         """``matrix @ x`` for ``x`` of shape (n_cols, n_vecs), each column summed exactly as
         scipy sums ``matrix @ x[:, k]``.
@@ -78,16 +92,38 @@ class CsrOperator:
         -------
         ndarray, shape (n_rows, n_vecs), a new C-ordered array of ``x``'s dtype
         """
-        use_kernel = (
-            self._arrays is not None
-            and x.ndim == 2
-            and x.shape[0] == self.shape[1]
-            and x.shape[1] >= MIN_KERNEL_COLUMNS
-            and x.dtype == self.dtype
-            and x.flags.c_contiguous
-        )
-        if not use_kernel:
-            return self.matrix @ x
-        out = np.empty((self.shape[0], x.shape[1]), self.dtype)
-        _csr.matmat(*self._arrays[:2], self._arrays[2], self.shape[1], x, out)
+        return sum_of_products([(self, x)])
+
+
+def sum_of_products(
+    terms: list[tuple[CsrOperator, np.ndarray]], bias: np.ndarray | None = None
+) -> np.ndarray:
+    """``A_0 @ x_0 + A_1 @ x_1 + ... + bias`` summed as numpy and scipy sum
+    ``y = A_0 @ x_0; y += A_1 @ x_1; ...; y += bias`` (a reservoir's ``W @ x + Win @ u + b``),
+    in one pass of the kernel where it can take every term.
+
+    Parameters
+    ----------
+    terms : list of (CsrOperator, ndarray)
+        1 to 4 products; every ``A_q`` has the same rows, every ``x_q`` shape
+        (A_q's columns, n_vecs).
+    bias : ndarray, optional
+        One value per row, shape (n_rows,) or (n_rows, 1).
+
+    Returns
+    -------
+    ndarray, shape (n_rows, n_vecs), a new C-ordered array
+    """
+    first, x0 = terms[0]
+    kernel_terms = [a._kernel_term(x) for a, x in terms]
+    row_bias = None if bias is None else np.ascontiguousarray(bias, dtype=first.dtype).reshape(-1)
+    if all(t is not None for t in kernel_terms) and len(terms) <= 4:
+        out = np.empty((first.shape[0], x0.shape[1]), first.dtype)
+        _csr.product(out, row_bias, kernel_terms)
         return out
+    out = first.matrix @ x0
+    for a, x in terms[1:]:
+        out += a.matrix @ x
+    if row_bias is not None:
+        out += row_bias[:, None]
+    return out
