@@ -89,3 +89,36 @@ def test_reservoir_memory_is_what_picks_the_goal_side():
         picked[model] = float(results.success[in_arm].mean())
     assert picked["esn"] >= 0.85, picked
     assert abs(picked["no_memory"] - 0.5) <= 0.15, picked
+
+
+def test_an_install_without_the_compiled_kernels_gives_the_same_bits(monkeypatch):
+    """Without a C compiler the engine runs scipy's CSR kernel and the numpy ray caster:
+    training and the closed loop must come out exactly as with the compiled kernels."""
+    from tmaze.models import sparse
+    from tmaze.sim import sensors
+
+    if sparse._csr is None or sensors._rays is None:
+        pytest.skip("extensions not built: every run here is already the fallback")
+    # 10 runs and 12 demos per controller: blocks wide enough for the kernel (>= 8 robots)
+    cfg = compose_config(
+        "paper",
+        [
+            "protocol.reservoirs=2",
+            "protocol.runs_per_reservoir=10",
+            "demonstrator.n_demos=12",
+            "model.nodes.reservoir.units=120",
+        ],
+    )
+
+    def train_and_test():
+        trained = train_controllers(cfg, progress=False)
+        results = evaluate_controllers(cfg, [t.controller for t in trained], progress=False)
+        return [t.metrics for t in trained], results
+
+    compiled_metrics, compiled = train_and_test()
+    monkeypatch.setattr(sparse, "_csr", None)
+    monkeypatch.setattr(sensors, "_rays", None)
+    fallback_metrics, fallback = train_and_test()
+    assert compiled_metrics == fallback_metrics
+    for field in ("outputs", "trajectory", "inputs", "collisions", "outcome"):
+        assert getattr(compiled, field).tobytes() == getattr(fallback, field).tobytes(), field
