@@ -19,7 +19,6 @@ from tmaze.stages import (
     cell_of,
     describe,
     paper_metrics,
-    start_protocol,
     training_means,
 )
 from tmaze.tracking import StageRun
@@ -37,7 +36,7 @@ FIGURES = (
     objective="success_mean",
     covers=cell_configs,
     results=["tables.json", "tables.md"],
-    prestart=start_protocol,  # the pairs run while the MLflow run opens
+    prestart=ProtocolRun,  # the pairs run while the MLflow run opens
 )
 def main(cfg: DictConfig, run: StageRun, out: Path, started: ProtocolRun) -> float:
     models: dict[tuple, list] = {}

@@ -663,13 +663,6 @@ def _adopt(source: Path, out: Path) -> None:
     source.rmdir()
 
 
-def start_protocol(
-    cfg: DictConfig, overrides: list[str], out: Path, configs: list[DictConfig] | None = None
-) -> ProtocolRun:
-    """Start the ``paper`` stage's pairs (:class:`ProtocolRun`); a stage's ``prestart``."""
-    return ProtocolRun(cfg, overrides, out, configs)
-
-
 def run_protocol(
     cfg: DictConfig,
     overrides: list[str],
