@@ -374,6 +374,43 @@ def test_each_controller_is_a_model_with_its_own_record(store: Path) -> None:
     assert str(version.version) == logged[best].registered_version
 
 
+def test_models_of_another_input_width_keep_their_own_signature_and_identity(
+    store: Path,
+) -> None:
+    """One process reuses one saved model folder for every controller it logs; each model
+    must still describe itself: its input width, its id, its own controller."""
+    from mlflow.models import Model
+
+    IDENTITY = ("model_id", "model_uuid", "run_id", "artifact_path", "utc_time_created")
+    widths = {"sensors3": 6, "sensors7": 14}
+    with tracking.stage_run(quick_cfg(), "train", store) as run:
+        logged = {
+            robot: run.log_controllers(cfg, small_trained(cfg))
+            for robot in widths
+            for cfg in [quick_cfg(f"robot={robot}")]
+        }
+    described = {}
+    for robot, entries in logged.items():
+        for entry in entries:
+            folder = client().get_logged_model(entry.model_id).artifact_location
+            model = Model.load(str(Path(folder.removeprefix("file://")) / "MLmodel"))
+            assert model.model_id == entry.model_id and model.run_id == run.run_id
+            assert model.signature.inputs.inputs[0].shape == (-1, widths[robot])
+            assert model.signature.outputs.inputs[0].shape == (-1, 2)
+            artifact = model.flavors["python_function"]["artifacts"]["controller"]
+            assert artifact["path"] == "artifacts/controller"
+            loaded = tracking.load_model_controller(entry.uri)
+            assert loaded.n_inputs == widths[robot]
+            record = model.to_dict()
+            for key in (*IDENTITY, "signature", "model_size_bytes"):
+                record.pop(key, None)
+            record["flavors"]["python_function"]["artifacts"]["controller"].pop("uri")
+            described[entry.model_id] = record
+    # beyond identity, signature and size, the MLmodels are one and the same
+    first, *others = described.values()
+    assert all(other == first for other in others)
+
+
 @pytest.mark.slow
 def test_a_logged_controller_loads_where_tmaze_is_not_installed(store: Path) -> None:
     cfg = quick_cfg()

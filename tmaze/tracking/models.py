@@ -280,23 +280,24 @@ def log_controllers(
 @dataclass(frozen=True)
 class _ModelTemplate:
     """A pyfunc model folder that ``mlflow.pyfunc.save_model`` wrote for one controller,
-    reused for the other controllers of the same graph and input size.
+    reused for every other controller logged by this process with the same code and
+    requirements (any (env, sensors) pair, any input size).
 
     Their folders differ only in the controller artifact and in the MLmodel's identity
-    (model id, artifact location, creation time, the artifact's source and the folder
-    size). ``save_model`` would check every pinned requirement against the installed
-    packages and copy the project's code again for each of them (~0.15 s a model, most of
-    the logging of forty controllers); the copy is made here from MLflow's own output, and
-    the MLmodel is rewritten through MLflow's :class:`~mlflow.models.Model`.
+    (model id, artifact location, creation time, the artifact's source, the folder size)
+    and signature (the input width). ``save_model`` would check every pinned requirement
+    against the installed packages and copy the project's code again for each of them
+    (~0.15 s a model, most of the logging of forty controllers); the copy is made here from
+    MLflow's own output, and the MLmodel is rewritten through MLflow's
+    :class:`~mlflow.models.Model`.
     """
 
     path: Path  # the saved folder without the controller artifact
     artifact: str  # where the artifact sits inside a model folder (``artifacts/controller``)
-    n_inputs: int
     base_size: int  # MLflow's ``model_size_bytes`` less the artifact's size
 
     @classmethod
-    def keep(cls, saved: Path, path: Path, n_inputs: int) -> _ModelTemplate:
+    def keep(cls, saved: Path, path: Path) -> _ModelTemplate:
         """Keep the model folder ``saved`` (just written by ``save_model``) at ``path``."""
         import shutil
 
@@ -308,11 +309,12 @@ class _ModelTemplate:
         shutil.copytree(saved, path)
         shutil.rmtree(path / artifact)
         size = (model.model_size_bytes or 0) - (get_total_file_size(saved / artifact) or 0)
-        return cls(path, artifact, n_inputs, size)
+        return cls(path, artifact, size)
 
-    def write(self, local: Path, folder: Path, identity: Any) -> None:
-        """The model folder of the controller product ``folder`` at ``local``, with the
-        identity (model id, run, artifact location, time) of the ``Model`` ``identity``."""
+    def write(self, local: Path, folder: Path, identity: Any, n_inputs: int) -> None:
+        """The model folder of the controller product ``folder`` (``n_inputs`` inputs) at
+        ``local``, with the identity (model id, run, artifact location, time) of the
+        ``Model`` ``identity``."""
         import shutil
 
         from mlflow.models import Model
@@ -323,9 +325,25 @@ class _ModelTemplate:
         model = Model.load(str(self.path / "MLmodel"))
         for key in ("artifact_path", "run_id", "model_uuid", "model_id", "utc_time_created"):
             setattr(model, key, getattr(identity, key))
+        model.signature = _signature(n_inputs)
         model.flavors["python_function"]["artifacts"][MODEL_ARTIFACT]["uri"] = str(folder)
         model.model_size_bytes = self.base_size + (get_total_file_size(folder) or 0)
         model.save(str(local / "MLmodel"))
+
+
+_TEMPLATES: dict[tuple[tuple[str, ...], tuple[str, ...]], _ModelTemplate] = {}
+"""This process's model templates by (code paths, pinned requirements)."""
+
+
+@functools.lru_cache(maxsize=1)
+def _template_folder() -> Path:
+    """Where this process keeps its model templates (removed at exit)."""
+    import atexit
+    import shutil
+
+    folder = Path(tempfile.mkdtemp(prefix="tmaze-model-template-"))
+    atexit.register(shutil.rmtree, folder, True)
+    return folder
 
 
 def _log_each(
@@ -340,8 +358,7 @@ def _log_each(
     requirements = _pip_requirements()
     paths = code_paths(cfg.model)
     logged, outputs, metrics = [], [], []
-    template: _ModelTemplate | None = None
-    spare = tempfile.TemporaryDirectory(prefix="tmaze-model-template-")
+    template_key = (tuple(paths), tuple(requirements))
     for reservoir, item in enumerate(trained):
         controller = item.controller
         name = model_name(cfg, reservoir, run_id)
@@ -377,8 +394,9 @@ def _log_each(
                 model_uuid=model.model_id,
                 model_id=model.model_id,
             )
-            if template is not None and template.n_inputs == controller.n_inputs:
-                template.write(local, folder, mlflow_model)
+            template = _TEMPLATES.get(template_key)
+            if template is not None:
+                template.write(local, folder, mlflow_model, controller.n_inputs)
             else:
                 mlflow.pyfunc.save_model(
                     str(local),
@@ -389,8 +407,8 @@ def _log_each(
                     code_paths=paths,
                     mlflow_model=mlflow_model,
                 )
-                template = _ModelTemplate.keep(
-                    local, Path(spare.name) / f"r{reservoir}", controller.n_inputs
+                _TEMPLATES[template_key] = _ModelTemplate.keep(
+                    local, _template_folder() / str(len(_TEMPLATES))
                 )
             client.log_model_artifacts(model.model_id, str(local))
         client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
@@ -401,7 +419,6 @@ def _log_each(
             for k, v in item.metrics.items()
         ]
         logged.append(LoggedController(model.model_id, name, f"models:/{model.model_id}"))
-    spare.cleanup()
     # one write each for every model's link to the run and metrics (each still carries its
     # model id), not one per model
     client.log_outputs(run_id, outputs)
