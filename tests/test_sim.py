@@ -560,9 +560,20 @@ def test_compiled_ray_caster_refuses_wrong_buffers(geometry_a) -> None:
     o, d = np.zeros(4), np.zeros((3, 4))
     args = [c.ax, c.ay, c.ex, c.ey, o, o, d, d, 10.0]
     sensors._rays.nearest_hits(*args, np.empty((3, 4)), np.empty((3, 4), np.int64))
-    with pytest.raises(ValueError, match="segment"):
+    with pytest.raises(ValueError, match="segment: must be 12 int64"):
         sensors._rays.nearest_hits(*args, np.empty((3, 4)), np.empty((3, 4)))
-    with pytest.raises(ValueError, match="wrong dtype or size"):
+    with pytest.raises(ValueError, match="distance: must be 12 float64"):
         sensors._rays.nearest_hits(*args, np.empty((3, 5)), np.empty((3, 4), np.int64))
+    with pytest.raises(ValueError, match="distance: must be 12 float64"):
+        sensors._rays.nearest_hits(*args, np.empty((3, 4), np.int64), np.empty((3, 4), np.int64))
+    # every 8-byte input that is not float64 is refused, not read as doubles
+    for i, name in enumerate(["ax", "ay", "ex", "ey", "ox", "oy", "dx", "dy"]):
+        for wrong in (np.int64, np.uint64, np.complex64):
+            bad = list(args)
+            bad[i] = np.asarray(args[i]).astype(wrong)
+            with pytest.raises(ValueError, match=f"{name}: must be"):
+                sensors._rays.nearest_hits(*bad, np.empty((3, 4)), np.empty((3, 4), np.int64))
+    with pytest.raises(ValueError, match="oy: must be 4 float64"):  # B is ox's size
+        sensors._rays.nearest_hits(*args[:4], o, o[:3], d, d, 10.0, d, d.astype(np.int64))
     with pytest.raises(ValueError, match="dx of R"):
         sensors._rays.nearest_hits(*args[:6], np.zeros(5), np.zeros(5), 10.0, o, o)

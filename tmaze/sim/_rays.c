@@ -67,15 +67,17 @@ static void cast(Py_ssize_t S, Py_ssize_t R, Py_ssize_t B, const double *restric
     }
 }
 
-static int get(PyObject *o, Py_buffer *view, int writable, Py_ssize_t itemsize, Py_ssize_t n,
+/* A C-contiguous buffer of n float64 (want_float) or int64 values; -1 with an error set. */
+static int get(PyObject *o, Py_buffer *view, int writable, int want_float, Py_ssize_t n,
                const char *name) {
     const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     if (PyObject_GetBuffer(o, view, flags) != 0) return -1;
     const char *f = view->format ? view->format : "B";
     if (*f == '<' || *f == '=' || *f == '@') f++;
-    const int kind_ok = itemsize == 8 ? (f[0] == 'd' || f[0] == 'l' || f[0] == 'q') : 0;
-    if (view->itemsize != itemsize || !kind_ok || f[1] != 0 || view->len != n * itemsize) {
-        PyErr_Format(PyExc_ValueError, "%s: wrong dtype or size", name);
+    const int kind_ok = want_float ? f[0] == 'd' : (f[0] == 'l' || f[0] == 'q');
+    if (view->itemsize != 8 || !kind_ok || f[1] != 0 || view->len != n * 8) {
+        PyErr_Format(PyExc_ValueError, "%s: must be %zd %s values", name, n,
+                     want_float ? "float64" : "int64");
         PyBuffer_Release(view);
         return -1;
     }
@@ -110,30 +112,22 @@ static PyObject *nearest_hits(PyObject *self, PyObject *args) {
     int got = 0;
     for (; got < 10; got++) {
         const Py_ssize_t n = got < 4 ? S : got < 6 ? B : RB;
-        if (get(o[got], &v[got], got >= 8, 8, n, names[got]) != 0) break;
+        if (get(o[got], &v[got], got >= 8, got != 9, n, names[got]) != 0) break;
     }
     PyObject *result = NULL;
     if (got == 10) {
-        const char *sf = v[9].format;
-        if (*sf == '<' || *sf == '=' || *sf == '@') sf++;
-        const char *df = v[8].format;
-        if (*df == '<' || *df == '=' || *df == '@') df++;
-        if (*sf == 'd' || *df != 'd') {
-            PyErr_SetString(PyExc_ValueError, "distance must be float64 and segment int64");
+        double *scratch = malloc(sizeof(double) * 3 * (size_t)S * (size_t)B);
+        if (scratch == NULL) {
+            PyErr_NoMemory();
         } else {
-            double *scratch = malloc(sizeof(double) * 3 * (size_t)S * (size_t)B);
-            if (scratch == NULL) {
-                PyErr_NoMemory();
-            } else {
-                Py_BEGIN_ALLOW_THREADS;
-                cast(S, R, B, v[0].buf, v[1].buf, v[2].buf, v[3].buf, v[4].buf, v[5].buf,
-                     v[6].buf, v[7].buf, max_length, scratch, scratch + S * B,
-                     scratch + 2 * S * B, v[8].buf, v[9].buf);
-                Py_END_ALLOW_THREADS;
-                free(scratch);
-                result = Py_None;
-                Py_INCREF(result);
-            }
+            Py_BEGIN_ALLOW_THREADS;
+            cast(S, R, B, v[0].buf, v[1].buf, v[2].buf, v[3].buf, v[4].buf, v[5].buf, v[6].buf,
+                 v[7].buf, max_length, scratch, scratch + S * B, scratch + 2 * S * B, v[8].buf,
+                 v[9].buf);
+            Py_END_ALLOW_THREADS;
+            free(scratch);
+            result = Py_None;
+            Py_INCREF(result);
         }
     }
     for (int i = 0; i < got; i++) PyBuffer_Release(&v[i]);
