@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -49,6 +50,23 @@ def test_a_worker_error_is_raised_here_as_itself_or_as_a_worker_error() -> None:
     assert "in a worker process" in str(err.value.__cause__)
     with pytest.raises(WorkerError, match="Local: boom"):
         list(run_unordered(fail_with, [("local",), ("local",)], 2))
+
+
+def die_or_sleep(kind: str) -> str:
+    if kind == "die":
+        os.kill(os.getpid(), signal.SIGKILL)  # what the OOM killer or `kill -9` does
+    time.sleep(30)
+    return kind
+
+
+def test_a_worker_that_dies_is_an_error_not_a_hang_and_stops_the_others() -> None:
+    pool = TaskPool(die_or_sleep, [("sleep",), ("die",)], 2)
+    workers = [p.pid for p in multiprocessing.active_children()]
+    started = time.monotonic()
+    with pytest.raises(WorkerError, match="worker process died"):
+        list(pool.results())
+    assert time.monotonic() - started < 20  # the sleeping worker's 30 s were not waited for
+    assert all(not Path(f"/proc/{pid}").exists() for pid in workers)
 
 
 def test_available_workers_is_one_per_core_at_most_one_per_task() -> None:

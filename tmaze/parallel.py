@@ -9,12 +9,14 @@ from ARPACK with a fixed start vector).
 
 from __future__ import annotations
 
+import concurrent.futures
 import multiprocessing
 import os
 import pickle
 import signal
 import traceback
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
 R = TypeVar("R")
@@ -75,15 +77,21 @@ class TaskPool:
     def __init__(self, fn: Callable[..., R], tasks: Sequence[tuple], workers: int) -> None:
         self._fn, self._tasks = fn, list(tasks)
         self._pool: Any = None
-        self._pending: Iterator | None = None
+        self._pending: list[concurrent.futures.Future] = []
         self._here = workers <= 1 or len(self._tasks) <= 1
         if not self._here:
-            # fork: the workers start with this process's imports and configs, in milliseconds
+            # fork: the workers start with this process's imports and configs, in milliseconds.
+            # An executor, not a multiprocessing.Pool: a worker that dies (SIGKILL, out of
+            # memory) breaks it and every pending result raises, where a Pool waits forever.
             method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-            self._pool = multiprocessing.get_context(method).Pool(workers, initializer=_init_worker)
-            self._pending = self._pool.imap_unordered(
-                _call, [(i, fn, a) for i, a in enumerate(self._tasks)]
+            self._pool = concurrent.futures.ProcessPoolExecutor(
+                workers,
+                mp_context=multiprocessing.get_context(method),
+                initializer=_init_worker,
             )
+            self._pending = [
+                self._pool.submit(_call, (i, fn, a)) for i, a in enumerate(self._tasks)
+            ]
 
     def results(self) -> Iterator[tuple[int, R]]:
         """Yield ``(i, fn(*tasks[i]))`` for every task, as each finishes.
@@ -100,20 +108,32 @@ class TaskPool:
         if self._pool is None:
             raise RuntimeError("TaskPool.results after cancel")
         try:
-            for i, result, error, trace in self._pending:
+            for future in concurrent.futures.as_completed(self._pending):
+                try:
+                    i, result, error, trace = future.result()
+                except BrokenProcessPool:
+                    raise WorkerError(
+                        "a worker process died before it finished its task (killed by a "
+                        "signal or out of memory); the other workers were stopped"
+                    ) from None
                 if error is not None:
                     raise error from WorkerError(f"in a worker process:\n{trace}")
                 yield i, result
-            self._pool.close()
         finally:
             self.cancel()
 
     def cancel(self) -> None:
         """Stop the workers (whatever they are doing) and wait for them; idempotent."""
         if self._pool is not None:
-            self._pool.terminate()
-            self._pool.join()
-            self._pool = None
+            pool, self._pool = self._pool, None
+            # the executor only cancels tasks that have not started: end the running ones too
+            processes = list((getattr(pool, "_processes", None) or {}).values())
+            pool.shutdown(wait=False, cancel_futures=True)
+            for process in processes:
+                process.terminate()
+            for process in processes:
+                process.join()
+            pool.shutdown(wait=True)
 
 
 def run_unordered(
