@@ -143,3 +143,53 @@ def test_datasets_are_verified_and_must_fit_the_config(tmp_path):
         load_dataset(tmp_path / "demos", sha)
     with pytest.raises(ProductError, match=r"no manifest\.json"):
         load_dataset(tmp_path)
+
+
+def _rewrite_with_matching_manifest(directory, name, data):
+    """Replace a product file and its digest, as someone who rewrites the manifest would."""
+    from tmaze.products import sha256_file
+
+    (directory / name).write_bytes(data)
+    manifest = json.loads((directory / "manifest.json").read_text())
+    manifest["files"][name] = sha256_file(directory / name)
+    (directory / "manifest.json").write_text(json.dumps(manifest))
+
+
+def _damaged_zip(path):
+    # a member name changed in its local header only: np.load opens it, reading fails
+    data = bytearray(path.read_bytes())
+    at = data.index(b".npy")
+    data[at - 1] ^= 1
+    return bytes(data)
+
+
+@pytest.mark.parametrize("damage", ["damaged zip", "pickle", "missing array"])
+@pytest.mark.parametrize("product", ["controllers", "demos"])
+def test_a_consistent_manifest_over_a_bad_npz_is_still_one_product_error(tmp_path, product, damage):
+    cfg, result = trained(n=1)
+    if product == "controllers":
+        d, name = tmp_path / "c", "weights.npz"
+        save_controllers([result[0].controller], cfg.model, d)
+
+        def load():
+            return load_controllers(d)
+    else:
+        d, name = tmp_path / "demos", "demos.npz"
+        save_dataset(result[0].demos, cfg, d)
+
+        def load():
+            return load_dataset(d)
+
+    if damage == "damaged zip":
+        data = _damaged_zip(d / name)
+    elif damage == "pickle":
+        data = pickle.dumps({"inputs": np.zeros(3)})
+    else:
+        with np.load(d / name) as arrays:
+            kept = {k: arrays[k] for k in list(arrays.files)[1:]}
+        np.savez(tmp_path / "fewer.npz", **kept)
+        data = (tmp_path / "fewer.npz").read_bytes()
+    _rewrite_with_matching_manifest(d, name, data)
+    with pytest.raises(ProductError) as err:
+        load()
+    assert "\n" not in str(err.value)

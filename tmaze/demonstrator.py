@@ -205,8 +205,12 @@ class Demonstrations:
 
     @classmethod
     def load(cls, path: Path) -> Demonstrations:
-        with np.load(path, allow_pickle=False) as data:
-            return cls(**{k: data[k] for k in cls.__dataclass_fields__})
+        """Read what :meth:`save` wrote (:class:`~tmaze.products.ProductError` if it cannot
+        be: not plain arrays, or one missing)."""
+        from tmaze.products import read_arrays
+
+        data = read_arrays(path, list(cls.__dataclass_fields__))
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__})
 
     def difficulty(self, warmup: int, geometry: MazeGeometry) -> dict[str, float]:
         """:func:`tmaze.difficulty.difficulty_stats` of the demonstrations (the gap over the

@@ -83,6 +83,41 @@ def manifest_sha256(directory: Path | str) -> str:
     return sha256_file(Path(directory) / MANIFEST)
 
 
+def read_arrays(path: Path | str, names: Sequence[str] | None = None) -> dict[str, Any]:
+    """Every array of an ``.npz`` data file, read without unpickling anything.
+
+    Parameters
+    ----------
+    path : Path or str
+        The ``.npz`` file (its checksum already verified by :func:`read_manifest`).
+    names : sequence of str, optional
+        Arrays the file must hold; a missing one is refused.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+
+    Raises
+    ------
+    ProductError
+        A file that is not an ``.npz`` archive of plain arrays (pickled objects, a damaged
+        zip, a truncated member) or lacks one of ``names``.
+    """
+    import zipfile
+
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {key: data[key] for key in data.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise ProductError(f"{path}: not readable as arrays ({err})") from None
+    missing = [name for name in names or () if name not in arrays]
+    if missing:
+        raise ProductError(f"{path}: lacks the arrays {', '.join(missing)}")
+    return arrays
+
+
 def read_manifest(
     directory: Path | str,
     kind: str,

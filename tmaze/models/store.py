@@ -28,7 +28,7 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from tmaze.models.controller import Controller
-from tmaze.products import ProductError, read_manifest, write_manifest
+from tmaze.products import ProductError, read_arrays, read_manifest, write_manifest
 
 KIND = "controllers"
 FORMAT = "tmaze.controllers/1"
@@ -194,11 +194,7 @@ def load_controllers(
         model_cfg = OmegaConf.create(yaml.safe_load((directory / MODEL_FILE).read_text()))
     except yaml.YAMLError as err:
         raise ProductError(f"{directory / MODEL_FILE}: not valid YAML ({err})") from None
-    try:
-        with np.load(directory / WEIGHTS_FILE, allow_pickle=False) as data:
-            weights = _unflatten({k: data[k] for k in data.files})
-    except (ValueError, OSError, EOFError) as err:  # e.g. pickled data, not an npz archive
-        raise ProductError(f"{directory / WEIGHTS_FILE}: not readable as arrays ({err})") from None
+    weights = _unflatten(read_arrays(directory / WEIGHTS_FILE))
     n = int(meta["n_controllers"])
     if sorted(weights) != list(range(n)):
         raise ProductError(f"{directory}: weights for {sorted(weights)}, manifest says {n}")
