@@ -83,6 +83,15 @@ def test_named_bad_inputs_are_one_line_naming_the_key(override: str, key: str) -
     assert rejected("paper", override).startswith(f"{key}:")
 
 
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [("+serve.bogus=1", "serve.bogus"), ("serve.token_env=", "serve.token_env")],
+)
+def test_serve_keys_are_checked_like_every_group(override: str, key: str) -> None:
+    # serve is an optional group (``ServeConfig | None``): its keys were let through unchecked
+    assert rejected("serve", "inputs.controllers=/nonexistent", override).startswith(f"{key}:")
+
+
 @pytest.mark.parametrize("stage", ["demonstrate", "train", "evaluate", "paper"])
 def test_the_shipped_defaults_pass_every_check(stage: str) -> None:
     checked(stage, precheck=check_paper_cells if stage == "paper" else None)

@@ -464,6 +464,12 @@ class ServeConfig:
             ">= 0 (0 = only at stop)",
         )
         _require(
+            re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.token_env) is not None,
+            f"{prefix}.token_env",
+            self.token_env,
+            "the name of an environment variable (letters, digits, '_')",
+        )
+        _require(
             not self.require_token or bool(os.environ.get(self.token_env)),
             f"{prefix}.require_token",
             self.require_token,
@@ -610,7 +616,15 @@ def _first_line(err: BaseException) -> str:
 
 def _dataclass_fields(schema: type) -> dict[str, Any]:
     hints = typing.get_type_hints(schema)
-    return {f.name: hints[f.name] for f in dataclasses.fields(schema)}
+    return {f.name: _optional_schema(hints[f.name]) for f in dataclasses.fields(schema)}
+
+
+def _optional_schema(kind: Any) -> Any:
+    # `serve: ServeConfig | None`: the keys under it are checked against ServeConfig too
+    members = [a for a in typing.get_args(kind) if a is not type(None)]
+    if len(members) == 1 and dataclasses.is_dataclass(members[0]):
+        return members[0]
+    return kind
 
 
 #: Subtrees whose floats may exceed :data:`MAX_MAGNITUDE` (they count work, not the world).
