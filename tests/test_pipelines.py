@@ -371,3 +371,73 @@ def test_a_wheel_install_runs_a_stage_from_a_temporary_directory(tmp_path):
     )
     assert model.returncode == 0, model.stderr[-2000:]
     shutil.rmtree(venv)
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            stat = (proc / "stat").read_text()
+        except OSError:
+            continue
+        if proc.name.isdigit() and int(stat.rpartition(")")[2].split()[1]) == pid:
+            found.append(int(proc.name))
+    return found
+
+
+@pytest.mark.parametrize(
+    ("fault", "status", "code", "line"),
+    [
+        ("worker killed", "FAILED", 1, "error: WorkerError: a worker process died"),
+        ("SIGINT", "KILLED", 130, "interrupted: paper stopped by Ctrl-C"),
+        ("SIGTERM", "KILLED", 143, "terminated: paper stopped by SIGTERM"),
+    ],
+)
+def test_a_fault_mid_run_is_one_line_ends_the_run_and_leaves_no_workers(
+    tmp_path, fault, status, code, line
+):
+    """A killed worker used to hang the stage for ever (multiprocessing.Pool waits for its
+    task); Ctrl-C printed a long traceback; SIGTERM outside the MLflow run's scope left the
+    workers running."""
+    import signal
+    import time
+
+    base = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    out = tmp_path / "run"
+    busy = [
+        "model.nodes.reservoir.units=100",
+        "demonstrator.n_demos=40",
+        "protocol.reservoirs=4",
+        "protocol.runs_per_reservoir=20",
+        "protocol.workers=2",
+        f"hydra.run.dir={out}",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipelines.paper", *busy],
+        cwd=tmp_path,
+        env={**base, "TQDM_DISABLE": "1"},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    # a worker dies while busy (the pairs start before the run opens; its loss surfaces
+    # inside the run); a signal comes once the run is open
+    record = out / "mlflow_run.json"
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        if len(_children(proc.pid)) >= 2 and (fault == "worker killed" or record.exists()):
+            break
+        time.sleep(0.05)
+    workers = _children(proc.pid)
+    assert len(workers) >= 2, proc.communicate()[1][-3000:]
+    if fault == "worker killed":
+        os.kill(workers[0], signal.SIGKILL)
+    else:
+        proc.send_signal(signal.SIGINT if fault == "SIGINT" else signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == code, stderr[-3000:]
+    assert "Traceback" not in stderr
+    assert stderr.strip().splitlines()[-1].startswith(line)
+    assert all(not Path(f"/proc/{pid}").exists() for pid in workers)
+    (run,) = runs_of(tmp_path, "paper")
+    assert run.info.status == status

@@ -21,7 +21,9 @@ import functools
 import logging
 import os
 import shutil
+import signal
 import sys
+import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,8 @@ from typing import Any
 from omegaconf import DictConfig
 
 from tmaze.config import ConfigError, register_configs, shown, validate, validate_choices
+from tmaze.parallel import WorkerError
+from tmaze.tracking.runs import Terminated, sigterm_raises
 
 
 def _conf_dir() -> Path:
@@ -270,6 +274,25 @@ def _store_line(cfg: DictConfig) -> str:
     return f"MLflow store: {redact_credentials(uri)}{source}, experiment {cfg.tracking.experiment}"
 
 
+FAULTS = (OSError, WorkerError, MemoryError)
+"""Errors of the machine rather than of the code (a full disk, a refused connection, a
+worker killed): a stage that meets one says so in one line, exit status 1, the traceback in
+``<output>/traceback.txt`` (and the MLflow run's ``error/traceback.txt``)."""
+
+
+def _report_fault(err: BaseException, out: Path, run: Any) -> None:
+    where = out / "traceback.txt"
+    try:
+        where.write_text("".join(traceback.format_exception(type(err), err, err.__traceback__)))
+    except OSError:
+        where = None
+    run_id = getattr(run, "run_id", None)
+    ended = f"; MLflow run {run_id} ended FAILED" if run_id and not run.reused else ""
+    trace = f"; traceback in {where}" if where is not None else ""
+    print(f"error: {type(err).__name__}: {err}{ended}{trace}", file=sys.stderr)
+    err.printed = True
+
+
 StageTask = Callable[[DictConfig, Any, Path], float]
 Precheck = Callable[[DictConfig, list[str]], None]
 Covers = Callable[[DictConfig, list[str]], list[DictConfig]]
@@ -395,7 +418,8 @@ def stage_main(
             hydra_cfg = HydraConfig.get()
             out = output_dir()
             started = None
-            with contextlib.ExitStack() as stack:
+            # SIGTERM unwinds like Ctrl-C: started workers are stopped, a run ends KILLED
+            with contextlib.ExitStack() as stack, sigterm_raises():
                 try:
                     check_stage(cfg, config_name, dict(hydra_cfg.runtime.choices), task_overrides())
                     cells = None
@@ -437,14 +461,20 @@ def stage_main(
                         raise  # a failed job: Hydra runs the rest of the sweep, then reports it
                     sys.exit(2)
                 with console():
-                    if run.reused:
-                        if started is not None:
-                            started.cancel()
-                        value = run.metrics()[objective]
-                    elif prestart is not None:
-                        value = task(cfg, run, out, started=started)
-                    else:
-                        value = task(cfg, run, out)
+                    try:
+                        if run.reused:
+                            if started is not None:
+                                started.cancel()
+                            value = run.metrics()[objective]
+                        elif prestart is not None:
+                            value = task(cfg, run, out, started=started)
+                        else:
+                            value = task(cfg, run, out)
+                    except FAULTS as err:  # the run (if any) has ended FAILED by now
+                        _report_fault(err, out, run)
+                        if _in_multirun():
+                            raise
+                        sys.exit(1)
             print(report(config_name, out, run, stages.result_text(config_name, out)), flush=True)
             return value
 
@@ -465,6 +495,12 @@ def stage_main(
             try:
                 check_group_overrides(sys.argv[1:])
                 return app()
+            except KeyboardInterrupt:
+                print(f"interrupted: {config_name} stopped by Ctrl-C", file=sys.stderr)
+                sys.exit(128 + signal.SIGINT)
+            except Terminated:
+                print(f"terminated: {config_name} stopped by SIGTERM", file=sys.stderr)
+                sys.exit(128 + signal.SIGTERM)
             except Exception as err:
                 bad_input = as_config_error(err)
                 if bad_input is None:

@@ -149,7 +149,7 @@ def reap_dead_runs(experiment_id: str) -> list[str]:
 # Run lifecycle helpers
 
 
-class _Terminated(SystemExit):
+class Terminated(SystemExit):
     """Raised by the SIGTERM handler so the run is ended KILLED on the way out."""
 
 
@@ -157,7 +157,7 @@ def exit_status(exc: BaseException | None) -> str:
     """MLflow run status for a block that ended with ``exc`` (None: normally)."""
     if exc is None:
         return "FINISHED"
-    if isinstance(exc, (KeyboardInterrupt, _Terminated)):
+    if isinstance(exc, (KeyboardInterrupt, Terminated)):
         return "KILLED"
     if isinstance(exc, SystemExit) and exc.code in (0, None):
         return "FINISHED"
@@ -189,13 +189,13 @@ def _end_run(run_id: str, status: str) -> None:
 
 @contextlib.contextmanager
 def sigterm_raises() -> Iterator[None]:
-    """While active, SIGTERM raises :class:`_Terminated` so open runs end KILLED, then exit."""
+    """While active, SIGTERM raises :class:`Terminated` so open runs end KILLED, then exit."""
     if threading.current_thread() is not threading.main_thread():
         yield  # signal handlers can only be installed from the main thread
         return
 
     def handler(signum: int, frame: Any) -> None:
-        raise _Terminated(128 + signum)
+        raise Terminated(128 + signum)
 
     previous = signal.signal(signal.SIGTERM, handler)
     try:

@@ -47,8 +47,8 @@ from tmaze.tracking.provenance import (
 from tmaze.tracking.runs import (
     PARENT_RUN_ENV,
     TAG_KILLED_REASON,
+    Terminated,
     _create_run,
-    _Terminated,
     log_params,
     read_run_record,
     reap_dead_runs,
@@ -266,7 +266,7 @@ class MLflowSweepCallback(Callback):
 
         def on_sigterm(signum: int, frame: Any) -> None:
             self._interrupted = True
-            raise _Terminated(128 + signum)
+            raise Terminated(128 + signum)
 
         for sig, handler in ((signal.SIGINT, on_sigint), (signal.SIGTERM, on_sigterm)):
             self._previous_handlers[sig] = signal.signal(sig, handler)
