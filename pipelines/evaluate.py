@@ -18,12 +18,13 @@ from omegaconf import DictConfig
 
 from tmaze.app import progress_enabled, stage_main
 from tmaze.protocol import cell_metrics, train_controllers
-from tmaze.serve.client import connect, remote_tags
+from tmaze.serve.client import remote_tags
 from tmaze.stages import (
     CELL_OUTPUTS,
     CONTROLLERS_DIR,
+    RemoteControllers,
     cell_name,
-    check_controllers_fit,
+    connect_remote,
     describe,
     evaluate,
     load_controllers_input,
@@ -39,15 +40,13 @@ log = logging.getLogger(__name__)
     objective="success_overall",
     consumes={CONTROLLERS_DIR: load_controllers_input},
     results=["tables.json", "tables.md"],
+    prestart=connect_remote,  # a remote engine's server is checked before the run opens
 )
-def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
+def main(cfg: DictConfig, run: StageRun, out: Path, started: RemoteControllers) -> float:
     progress = progress_enabled()
-    remote = cfg.evaluator.engine == "remote"
-    if remote:  # the controllers stay on the server; only the simulator runs here
-        server = connect(cfg.evaluator.endpoint)
-        controllers = server.controllers()
-        check_controllers_fit(controllers, cfg, f"{server.endpoint} ({server.source})")
-        run.set_tags(remote_tags(server))
+    if started.server is not None:  # the controllers stay on the server; the simulator runs here
+        controllers = started.controllers
+        run.set_tags(remote_tags(started.server))
     else:
         controllers = run.inputs.get(CONTROLLERS_DIR)
     if controllers is None:
@@ -57,8 +56,7 @@ def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
         run.log_controllers(cfg, trained)
         run.log_metrics(training_means([t.metrics for t in trained]))
     cell, _ = evaluate(cfg, controllers, out, progress=progress)
-    if remote:
-        server.close()
+    started.cancel()
     run.log_metrics(cell_metrics(cell))
     run.log_table([cell], "tables/success.json")
     for name in CELL_OUTPUTS:

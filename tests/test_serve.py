@@ -285,6 +285,43 @@ def test_remote_engine_refuses_local_controllers(controllers) -> None:
         evaluate_closed_loop(controllers, env, robot, 0.01, 2, 0, engine="remote")
 
 
+def test_a_remote_evaluate_checks_its_server_before_the_run_opens(serve) -> None:
+    """evaluate's prestart: no server at the endpoint is a config error naming
+    evaluator.endpoint, a server whose controllers do not fit is an input error (both exit 2
+    with no run and no folder); it used to be a traceback and a FAILED run."""
+    from tmaze.products import ProductError
+    from tmaze.stages import connect_remote
+
+    with socket.socket() as free:
+        free.bind(("127.0.0.1", 0))
+        nobody = f"tcp://127.0.0.1:{free.getsockname()[1]}"
+    cfg = compose_config(
+        "evaluate", [*SMALL, "evaluator.engine=remote", f"evaluator.endpoint={nobody}"]
+    )
+    with pytest.raises(ConfigError, match=r"^evaluator\.endpoint: got .*cannot connect"):
+        connect_remote(cfg, [], Path("unused"))
+    served = serve()
+    cfg = compose_config(
+        "evaluate", [*SMALL, "evaluator.engine=remote", f"evaluator.endpoint={served.endpoint}"]
+    )
+    with pytest.raises(ProductError, match=r"2 controllers; protocol\.reservoirs is 10"):
+        connect_remote(cfg, [], Path("unused"))
+    assert wait_for(lambda: served.server.n_connections == 0)  # closed after the refusal
+    fits = compose_config(
+        "evaluate",
+        [
+            *SMALL,
+            "protocol.reservoirs=2",
+            "evaluator.engine=remote",
+            f"evaluator.endpoint={served.endpoint}",
+        ],
+    )
+    started = connect_remote(fits, [], Path("unused"))
+    assert len(started.controllers) == 2
+    started.cancel()
+    assert connect_remote(compose_config("evaluate", SMALL), [], Path("unused")).server is None
+
+
 def test_the_standard_library_client_in_the_docs_drives_a_robot(serve, controllers, sensors):
     """docs/serve.md's ~30-line client (struct + socket only) agrees with the spec."""
     text = (Path(__file__).resolve().parents[1] / "docs" / "serve.md").read_text()

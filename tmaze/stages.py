@@ -12,13 +12,21 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
 from tmaze.app import CONF_DIR, compose_config
-from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object, validate
+from tmaze.config import (
+    ConfigError,
+    DemonstratorConfig,
+    EnvConfig,
+    RobotConfig,
+    to_object,
+    validate,
+)
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
@@ -180,6 +188,51 @@ def check_controllers_fit(controllers: list[Controller], cfg: DictConfig, source
             f"{source}: {len(controllers)} controllers; protocol.reservoirs is "
             f"{cfg.protocol.reservoirs}"
         )
+
+
+@dataclass
+class RemoteControllers:
+    """The ``evaluate`` stage's server connection, opened before its MLflow run
+    (:func:`connect_remote`); ``server`` and ``controllers`` are None unless
+    ``evaluator.engine=remote``."""
+
+    server: Any = None  # tmaze.serve.client.Client
+    controllers: list | None = None
+
+    def cancel(self) -> None:
+        """Close the connection (the server frees its sessions); idempotent."""
+        if self.server is not None:
+            self.server.close()
+
+
+def connect_remote(
+    cfg: DictConfig, overrides: list[str], out: Path, cells: list[DictConfig] | None = None
+) -> RemoteControllers:
+    """The ``evaluate`` stage's prestart: with ``evaluator.engine=remote``, connect to the
+    server and check its controllers against the config before any run or folder exists,
+    so an endpoint where no server answers is one config error (exit 2), like a
+    ``tracking.uri`` where no MLflow server answers, and controllers that do not fit are an
+    input error."""
+    if cfg.evaluator.engine != "remote":
+        return RemoteControllers()
+    from tmaze.serve.client import ServerGone, connect
+
+    try:
+        server = connect(cfg.evaluator.endpoint)
+    except ServerGone as err:
+        raise ConfigError(
+            "evaluator.endpoint",
+            f"got {cfg.evaluator.endpoint!r}: {err}",
+            "tcp://host:port of a running `python -m pipelines.serve` (engine=remote)",
+        ) from None
+    started = RemoteControllers(server)
+    try:
+        started.controllers = server.controllers()
+        check_controllers_fit(started.controllers, cfg, f"{server.endpoint} ({server.source})")
+    except BaseException:
+        started.cancel()
+        raise
+    return started
 
 
 def train(
