@@ -285,6 +285,21 @@ def test_remote_engine_refuses_local_controllers(controllers) -> None:
         evaluate_closed_loop(controllers, env, robot, 0.01, 2, 0, engine="remote")
 
 
+def test_a_server_that_cannot_listen_says_where_in_one_line(controllers) -> None:
+    """A host that does not resolve was a bare socket.gaierror; a taken port says the same."""
+    engine = make_engine(controllers, "batched")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        for host, at in (("256.1.1.1", "256.1.1.1:0"), ("127.0.0.1", f"127.0.0.1:{port}")):
+            config = settings(f"serve.host={host}", f"serve.port={0 if '256' in host else port}")
+            server = ControllerServer(engine, config, None, {"controllers": {}})
+            with pytest.raises(OSError, match=f"^cannot listen on {at}: ") as err:
+                server.bind()
+            assert "\n" not in str(err.value)
+
+
 def test_a_remote_evaluate_checks_its_server_before_the_run_opens(serve) -> None:
     """evaluate's prestart: no server at the endpoint is a config error naming
     evaluator.endpoint, a server whose controllers do not fit is an input error (both exit 2
