@@ -684,6 +684,26 @@ def test_a_damaged_store_is_refused_not_replaced(store: Path, damage: str) -> No
 
 
 @pytest.mark.slow
+def test_a_store_locked_past_the_busy_timeout_starts_no_run(store: Path) -> None:
+    """Another process holding the SQLite write lock (beyond MLflow's ~20 s busy timeout)
+    was an MlflowException traceback from create_run; it is a StoreError, so the stage says
+    one line and leaves neither a run nor a folder."""
+    db = _store_with_a_run(store)
+    holder = sqlite3.connect(db, timeout=1, isolation_level=None)
+    holder.execute("BEGIN EXCLUSIVE")
+    try:
+        with pytest.raises(tracking.StoreError, match="cannot create the stage's run") as err:
+            with tracking.stage_run(make_cfg("seed=3"), "demonstrate", store):
+                pytest.fail("a run started on a locked store")
+        assert "\n" not in str(err.value)
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+    with sqlite3.connect(db) as con:
+        assert con.execute("select status from runs").fetchall() == [("FINISHED",)]
+
+
+@pytest.mark.slow
 def test_a_read_only_store_serves_reuse(store: Path) -> None:
     if (
         shutil.which("unshare") is None

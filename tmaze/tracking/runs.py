@@ -765,7 +765,16 @@ def _started(
         if not _run_exists(parent):
             log.warning("%s=%s is not a run of this store; not nesting", PARENT_RUN_ENV, parent)
             parent = None
-    run_id = _create_run(store.experiment_id, " ".join([stage, *(overrides or [])]), tags, parent)
+    try:
+        run_id = _create_run(
+            store.experiment_id, " ".join([stage, *(overrides or [])]), tags, parent
+        )
+    except Exception as err:  # e.g. a SQLite store locked beyond MLflow's busy timeout
+        reason = str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
+        raise StoreError(
+            f"{store.display_uri}: cannot create the stage's run ({clip(reason, 200)}); "
+            "nothing was started -- try again once the store is free, or use tracking=off"
+        ) from err
     handle = StageRun(
         run_id, store=store, inputs=inputs, upstream=upstream, cells=cells, _live=True
     )
