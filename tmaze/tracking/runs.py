@@ -770,7 +770,10 @@ def _started(
             store.experiment_id, " ".join([stage, *(overrides or [])]), tags, parent
         )
     except Exception as err:  # e.g. a SQLite store locked beyond MLflow's busy timeout
-        reason = str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
+        root: BaseException = err  # MLflow wraps SQLAlchemy wraps sqlite3: say the driver's
+        while root.__cause__ is not None or root.__context__ is not None:
+            root = root.__cause__ or root.__context__  # type: ignore[assignment]
+        reason = (str(root).strip().splitlines() or [type(root).__name__])[0]
         raise StoreError(
             f"{store.display_uri}: cannot create the stage's run ({clip(reason, 200)}); "
             "nothing was started -- try again once the store is free, or use tracking=off"
