@@ -17,6 +17,8 @@ from omegaconf import DictConfig
 
 from tmaze.app import stage_main
 from tmaze.serve.stage import (
+    Listening,
+    listen_first,
     load_served_controllers,
     open_server,
     serve_until_signal,
@@ -33,9 +35,10 @@ log = logging.getLogger(__name__)
     objective="robot_steps",
     consumes={CONTROLLERS_DIR: load_served_controllers},
     results=["serve_stats.json"],
+    prestart=listen_first,
 )
-def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
-    server = open_server(cfg, run.inputs[CONTROLLERS_DIR])
+def main(cfg: DictConfig, run: StageRun, out: Path, started: Listening) -> float:
+    server = open_server(cfg, run.inputs[CONTROLLERS_DIR], started)
     run.set_tags(server_tags(server))
     run.describe(f"serve: {server.info.n_controllers} controllers on {server.endpoint}.")
 

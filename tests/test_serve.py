@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
 import signal
 import socket
 import subprocess
@@ -27,7 +28,8 @@ from tmaze.evaluate import evaluate_closed_loop
 from tmaze.models.controller import Controller
 from tmaze.serve import RemoteError, ServerGone, connect, wire
 from tmaze.serve.engine import ENGINES, make_engine
-from tmaze.serve.server import ControllerServer
+from tmaze.serve.server import ControllerServer, ListenError
+from tmaze.serve.stage import ServedControllers, listen_first, open_server
 from tmaze.serve.stats import LatencyHistogram
 from tmaze.serve.wire import ErrorCode, MessageType
 
@@ -292,12 +294,96 @@ def test_a_server_that_cannot_listen_says_where_in_one_line(controllers) -> None
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        for host, at in (("256.1.1.1", "256.1.1.1:0"), ("127.0.0.1", f"127.0.0.1:{port}")):
+        for host, at, setting in (
+            ("256.1.1.1", "256.1.1.1:0", "host"),
+            ("127.0.0.1", f"127.0.0.1:{port}", "port"),
+        ):
             config = settings(f"serve.host={host}", f"serve.port={0 if '256' in host else port}")
             server = ControllerServer(engine, config, None, {"controllers": {}})
-            with pytest.raises(OSError, match=f"^cannot listen on {at}: ") as err:
+            with pytest.raises(ListenError, match=f"^cannot listen on {at}: ") as err:
                 server.bind()
-            assert "\n" not in str(err.value)
+            assert "\n" not in str(err.value) and err.value.setting == setting
+            assert pickle.loads(pickle.dumps(err.value)).setting == setting  # from a sweep job
+
+
+def test_serve_listens_before_its_run_opens_and_a_taken_port_is_a_config_error(
+    controllers,
+) -> None:
+    """serve's prestart: the socket is bound before any run or folder exists, so a taken
+    port (or a host that is not this machine's) is one config error naming the key, exit 2;
+    the server then takes that very socket."""
+    served = ServedControllers(controllers, "test", "0" * 64)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        cfg = compose_config("serve", ["inputs.controllers=unused", f"serve.port={port}"])
+        with pytest.raises(ConfigError, match=rf"^serve\.port: got {port}: cannot listen on"):
+            listen_first(cfg, [], Path("unused"))
+    cfg = compose_config("serve", ["inputs.controllers=unused", "serve.host=256.1.1.1"])
+    with pytest.raises(ConfigError, match=r"^serve\.host: got '256\.1\.1\.1': cannot listen"):
+        listen_first(cfg, [], Path("unused"))
+    cfg = compose_config("serve", ["inputs.controllers=unused", "serve.port=0"])
+    listening = listen_first(cfg, [], Path("unused"))
+    port = listening.listener.getsockname()[1]
+    server = open_server(cfg, served, listening)
+    assert listening.listener is None  # the server's now: cancel() leaves it open
+    listening.cancel()
+    assert server.endpoint == f"tcp://127.0.0.1:{port}"
+    thread = threading.Thread(target=server.serve)
+    thread.start()
+    try:
+        client = connect(server.endpoint)  # the socket listen_first bound serves
+        assert client.controllers() and client.close() is None
+    finally:
+        server.stop()
+        thread.join(timeout=30)
+    dropped = listen_first(cfg, [], Path("unused"))
+    port = dropped.listener.getsockname()[1]
+    dropped.cancel()  # e.g. the store failed: the port is free again
+    with pytest.raises(ConnectionRefusedError):
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+
+
+@pytest.mark.slow
+def test_the_serve_stage_refuses_a_taken_port_with_no_run_and_no_folder(
+    controllers, tmp_path
+) -> None:
+    from tmaze.models.store import save_controllers
+
+    save_controllers(controllers, compose_config("train", SMALL).model, tmp_path / "c")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pipelines.serve",
+                f"inputs.controllers={tmp_path / 'c'}",
+                f"serve.port={port}",
+                f"hydra.run.dir={tmp_path / 'out'}",
+            ],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            env=STAGE_ENV,
+            timeout=300,
+        )
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"config error: serve.port: got {port}: cannot listen on"), last
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "out").exists()
+    assert not (tmp_path / "mlruns").exists() or not _runs_in(tmp_path / "mlruns")
+
+
+def _runs_in(store: Path) -> list:
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{store / 'mlflow.db'}")
+    return client.search_runs([e.experiment_id for e in client.search_experiments()])
 
 
 def test_a_remote_evaluate_checks_its_server_before_the_run_opens(serve) -> None:

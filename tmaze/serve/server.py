@@ -19,6 +19,7 @@ a SIGTERM handler) ends the loop and closes every connection, so clients see the
 
 from __future__ import annotations
 
+import errno
 import hmac
 import logging
 import os
@@ -87,6 +88,44 @@ class _Connection:
         self.reading = True
 
 
+class ListenError(OSError):
+    """The server cannot listen where it is told to; ``setting`` names the culprit:
+    ``host`` (does not resolve, not this machine's) or ``port`` (taken, not allowed)."""
+
+    def __init__(self, message: str, setting: str) -> None:
+        super().__init__(message)
+        self.setting = setting
+
+    def __reduce__(self) -> tuple:  # pickles (OSError's own reduce drops ``setting``)
+        return type(self), (str(self), self.setting)
+
+
+def listen(host: str, port: int) -> socket.socket:
+    """A non-blocking TCP socket listening on ``host``:``port`` (0: any free port).
+
+    Raises
+    ------
+    ListenError
+        One line, ``cannot listen on host:port: <reason>``.
+    """
+    try:  # a host that does not resolve fails here, one that is not ours in bind
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except OSError as err:
+        raise ListenError(f"cannot listen on {host}:{port}: {err.strerror}", "host") from None
+    family, _, _, _, address = infos[0]
+    listener = socket.socket(family, socket.SOCK_STREAM)
+    listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        listener.bind(address)
+    except OSError as err:
+        listener.close()
+        setting = "host" if err.errno == errno.EADDRNOTAVAIL else "port"
+        raise ListenError(f"cannot listen on {host}:{port}: {err.strerror}", setting) from None
+    listener.listen(_BACKLOG)
+    listener.setblocking(False)
+    return listener
+
+
 class ControllerServer:
     """Serves a session engine's controllers on a TCP socket (protocol: :mod:`~tmaze.serve.wire`).
 
@@ -150,27 +189,15 @@ class ControllerServer:
 
     # --- lifecycle -----------------------------------------------------------------------
 
-    def bind(self) -> str:
-        """Open the listening socket; return its ``tcp://host:port`` (the real port if 0)."""
+    def bind(self, listener: socket.socket | None = None) -> str:
+        """Open the listening socket (or take ``listener``, one :func:`listen` opened); return
+        its ``tcp://host:port`` (the real port if 0)."""
         if self._listener is not None:
             return self.endpoint  # type: ignore[return-value]
-        host, port = self.settings.host, self.settings.port
-        try:  # a host that does not resolve fails here, one that is not ours in bind
-            infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
-        except OSError as err:
-            raise OSError(f"cannot listen on {host}:{port}: {err.strerror}") from None
-        family, _, _, _, address = infos[0]
-        listener = socket.socket(family, socket.SOCK_STREAM)
-        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            listener.bind(address)
-        except OSError as err:
-            listener.close()
-            raise OSError(f"cannot listen on {host}:{port}: {err.strerror}") from None
-        listener.listen(_BACKLOG)
-        listener.setblocking(False)
+        if listener is None:
+            listener = listen(self.settings.host, self.settings.port)
         self._listener = listener
-        self.endpoint = wire.format_endpoint(host, listener.getsockname()[1])
+        self.endpoint = wire.format_endpoint(self.settings.host, listener.getsockname()[1])
         return self.endpoint
 
     def stop(self) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import socket
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -14,12 +15,13 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from tmaze.config import ServeConfig, to_object
+from tmaze.errors import ConfigError
 from tmaze.models.controller import Controller
 from tmaze.models.store import load_controllers
 from tmaze.products import manifest_sha256
 from tmaze.serve.engine import make_engine
 from tmaze.serve.priority import set_realtime_priority
-from tmaze.serve.server import ControllerServer
+from tmaze.serve.server import ControllerServer, ListenError, listen
 from tmaze.serve.stats import ServerStats
 
 log = logging.getLogger(__name__)
@@ -49,9 +51,50 @@ def load_served_controllers(
     return ServedControllers(controllers, source, manifest_sha256(path))
 
 
-def open_server(cfg: DictConfig, served: ServedControllers) -> ControllerServer:
+@dataclass
+class Listening:
+    """The ``serve`` stage's listening socket, opened before its MLflow run
+    (:func:`listen_first`) and handed to the server with :meth:`take`."""
+
+    listener: socket.socket | None
+
+    def take(self) -> socket.socket:
+        """The socket, now the caller's to close."""
+        listener, self.listener = self.listener, None
+        if listener is None:
+            raise RuntimeError("the listening socket was taken or closed already")
+        return listener
+
+    def cancel(self) -> None:
+        """Close the socket unless it was taken; idempotent."""
+        if self.listener is not None:
+            self.listener.close()
+            self.listener = None
+
+
+def listen_first(
+    cfg: DictConfig, overrides: list[str], out: Path, cells: list[DictConfig] | None = None
+) -> Listening:
+    """The ``serve`` stage's prestart: listen on ``serve.host``:``serve.port`` before any
+    run or folder exists, so a port that is taken or a host that is not this machine's is
+    one config error (exit 2) rather than a FAILED run."""
+    settings = to_object(cfg.serve, ServeConfig)
+    try:
+        return Listening(listen(settings.host, settings.port))
+    except ListenError as err:
+        if err.setting == "host":
+            value, allowed = settings.host, "a host name or address of this machine"
+        else:
+            value, allowed = settings.port, "a free port (0 = any free one)"
+        raise ConfigError(f"serve.{err.setting}", f"got {value!r}: {err}", allowed) from None
+
+
+def open_server(
+    cfg: DictConfig, served: ServedControllers, listening: Listening | None = None
+) -> ControllerServer:
     """Build the ``serve.engine`` session engine over ``served`` and bind the server's
-    socket (``serve.host`` / ``serve.port``).
+    socket (``serve.host`` / ``serve.port``), or take the one ``listening`` holds (from
+    :func:`listen_first`).
 
     The token is the value of the environment variable ``serve.token_env`` (none if unset).
     """
@@ -73,7 +116,7 @@ def open_server(cfg: DictConfig, served: ServedControllers) -> ControllerServer:
     }
     engine = make_engine(served.controllers, settings.engine)
     server = ControllerServer(engine, settings, token, details)
-    server.bind()
+    server.bind(listening.take() if listening is not None else None)
     return server
 
 
