@@ -60,10 +60,10 @@ def die_or_sleep(kind: str) -> str:
 
 
 def test_a_worker_that_dies_is_an_error_not_a_hang_and_stops_the_others() -> None:
-    pool = TaskPool(die_or_sleep, [("sleep",), ("die",)], 2)
+    pool = TaskPool(die_or_sleep, [("sleep",), ("die",)], 2, names=["slow one", "doomed one"])
     workers = [p.pid for p in multiprocessing.active_children()]
     started = time.monotonic()
-    with pytest.raises(WorkerError, match="worker process died"):
+    with pytest.raises(WorkerError, match=r"worker process died .* with slow one, doomed one unf"):
         list(pool.results())
     assert time.monotonic() - started < 20  # the sleeping worker's 30 s were not waited for
     assert all(not Path(f"/proc/{pid}").exists() for pid in workers)

@@ -72,10 +72,19 @@ class TaskPool:
         the workers best).
     workers : int
         Processes; 1 runs every task here, in order.
+    names : sequence of str, optional
+        What each task is (``"A, 7 sensors"``), for the error of a worker that dies.
     """
 
-    def __init__(self, fn: Callable[..., R], tasks: Sequence[tuple], workers: int) -> None:
+    def __init__(
+        self,
+        fn: Callable[..., R],
+        tasks: Sequence[tuple],
+        workers: int,
+        names: Sequence[str] | None = None,
+    ) -> None:
         self._fn, self._tasks = fn, list(tasks)
+        self._names = list(names) if names is not None else [f"task {i}" for i in range(len(tasks))]
         self._pool: Any = None
         self._pending: list[concurrent.futures.Future] = []
         self._here = workers <= 1 or len(self._tasks) <= 1
@@ -107,17 +116,20 @@ class TaskPool:
             return
         if self._pool is None:
             raise RuntimeError("TaskPool.results after cancel")
+        finished: set[int] = set()
         try:
             for future in concurrent.futures.as_completed(self._pending):
                 try:
                     i, result, error, trace = future.result()
                 except BrokenProcessPool:
+                    unfinished = [n for i, n in enumerate(self._names) if i not in finished]
                     raise WorkerError(
-                        "a worker process died before it finished its task (killed by a "
-                        "signal or out of memory); the other workers were stopped"
+                        "a worker process died (killed by a signal or out of memory) with "
+                        f"{', '.join(unfinished)} unfinished; the other workers were stopped"
                     ) from None
                 if error is not None:
                     raise error from WorkerError(f"in a worker process:\n{trace}")
+                finished.add(i)
                 yield i, result
         finally:
             self.cancel()

@@ -662,7 +662,8 @@ class ProtocolRun:
             figures = {c[2]: shown[c] for c in plan.cells() if c in shown}
             tasks.append((pair_cfgs, self.pending / str(t), figures))
         workers = available_workers(int(cfg.protocol.workers), len(tasks))
-        self._pool = TaskPool(run_pair, tasks, workers)
+        names = [f"{self.plans[i].env} sensors{self.plans[i].sensors}" for i in self.order]
+        self._pool = TaskPool(run_pair, tasks, workers, names)
 
     def collect(
         self,
