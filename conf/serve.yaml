@@ -9,13 +9,14 @@ defaults:
   - evaluator: default
   - protocol: paper
   - model: esn
-  - tracking: sqlite
+  - tracking: default
   - limits: default
   - experiment: null
   - sweep: null
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow
+  - override hydra/help: tmaze
   - _self_
 
 stage: serve
@@ -25,6 +26,11 @@ force: true                # a server always serves: never "reuse" an earlier se
 
 # One folder per launching process (see conf/evaluate.yaml).
 hydra:
+  help:
+    header: |-
+      tmaze serve: trained controllers (inputs.controllers) behind a TCP socket
+      (serve.host:serve.port), stepped in real time, one session per robot; runs until
+      SIGTERM or Ctrl-C (protocol: docs/serve.md).
   run:
     dir: outputs/${hydra.job.config_name}/${now:%Y-%m-%d_%H-%M-%S}_${oc.env:TMAZE_LAUNCH_ID}
   sweep:

@@ -283,7 +283,8 @@ def evaluate(
 
 
 CELL_OUTPUTS = ("tables.json", "tables.md", "episodes.npz", "episode.png", "final_positions.png")
-"""What :func:`write_cell_outputs` writes (an evaluate run's and a paper cell run's artifacts)."""
+"""What :func:`write_cell_outputs` writes: an evaluate run's artifacts; a paper cell run's
+are the same but ``episode.png`` (the paper stage draws Figs. 4-5 instead)."""
 
 
 def write_cell_outputs(

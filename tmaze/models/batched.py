@@ -1112,7 +1112,7 @@ def compile_sessions(
         same model config; their index is what :meth:`SessionPool.open` takes.
     dtype : numpy float type, default np.float64
         ``np.float32`` halves memory traffic; commands then agree with the float64
-        reference to ~1e-4 [deg, d.u.] over an episode.
+        reference to ~1e-4 of their scale (``output_scale``: 15 deg, 17 d.u.) over an episode.
     layout : {"auto", "sparse", "dense"}
         Memory layout (module docstring); ``auto`` picks ``sparse`` for sparse reservoirs.
 

@@ -16,7 +16,7 @@ The stages use it through :func:`tmaze.app.stage_main`; directly::
         if run.reused:
             return run.metrics()["nrmse_turn"]
         ...
-        run.log_controllers(trained, cfg)
+        run.log_controllers(cfg, trained)
         run.log_metrics({"nrmse_turn": 0.1})
 
 Failure semantics: an exception inside ``stage_run`` ends the run FAILED with the exception
