@@ -356,20 +356,12 @@ def test_the_serve_stage_refuses_a_taken_port_with_no_run_and_no_folder(
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        proc = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "pipelines.serve",
-                f"inputs.controllers={tmp_path / 'c'}",
-                f"serve.port={port}",
-                f"hydra.run.dir={tmp_path / 'out'}",
-            ],
-            capture_output=True,
-            text=True,
-            cwd=tmp_path,
-            env=STAGE_ENV,
-            timeout=300,
+        proc = stage_process(
+            tmp_path,
+            "serve",
+            f"inputs.controllers={tmp_path / 'c'}",
+            f"serve.port={port}",
+            out=tmp_path / "out",
         )
     assert proc.returncode == 2, proc.stderr[-2000:]
     last = proc.stderr.strip().splitlines()[-1]
@@ -814,9 +806,9 @@ TOKEN = "tok-7f3a9c"
 STAGE_ENV = {**os.environ, "OMP_NUM_THREADS": "1", "TMAZE_SERVE_TOKEN": TOKEN}
 
 
-def run_stage(tmp_path: Path, stage: str, *overrides: str, name: str) -> Path:
-    out = tmp_path / name
-    proc = subprocess.run(
+def stage_process(tmp_path: Path, stage: str, *overrides: str, out: Path):
+    """``python -m pipelines.<stage>`` run to its end in ``tmp_path``, output in ``out``."""
+    return subprocess.run(
         [sys.executable, "-m", f"pipelines.{stage}", *overrides, f"hydra.run.dir={out}"],
         capture_output=True,
         text=True,
@@ -824,6 +816,11 @@ def run_stage(tmp_path: Path, stage: str, *overrides: str, name: str) -> Path:
         env=STAGE_ENV,
         timeout=600,
     )
+
+
+def run_stage(tmp_path: Path, stage: str, *overrides: str, name: str) -> Path:
+    out = tmp_path / name
+    proc = stage_process(tmp_path, stage, *overrides, out=out)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out
 
