@@ -73,7 +73,7 @@ class TaskPool:
     workers : int
         Processes; 1 runs every task here, in order.
     names : sequence of str, optional
-        What each task is (``"A, 7 sensors"``), for the error of a worker that dies.
+        What each task is (``"A sensors7"``), for the error of a worker that dies.
     """
 
     def __init__(
@@ -122,7 +122,7 @@ class TaskPool:
                 try:
                     i, result, error, trace = future.result()
                 except BrokenProcessPool:
-                    unfinished = [n for i, n in enumerate(self._names) if i not in finished]
+                    unfinished = [n for k, n in enumerate(self._names) if k not in finished]
                     raise WorkerError(
                         "a worker process died (killed by a signal or out of memory) with "
                         f"{', '.join(unfinished)} unfinished; the other workers were stopped"
