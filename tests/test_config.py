@@ -58,6 +58,7 @@ def test_every_experiment_composes(experiment):
         ("robot.max_speed=-1", "robot.max_speed"),
         ("env.horizon=0", "env.horizon"),
         ("env.corridor_scale=0", "env.corridor_scale"),
+        ("env.sign_lit_from=sometimes", "env.sign_lit_from"),
         ("evaluator.engine=gpu", "evaluator.engine"),
         ("evaluator.sensor_noise=-1", "evaluator.sensor_noise"),
         ("protocol.runs_per_reservoir=7", "protocol.runs_per_reservoir"),

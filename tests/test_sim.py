@@ -13,7 +13,7 @@ import pytest
 
 from tmaze.config import EnvConfig, RobotConfig
 from tmaze.sim.batch import BatchSim
-from tmaze.sim.geometry import LEFT, NEITHER, RIGHT, MazeGeometry
+from tmaze.sim.geometry import LEFT, NEITHER, RIGHT, UNLIT, MazeGeometry
 from tmaze.sim.sensors import read_sensors
 from tmaze.sim.world import (
     build_space,
@@ -211,6 +211,43 @@ def test_sign_reads_sign_hue_and_walls_wall_hue(robot_name, geometry_a, robot3, 
     assert not sees.any()
 
 
+@pytest.mark.parametrize("robot_name", ["single", "robot7"])
+def test_unlit_sign_reads_as_the_wall_it_is_set_in(robot_name, geometry_a, robot3, robot7) -> None:
+    robot = single_ray(robot3) if robot_name == "single" else robot7
+    n, front = robot.n_sensors, robot.n_sensors // 2
+    e = geometry_a.env
+    y = 0.5 * (e.sign_y_min + e.sign_y_max)
+    # looking straight at the sign: at the left wall (sign left), at the right wall (sign right)
+    poses = np.array([[350.0, y, 180.0], [350.0, y, 0.0]])
+    sides = np.array([LEFT, RIGHT])
+    lit, lit_sees = read_sensors(geometry_a, robot, poses, sides, sign_lit=True)
+    dark, dark_sees = read_sensors(geometry_a, robot, poses, sides, sign_lit=False)
+    assert (lit[:, n + front] == e.sign_hue).all() and lit_sees[:, front].all()
+    assert (dark[:, n + front] == e.wall_hue).all()
+    assert not dark_sees.any()
+    # lit is the default
+    np.testing.assert_array_equal(read_sensors(geometry_a, robot, poses, sides)[0], lit)
+    # the light changes colours only: the same distances, the wall's hue where the sign was
+    np.testing.assert_array_equal(dark[:, :n], lit[:, :n])
+    np.testing.assert_array_equal(dark[:, n:], np.where(lit_sees, e.wall_hue, lit[:, n:]))
+
+
+def test_geometry_has_a_lit_row_per_side_and_an_unlit_row(geometry_a, geometry_b) -> None:
+    for g in (geometry_a, geometry_b):
+        e = g.env
+        assert g.hues.shape == g.is_sign.shape == (3, g.n_segments)
+        for side, x in ((LEFT, e.corridor_left_x), (RIGHT, e.corridor_right_x)):
+            # one sign segment, on that side's corridor wall, over the sign's stretch
+            (k,) = np.flatnonzero(g.is_sign[side])
+            assert g.starts[k, 0] == g.ends[k, 0] == x
+            assert sorted([g.starts[k, 1], g.ends[k, 1]]) == [e.sign_y_min, e.sign_y_max]
+            np.testing.assert_array_equal(
+                g.hues[side], np.where(g.is_sign[side], e.sign_hue, e.wall_hue)
+            )
+        assert not g.is_sign[UNLIT].any()
+        assert (g.hues[UNLIT] == e.wall_hue).all()
+
+
 def test_noisy_readings_stay_in_unit_interval(env_a, robot7) -> None:
     sim = BatchSim(env_a, robot7, sensor_noise=0.5)  # large σ: clipping must act
     rngs = make_rngs(3, 64)
@@ -240,15 +277,18 @@ def test_clean_colours_are_wall_sign_or_empty(geometry_b, robot7) -> None:
 
 @pytest.mark.parametrize("env_name", ["A", "B"])
 @pytest.mark.parametrize("robot_name", ["sensors3", "sensors7"])
-def test_fast_sensors_agree_with_pymunk(env_name, robot_name, env_a, env_b, robot3, robot7) -> None:
+@pytest.mark.parametrize("sign_lit", [True, False], ids=["lit", "unlit"])
+def test_fast_sensors_agree_with_pymunk(
+    env_name, robot_name, sign_lit, env_a, env_b, robot3, robot7
+) -> None:
     geometry = MazeGeometry.from_config(env_a if env_name == "A" else env_b)
     robot = robot3 if robot_name == "sensors3" else robot7
     rng = np.random.default_rng(11)
     n = 500
     poses = random_free_poses(geometry, robot.radius, n, rng)
     sides = rng.integers(0, 2, n)
-    fast, _ = read_sensors(geometry, robot, poses, sides)
-    worlds = [build_space(geometry, s) for s in (0, 1)]
+    fast, fast_sees = read_sensors(geometry, robot, poses, sides, sign_lit)
+    worlds = [build_space(geometry, s, sign_lit) for s in (0, 1)]
     ref = np.array(
         [
             pymunk_read_sensors(geometry, robot, p, int(s), world=worlds[s])
@@ -256,9 +296,10 @@ def test_fast_sensors_agree_with_pymunk(env_name, robot_name, env_a, env_b, robo
         ]
     )
     np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-9)
-    # the comparison covers the interesting cases: sign seen, saturated, near contact
+    # the comparison covers the interesting cases: sign seen (lit), saturated, near contact
     k = robot.n_sensors
-    assert (ref[:, k:] == geometry.env.sign_hue).any()
+    assert (ref[:, k:] == geometry.env.sign_hue).any() == sign_lit
+    assert fast_sees.any() == sign_lit
     if env_name == "B":  # in A's 600 d.u. arms the cones always hit a side wall in range
         assert (ref[:, :k] == 1.0).any()
     assert (ref[:, :k] < 0.02).any()
@@ -269,6 +310,15 @@ def test_pymunk_read_sensors_builds_its_own_space(geometry_a, robot3) -> None:
     for side in (0, 1):
         fast, _ = read_sensors(geometry_a, robot3, pose[None], np.array([side]))
         np.testing.assert_allclose(pymunk_read_sensors(geometry_a, robot3, pose, side), fast[0])
+    # beside the sign, the space it builds is lit or not as asked
+    e = geometry_a.env
+    beside = np.array([350.0, 0.5 * (e.sign_y_min + e.sign_y_max), 90.0])
+    for side in (0, 1):
+        for lit in (True, False):
+            fast, _ = read_sensors(geometry_a, robot3, beside[None], np.array([side]), lit)
+            ref = pymunk_read_sensors(geometry_a, robot3, beside, side, sign_lit=lit)
+            np.testing.assert_allclose(ref, fast[0])
+            assert (ref[robot3.n_sensors :] == e.sign_hue).any() == lit
 
 
 def test_build_space_maps_every_segment_once(geometry_a) -> None:
@@ -282,6 +332,11 @@ def test_build_space_maps_every_segment_once(geometry_a) -> None:
         assert hue == geometry_a.hues[1, i]
     with pytest.raises(ValueError, match="sign_side"):
         build_space(geometry_a, 2)
+    # unlit, every segment (the sign's stretch included) has the wall's hue
+    for side in (0, 1):
+        _, shapes = build_space(geometry_a, side, sign_lit=False)
+        assert sorted(i for i, _ in shapes.values()) == list(range(geometry_a.n_segments))
+        assert {hue for _, hue in shapes.values()} == {geometry_a.env.wall_hue}
 
 
 @pytest.mark.parametrize("env_name", ["A", "B"])
@@ -415,6 +470,84 @@ def test_robot_stands_still_during_warmup_whatever_the_commands(env_a, robot7) -
     assert not np.array_equal(observations[0], observations[-1])
     sim.step(np.tile([0.0, robot7.max_speed], (b, 1)))
     assert (np.linalg.norm(sim.poses[:, :2] - start[:, :2], axis=1) > 10.0).all()
+
+
+#: The paper's cue is "received while driving": at most this fraction of episodes may have
+#: the sign in view during the stand-still (experiments/calibrate.py, MAX_CUE_WARMUP_RATE).
+MAX_CUE_WARMUP_RATE = 0.02
+
+
+def sign_in_view_driving_straight(
+    env: EnvConfig, robot: RobotConfig, seed: int, n: int = 2000
+) -> np.ndarray:
+    """Whether the sign is in view at every observation, shape (n, T + 1), of ``n`` jittered
+    starts that stand through the warm-up, then drive straight up (turn 0, full speed)."""
+    sim = BatchSim(env, robot)
+    sim.reset(np.arange(n) % 2, make_rngs(seed, n))
+    seen = [sim.sees_sign.any(axis=1)]
+    straight = np.tile([0.0, robot.max_speed], (n, 1))
+    while sim.t < sim.n_steps:
+        sim.step(straight)
+        seen.append(sim.sees_sign.any(axis=1))
+    return np.array(seen).T
+
+
+@pytest.mark.parametrize(
+    ("env_name", "robot_name", "seed"),
+    [("A", "sensors3", 31), ("A", "sensors7", 32), ("B", "sensors3", 33), ("B", "sensors7", 34)],
+)
+def test_the_sign_is_seen_while_driving_not_during_the_warmup(
+    env_name, robot_name, seed, env_a, env_b, robot3, robot7
+) -> None:
+    env = env_a if env_name == "A" else env_b
+    robot = robot3 if robot_name == "sensors3" else robot7
+    assert env.sign_lit_from == "drive"  # the shipped world
+    assert robot.max_speed == 17.0
+    w = env.warmup_steps
+    seen = sign_in_view_driving_straight(env, robot, seed)
+    assert seen[:, :w].any(axis=1).mean() <= MAX_CUE_WARMUP_RATE
+    # driving straight up, most episodes see it; most of them after the first move, too
+    assert seen[:, w:].any(axis=1).mean() >= 0.95
+    assert seen[:, w + 1 :].any(axis=1).mean() >= 0.9
+    # lit from the start, the same episodes drive the same and see the sign at every
+    # stand-still observation exactly when they see it at the first driving one (same pose)
+    standstill = sign_in_view_driving_straight(replace(env, sign_lit_from="start"), robot, seed)
+    np.testing.assert_array_equal(standstill[:, w:], seen[:, w:])
+    np.testing.assert_array_equal(standstill[:, :w], np.repeat(seen[:, w : w + 1], w, axis=1))
+    if robot.n_sensors == 7:  # the +-60 deg sensors look at the sign stretch from the start
+        assert standstill[:, :w].any(axis=1).mean() > 5 * MAX_CUE_WARMUP_RATE
+
+
+def test_the_light_comes_on_with_the_first_driving_observation(env_a, robot7) -> None:
+    env, robot = quiet(env_a, robot7)
+    assert env.sign_lit_from == "drive"
+    n, w = robot.n_sensors, env.warmup_steps
+    sides = np.array([LEFT, RIGHT])
+    sim = BatchSim(env, robot)
+    obs, seen, lit = [sim.reset(sides, make_rngs(0, 2))], [sim.sees_sign.copy()], [sim.sign_lit]
+    start = sim.poses.copy()
+    for _ in range(w):
+        obs.append(sim.step(np.tile([0.0, robot.max_speed], (2, 1)))[0])
+        seen.append(sim.sees_sign.copy())
+        lit.append(sim.sign_lit)
+    obs, seen = np.array(obs), np.array(seen)  # (w + 1, 2, ...)
+    np.testing.assert_array_equal(sim.poses, start)  # observation w: still the start pose
+    assert lit == [False] * w + [True]
+    # the warm-up saw the unlit maze, the first driving observation the lit one
+    dark, _ = read_sensors(sim.geometry, robot, start, sides, sign_lit=False)
+    bright, _ = read_sensors(sim.geometry, robot, start, sides, sign_lit=True)
+    np.testing.assert_array_equal(obs[:w], np.broadcast_to(dark, obs[:w].shape))
+    np.testing.assert_array_equal(obs[w], bright)
+    assert not seen[:w].any() and (obs[:w, :, n:] != env.sign_hue).all()
+    # at (350, 20) facing up, the +60 deg sensor's cone meets the left wall at y = 43..49
+    # (the sign, 30..50), the -60 deg one the right wall
+    plus60, minus60 = n - 2, 1
+    assert seen[w, 0, plus60] and seen[w, 1, minus60]
+    assert obs[w, 0, n + plus60] == obs[w, 1, n + minus60] == env.sign_hue
+    # lit from the start, the very first observation is the one the drive world sees at w
+    standstill = BatchSim(replace(env, sign_lit_from="start"), robot)
+    np.testing.assert_array_equal(standstill.reset(sides, make_rngs(0, 2)), obs[w])
+    assert standstill.sign_lit
 
 
 # --- determinism and noise streams ---------------------------------------------------------

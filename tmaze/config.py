@@ -69,6 +69,11 @@ INPUT_SPEC_ALLOWED = (
 TRACKING_URI_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*:\S+")
 
 
+#: When the light sign is on: with the first driving step (the paper's cue "received while
+#: driving along the corridor") or from the first stand-still observation.
+SIGN_LIT_FROM = ("drive", "start")
+
+
 def _is_int(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool)
 
@@ -93,6 +98,9 @@ class EnvConfig:
     arm_right_end_x: float = MISSING  # [d.u.]
     sign_y_min: float = MISSING  # [d.u.] sign extent along the corridor wall
     sign_y_max: float = MISSING  # [d.u.]
+    sign_lit_from: str = (
+        MISSING  # "drive": the light sign comes on with the drive; "start": always on
+    )
     wall_hue: float = MISSING  # [1] normalised HSV hue of the walls (blue)
     sign_hue: float = MISSING  # [1] normalised HSV hue of the sign (red)
     start_x: float = MISSING  # [d.u.]
@@ -137,6 +145,12 @@ class EnvConfig:
             (self.sign_y_min, self.sign_y_max),
             f"0 < sign_y_min < sign_y_max < junction_y ({self.junction_y:g}): a stretch of the "
             "main corridor's wall",
+        )
+        _require(
+            self.sign_lit_from in SIGN_LIT_FROM,
+            f"{prefix}.sign_lit_from",
+            self.sign_lit_from,
+            ", ".join(SIGN_LIT_FROM),
         )
         for key in ("wall_hue", "sign_hue"):
             value = getattr(self, key)

@@ -75,7 +75,9 @@ class BatchSim:
     NaN commands execute as 0, ±inf as the limit (then noise), never an error.
 
     Episode: ``env.warmup_steps`` stand-still steps (commands ignored, sensors read), then
-    ``env.horizon`` driving steps; ``T = warmup_steps + horizon`` observations and commands.
+    ``env.horizon`` driving steps; the light sign is on from the first driving observation
+    (``env.sign_lit_from: drive``, the paper's cue "received while driving") or from the
+    first observation (``start``, the stand-still world); ``T = warmup_steps + horizon`` observations and commands.
     Collisions step the robot back and never end the episode. The outcome is the arm the
     final position lies in (:meth:`MazeGeometry.classify`).
 
@@ -108,6 +110,12 @@ class BatchSim:
     def moving(self) -> bool:
         """Whether the current step drives (False during the stand-still warm-up)."""
         return self.t >= self.env.warmup_steps
+
+    @property
+    def sign_lit(self) -> bool:
+        """Whether the light sign is on at the current observation (``env.sign_lit_from``:
+        ``drive`` lights it with the first driving step, ``start`` at the first observation)."""
+        return self.env.sign_lit_from == "start" or self.t >= self.env.warmup_steps
 
     def reset(self, sign_side: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
         """Start a batch of episodes.
@@ -151,7 +159,7 @@ class BatchSim:
         """
         if reread or self._clean is None:
             self._clean, self.sees_sign = read_sensors(
-                self.geometry, self.robot, self.poses, self.sign_side
+                self.geometry, self.robot, self.poses, self.sign_side, self.sign_lit
             )
         noisy = self._clean + self.sensor_noise * self.tape.sensor[:, self.t]
         return np.clip(noisy, 0.0, 1.0)
@@ -206,8 +214,9 @@ class BatchSim:
             executed = self.execute(commands, perturbation)
             self.poses, collided = move(self.geometry, self.robot, self.poses, executed)
         self.t += 1
-        # standing still, the rays see what they saw: only the noise is new
-        return self.observe(reread=moved), collided
+        # standing still, the rays see what they saw (only the noise is new), unless the
+        # light sign has just come on with the drive
+        return self.observe(reread=moved or self.t == self.env.warmup_steps), collided
 
     def outcome(self) -> np.ndarray:
         """Arm of every robot's current position: 0 left, 1 right, 2 neither; shape (B,)."""

@@ -15,6 +15,8 @@ from tmaze.config import EnvConfig
 
 LEFT, RIGHT, NEITHER = 0, 1, 2
 OUTCOME_NAMES = ("left", "right", "neither")
+#: Row of :attr:`MazeGeometry.hues` / ``is_sign`` with the sign unlit: every segment a wall.
+UNLIT = 2
 
 
 @dataclass(frozen=True)
@@ -26,10 +28,11 @@ class MazeGeometry:
     starts, ends : ndarray, shape (S, 2)
         Segment end points [d.u.]. The corridor walls are split so that the sign stretch is a
         segment of its own on each side.
-    hues : ndarray, shape (2, S)
-        Normalised hue of every segment when the sign is on the left (row 0) or right (row 1).
-    is_sign : ndarray, shape (2, S), bool
-        Which segment is the red sign for each sign side.
+    hues : ndarray, shape (3, S)
+        Normalised hue of every segment when the sign is lit on the left (row 0) or right
+        (row 1), and when it is not lit (row :data:`UNLIT`: the sign's stretch is wall-blue).
+    is_sign : ndarray, shape (3, S), bool
+        Which segment is the red sign for each row of ``hues`` (none in the unlit row).
     """
 
     env: EnvConfig
@@ -61,7 +64,13 @@ class MazeGeometry:
         starts = np.array([(x, y) for x, y, _ in points], dtype=np.float64)
         ends = np.roll(starts, -1, axis=0)
         kinds = [k for _, _, k in points]
-        is_sign = np.array([[k == "sign_left" for k in kinds], [k == "sign_right" for k in kinds]])
+        is_sign = np.array(
+            [
+                [k == "sign_left" for k in kinds],
+                [k == "sign_right" for k in kinds],
+                [False] * len(kinds),  # UNLIT
+            ]
+        )
         hues = np.where(is_sign, env.sign_hue, env.wall_hue)
         return cls(env=env, starts=starts, ends=ends, hues=hues, is_sign=is_sign)
 

@@ -234,6 +234,7 @@ class TMazeEnv(gymnasium.Env):
             self.robot_config.radius,
             self.sim.poses[0],
             int(self.sim.sign_side[0]),
+            sign_lit=self.sim.sign_lit,
         )
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -288,8 +289,10 @@ def render_frame(
     pose: np.ndarray,
     sign_side: int,
     width: int = FRAME_WIDTH,
+    sign_lit: bool = True,
 ) -> np.ndarray:
-    """The maze seen from above: free space, walls (blue), the sign (red) and the robot.
+    """The maze seen from above: free space, walls (blue), the sign (red, when lit) and the
+    robot.
 
     Parameters
     ----------
@@ -302,6 +305,8 @@ def render_frame(
         0 left, 1 right.
     width : int
         [px] image width.
+    sign_lit : bool
+        Whether the light sign is on (unlit, it is drawn as the wall it is set in).
 
     Returns
     -------
@@ -333,7 +338,7 @@ def render_frame(
         a, b = geometry.starts[k], geometry.ends[k]
         n = max(2, int(np.hypot(*(b - a)) * scale * 2))
         line = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-        sign = bool(geometry.is_sign[sign_side, k])
+        sign = sign_lit and bool(geometry.is_sign[sign_side, k])
         paint(line, (220, 30, 30) if sign else (40, 70, 200), 2 if sign else 1)
     x, y, heading = (float(v) for v in pose)
     body = np.hypot(grid[..., 0] - x, grid[..., 1] - y) <= radius

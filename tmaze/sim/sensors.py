@@ -22,7 +22,7 @@ import threading
 import numpy as np
 
 from tmaze.config import RobotConfig
-from tmaze.sim.geometry import MazeGeometry, first_argmin
+from tmaze.sim.geometry import UNLIT, MazeGeometry, first_argmin
 
 try:
     from tmaze.sim import _rays
@@ -187,6 +187,7 @@ def read_sensors(
     robot: RobotConfig,
     poses: np.ndarray,
     sign_side: np.ndarray,
+    sign_lit: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Noise-free sensor readings of a batch of robots.
 
@@ -198,6 +199,8 @@ def read_sensors(
         x [d.u.], y [d.u.], heading [deg].
     sign_side : ndarray of int, shape (B,)
         0 sign on the left wall, 1 on the right wall.
+    sign_lit : bool
+        Whether the light sign is on; an unlit sign reads as the wall it is set in.
 
     Returns
     -------
@@ -223,7 +226,7 @@ def read_sensors(
         np.copyto(s, seg[j], where=closer)
     d, s = d.T, s.T  # (B, n)
     hit = s >= 0
-    side = sign_side.astype(np.int64)[:, None]
+    side = sign_side.astype(np.int64)[:, None] if sign_lit else UNLIT
     s0 = np.maximum(s, 0)
     hue = np.where(hit, geometry.hues[side, s0], robot.empty_hue)
     sees_sign = hit & geometry.is_sign[side, s0]

@@ -16,7 +16,7 @@ import numpy as np
 import pymunk
 
 from tmaze.config import RobotConfig
-from tmaze.sim.geometry import MazeGeometry
+from tmaze.sim.geometry import UNLIT, MazeGeometry
 
 # Direction [rad] of the crossing-count ray of :func:`pymunk_inside`: deliberately not a
 # multiple of any maze angle, so the ray never runs along a wall or through a corner of the
@@ -43,7 +43,9 @@ def _ray_offsets(robot: RobotConfig) -> list[list[float]]:
     return [[c + o for o in offsets] for c in centres]
 
 
-def build_space(geometry: MazeGeometry, sign_side: int) -> tuple[pymunk.Space, dict]:
+def build_space(
+    geometry: MazeGeometry, sign_side: int, sign_lit: bool = True
+) -> tuple[pymunk.Space, dict]:
     """The maze as a pymunk space of static wall segments.
 
     Parameters
@@ -51,6 +53,8 @@ def build_space(geometry: MazeGeometry, sign_side: int) -> tuple[pymunk.Space, d
     geometry : MazeGeometry
     sign_side : int
         0 sign on the left corridor wall, 1 on the right; decides which segment is red.
+    sign_lit : bool
+        Whether the light sign is on; unlit, its segment has the wall's hue.
 
     Returns
     -------
@@ -61,6 +65,7 @@ def build_space(geometry: MazeGeometry, sign_side: int) -> tuple[pymunk.Space, d
     """
     if sign_side not in (0, 1):
         raise ValueError(f"sign_side must be 0 (left) or 1 (right), got {sign_side!r}")
+    row = sign_side if sign_lit else UNLIT
     space = pymunk.Space()
     shapes: dict[pymunk.Shape, tuple[int, float]] = {}
     for i in range(geometry.n_segments):
@@ -68,7 +73,7 @@ def build_space(geometry: MazeGeometry, sign_side: int) -> tuple[pymunk.Space, d
         b = (float(geometry.ends[i, 0]), float(geometry.ends[i, 1]))
         seg = pymunk.Segment(space.static_body, a, b, 0.0)
         space.add(seg)
-        shapes[seg] = (i, float(geometry.hues[sign_side, i]))
+        shapes[seg] = (i, float(geometry.hues[row, i]))
     return space, shapes
 
 
@@ -78,6 +83,7 @@ def pymunk_read_sensors(
     pose: np.ndarray,
     sign_side: int,
     *,
+    sign_lit: bool = True,
     world: tuple[pymunk.Space, dict] | None = None,
 ) -> np.ndarray:
     """Noise-free sensor readings of one robot, one ``segment_query_first`` per ray.
@@ -95,16 +101,18 @@ def pymunk_read_sensors(
         x [d.u.], y [d.u.], heading [deg].
     sign_side : int
         0 left, 1 right.
+    sign_lit : bool
+        Whether the light sign is on (see :func:`build_space`).
     world : (pymunk.Space, dict), optional
-        The result of :func:`build_space` for this geometry and sign side, to reuse across
-        calls; built here when not given.
+        The result of :func:`build_space` for this geometry, sign side and lighting, to reuse
+        across calls; built here when not given.
 
     Returns
     -------
     ndarray, shape (2 n,)
         Distances of the n sensor positions, then their colours.
     """
-    space, shapes = build_space(geometry, sign_side) if world is None else world
+    space, shapes = build_space(geometry, sign_side, sign_lit) if world is None else world
     x, y, heading = (float(v) for v in pose)
     length = robot.radius + robot.sensor_range
     every = pymunk.ShapeFilter()
