@@ -28,8 +28,12 @@ DIFFICULTY = (
     ("gap_mean", "gap", "{:.1f}"),
     ("gap_sd", "gap sd", "{:.1f}"),
     ("path_steps_mean", "path to goal", "{:.1f}"),
-    ("collision_rate", "runs with a collision", "{:.0%}"),
+    ("collision_before_goal_rate", "collided before the goal", "{:.0%}"),
+    ("collision_rate", "collided at all", "{:.0%}"),
+    ("goal_arm_left_rate", "reached the goal, then left its arm", "{:.0%}"),
 )
+#: How the cue was received (tmaze.difficulty.CUE_GROUPS), as the split table labels it.
+CUE_SPLIT = (("warmup", "in view during the warm-up"), ("driving", "seen only while driving"))
 
 
 def load(root: Path) -> dict[str, dict[int, list[dict]]]:
@@ -110,6 +114,30 @@ def difficulty_table(runs: dict[str, dict[int, list[dict]]]) -> str:
     return "\n".join(lines)
 
 
+def cue_split_table(runs: dict[str, dict[int, list[dict]]]) -> str:
+    """Success of every cell split by how the cue was received, pooled over the seeds:
+    success (successes / episodes) per group."""
+    names = list(runs)
+    head = "| test noise | env | sensors | " + " | ".join(
+        f"{n}: {label}" for n in names for _, label in CUE_SPLIT
+    )
+    lines = [head + " |", "|---|---|---|" + "---|" * (len(names) * len(CUE_SPLIT))]
+    for env, sensors, noise in ORDER:
+        vals = []
+        for n in names:
+            for group, _ in CUE_SPLIT:
+                k = m = 0.0
+                for c in runs[n].values():
+                    d = cell(c, env, sensors, noise)["difficulty"]
+                    size = d.get(f"n_cue_{group}", 0.0)
+                    if size:
+                        m += size
+                        k += d[f"success_cue_{group}"] * size
+                vals.append(f"{k / m:.2f} ({round(k)}/{round(m)})" if m else "– (0)")
+        lines.append(f"| {noise:.0%} | {env} | {sensors} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
 def expert_table(runs: dict[str, dict[int, list[dict]]]) -> str:
     lines = [
         "| experiment | env | sensors | expert steps (paper: A 26.3 ± 1.6, B 34.9 ± 1.5) |",
@@ -133,6 +161,7 @@ def main(argv: list[str] | None = None) -> None:
     if not runs:
         raise SystemExit(f"no <experiment>_s<seed>/tables.json under {args.root}")
     print(success_table(runs), end="\n\n")
+    print(cue_split_table(runs), end="\n\n")
     print(expert_table(runs), end="\n\n")
     print(difficulty_table(runs))
 

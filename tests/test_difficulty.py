@@ -6,8 +6,11 @@ import numpy as np
 import pytest
 
 from tmaze.difficulty import (
+    CUE_GROUPS,
     DIFFICULTY_KEYS,
     TURN_HEADING_THRESHOLD_DEG,
+    collided_before_goal,
+    cue_group,
     cue_in_warmup,
     difficulty_stats,
     first_cue_step,
@@ -100,3 +103,112 @@ def test_empty_sets_give_nan_not_errors() -> None:
     ):
         assert np.isnan(stats[key]), key
     assert stats["gap_n"] == 0 and stats["cue_warmup_rate"] == 0.0
+
+
+def test_cue_group_splits_warmup_driving_and_never() -> None:
+    assert CUE_GROUPS == ("warmup", "driving", "never")
+    seen = sightings(
+        range(0, WARMUP),  # warm-up only
+        range(1, WARMUP + 3),  # warm-up and driving
+        [WARMUP - 1],  # the last stand-still observation
+        [WARMUP],  # driving step 0: the first driving observation
+        range(WARMUP + 2, T),  # driving only
+        [],  # never
+    )
+    warmup, driving, never = (CUE_GROUPS.index(g) for g in ("warmup", "driving", "never"))
+    np.testing.assert_array_equal(
+        cue_group(seen, WARMUP), [warmup, warmup, warmup, driving, driving, never]
+    )
+    # the same split with no warm-up: everything seen is seen while driving
+    np.testing.assert_array_equal(
+        cue_group(seen, 0), [driving, driving, driving, driving, driving, never]
+    )
+
+
+def collisions_at(*steps: list[int]) -> np.ndarray:
+    """Episodes colliding at the given *driving* steps (collision arrays are (E, T), the step
+    ``warmup + k`` is driving move ``k + 1``)."""
+    out = np.zeros((len(steps), T), dtype=bool)
+    for e, ks in enumerate(steps):
+        out[e, [WARMUP + k for k in ks]] = True
+    return out
+
+
+def test_collided_before_goal_counts_up_to_the_step_that_reaches_it() -> None:
+    # steps_to_goal = 5: moves 1..5, i.e. driving steps k = 0..4, the last reaching the goal
+    collisions = collisions_at([2], [4], [5], [5, 8], [], [HORIZON - 1], [], [0, 4])
+    steps_to_goal = np.array([5.0, 5.0, 5.0, 5.0, 5.0, np.nan, np.nan, 1.0])
+    np.testing.assert_array_equal(
+        collided_before_goal(collisions, WARMUP, steps_to_goal),
+        [True, True, False, False, False, True, False, True],
+    )
+    # a warm-up entry (never set by the simulator) is not a driving step
+    warm = np.zeros((2, T), dtype=bool)
+    warm[:, WARMUP - 1] = True
+    np.testing.assert_array_equal(
+        collided_before_goal(warm, WARMUP, np.array([5.0, np.nan])), [False, False]
+    )
+
+
+def test_difficulty_stats_split_success_by_how_the_cue_was_received() -> None:
+    #        0        1        2        3        4        5         6
+    # cue:   warmup   warmup   driving  driving  driving  never     never
+    seen = sightings([1], range(2, WARMUP + 3), [WARMUP], [WARMUP + 3], [WARMUP + 1], [], [])
+    h = headings([6, 6, 6, 6, None, 6, None])
+    path = np.array([7.0, 8.0, 9.0, 7.0, np.nan, 8.0, np.nan])  # 4 and 6 never reach the goal
+    success = np.array([True, False, True, True, False, False, False])
+    # 1 reached it and left its arm; 2 stayed in the arm but drove off the goal; 5 as 1
+    ends_at_goal = np.array([True, False, False, True, False, False, False])
+    # 0 collides on its way (step 3, goal after 7 moves), 2 after arriving (step 9, goal after
+    # 9 moves: steps 0..8), 4 and 6 never arrive and collide
+    collisions = collisions_at([3], [], [9], [], [2], [], [0])
+    stats = difficulty_stats(
+        seen, h, WARMUP, collisions, path, success=success, ends_at_goal=ends_at_goal
+    )
+    assert tuple(stats) == DIFFICULTY_KEYS
+    assert (stats["n_cue_warmup"], stats["n_cue_driving"], stats["n_cue_never"]) == (2, 3, 2)
+    assert stats["success_cue_warmup"] == pytest.approx(1 / 2)
+    assert stats["success_cue_driving"] == pytest.approx(2 / 3)
+    assert stats["success_cue_never"] == 0.0
+    assert stats["goal_reached_rate"] == pytest.approx(5 / 7)
+    assert stats["goal_left_rate"] == pytest.approx(3 / 7)  # 1, 2 and 5
+    assert stats["goal_arm_left_rate"] == pytest.approx(2 / 7)  # 1 and 5
+    assert stats["collision_before_goal_rate"] == pytest.approx(3 / 7)
+    assert stats["collision_rate"] == pytest.approx(4 / 7)
+    assert stats["cue_warmup_rate"] == pytest.approx(2 / 7)
+    # a collision after arrival counts in collision_rate only
+    late = collisions_at([7], [], [], [], [], [], [])
+    stats = difficulty_stats(seen, h, WARMUP, late, path, success=success)
+    assert stats["collision_rate"] == pytest.approx(1 / 7)
+    assert stats["collision_before_goal_rate"] == 0.0
+
+
+def test_difficulty_stats_without_outcomes_still_count_the_groups() -> None:
+    seen = sightings([0], [WARMUP + 1], [WARMUP + 2])
+    stats = difficulty_stats(
+        seen, headings([5, 5, 5]), WARMUP, np.zeros((3, T), bool), np.array([6.0, 6.0, np.nan])
+    )
+    assert tuple(stats) == DIFFICULTY_KEYS
+    assert (stats["n_cue_warmup"], stats["n_cue_driving"], stats["n_cue_never"]) == (1, 2, 0)
+    assert stats["goal_reached_rate"] == pytest.approx(2 / 3)
+    for key in (
+        "goal_left_rate",
+        "goal_arm_left_rate",
+        *(f"success_cue_{g}" for g in CUE_GROUPS),
+    ):
+        assert np.isnan(stats[key]), key
+    # with outcomes, an empty group's success rate is NaN, the others are not
+    stats = difficulty_stats(
+        seen,
+        headings([5, 5, 5]),
+        WARMUP,
+        np.zeros((3, T), bool),
+        np.array([6.0, 6.0, np.nan]),
+        # 2 ends in its arm short of the goal: a success that never reached the goal
+        success=np.array([True, False, True]),
+        ends_at_goal=np.array([True, True, False]),
+    )
+    assert np.isnan(stats["success_cue_never"]) and stats["n_cue_never"] == 0
+    assert stats["success_cue_warmup"] == 1.0 and stats["success_cue_driving"] == 0.5
+    assert stats["goal_left_rate"] == 0.0
+    assert stats["goal_arm_left_rate"] == pytest.approx(1 / 3)

@@ -223,6 +223,10 @@ class Demonstrations:
             self.collisions,
             self.steps_to_goal,
             self.correct(geometry),
+            success=self.correct(geometry),
+            # the expert's goal is where it judged it had arrived (from its noisy sensors,
+            # ``demonstrator.goal_cue``) and stopped: it is still there if it is in the arm
+            ends_at_goal=self.correct(geometry),
         )
 
     def correct(self, geometry: MazeGeometry) -> np.ndarray:

@@ -37,6 +37,57 @@ def cue_in_warmup(sees_sign: np.ndarray, warmup: int) -> np.ndarray:
     return np.asarray(sees_sign)[:, :warmup].any(axis=1)
 
 
+#: How an episode received the cue: the split every success rate is reported under. ``warmup``:
+#: the sign was in view at some stand-still observation; ``driving``: not then, but seen while
+#: driving (the paper's task); ``never``: not seen at all.
+CUE_GROUPS = ("warmup", "driving", "never")
+
+
+def cue_group(sees_sign: np.ndarray, warmup: int) -> np.ndarray:
+    """Index into :data:`CUE_GROUPS` of every episode: how it received the cue.
+
+    Parameters
+    ----------
+    sees_sign : ndarray of bool, shape (E, T)
+    warmup : int
+
+    Returns
+    -------
+    ndarray of int, shape (E,)
+        0 in view during the warm-up, 1 seen only while driving, 2 never seen.
+    """
+    sees_sign = np.asarray(sees_sign, dtype=bool)
+    seen = sees_sign.any(axis=1)
+    return np.where(cue_in_warmup(sees_sign, warmup), 0, np.where(seen, 1, 2))
+
+
+def collided_before_goal(
+    collisions: np.ndarray, warmup: int, steps_to_goal: np.ndarray
+) -> np.ndarray:
+    """Whether an episode collided on its way to the goal: at a driving step before the one
+    that first reached it (the step that reaches it included), or at any step if it never did.
+
+    Collisions after arrival (a controller never shown a stop drives into the arm's end
+    wall) say nothing of how the robot got there, so they are counted apart.
+
+    Parameters
+    ----------
+    collisions : ndarray of bool, shape (E, T)
+        Whether step ``t`` ended in a collision (warm-up steps included: never).
+    warmup : int
+    steps_to_goal : ndarray, shape (E,)
+        Driving steps until the goal was first reached (NaN: never).
+
+    Returns
+    -------
+    ndarray of bool, shape (E,)
+    """
+    driving = np.asarray(collisions, dtype=bool)[:, warmup:]
+    k = np.arange(driving.shape[1])
+    limit = np.where(np.isfinite(steps_to_goal), steps_to_goal, np.inf)
+    return (driving & (k[None, :] < limit[:, None])).any(axis=1)
+
+
 def first_cue_step(sees_sign: np.ndarray, warmup: int) -> np.ndarray:
     """First *driving* step at which the sign is in view (NaN: never seen while driving).
 
@@ -120,6 +171,11 @@ DIFFICULTY_KEYS = (
     "path_steps_sd",
     "collision_rate",
     "collisions_mean",
+    "collision_before_goal_rate",
+    "goal_reached_rate",
+    "goal_left_rate",
+    "goal_arm_left_rate",
+    *(f"{kind}_cue_{group}" for group in CUE_GROUPS for kind in ("n", "success")),
 )
 
 
@@ -130,8 +186,11 @@ def difficulty_stats(
     collisions: np.ndarray,
     path_steps: np.ndarray,
     gap_mask: np.ndarray | None = None,
+    success: np.ndarray | None = None,
+    ends_at_goal: np.ndarray | None = None,
 ) -> dict[str, float]:
-    """How hard a set of episodes was: cue visibility, cue-to-turn gap, path, collisions.
+    """How hard a set of episodes was: cue visibility, cue-to-turn gap, path, collisions,
+    and the success rate split by how the cue was received.
 
     Parameters
     ----------
@@ -148,6 +207,12 @@ def difficulty_stats(
     gap_mask : ndarray of bool, shape (E,), optional
         Episodes the gap is averaged over (e.g. the successful runs, as the paper's
         examples are); default all.
+    success : ndarray of bool, shape (E,), optional
+        Whether each episode ended in its signalled arm; gives the split success rates and
+        ``goal_arm_left_rate`` (NaN without it).
+    ends_at_goal : ndarray of bool, shape (E,), optional
+        Whether each episode's final position is at its goal; gives ``goal_left_rate``
+        (NaN without it).
 
     Returns
     -------
@@ -161,7 +226,14 @@ def difficulty_stats(
         last sight of the sign over ``gap_mask`` episodes that turned and saw it;
         ``path_steps_mean``, ``path_steps_sd`` — driving steps to the goal (episodes that
         reach it); ``collision_rate`` — fraction of episodes with at least one collision;
-        ``collisions_mean`` — collisions per episode. Means of empty sets are NaN.
+        ``collisions_mean`` — collisions per episode; ``collision_before_goal_rate`` —
+        fraction that collided on the way to the goal (:func:`collided_before_goal`);
+        ``goal_reached_rate`` — fraction that reached their goal; ``goal_left_rate`` —
+        fraction that reached it and did not end there; ``goal_arm_left_rate`` — fraction
+        that reached it and did not end in its arm (a failure after arrival);
+        ``n_cue_<group>``, ``success_cue_<group>`` for each of :data:`CUE_GROUPS` — how many
+        episodes received the cue that way and the fraction of them that succeeded. Means of
+        empty sets are NaN.
     """
     sees_sign = np.asarray(sees_sign, dtype=bool)
     mask = np.ones(sees_sign.shape[0], bool) if gap_mask is None else np.asarray(gap_mask, bool)
@@ -182,4 +254,26 @@ def difficulty_stats(
     collisions = np.asarray(collisions, dtype=bool)
     out["collision_rate"] = float(collisions.any(axis=1).mean())
     out["collisions_mean"] = float(collisions.sum(axis=1).mean())
+    path_steps = np.asarray(path_steps, dtype=np.float64)
+    reached = np.isfinite(path_steps)
+    out["collision_before_goal_rate"] = float(
+        collided_before_goal(collisions, warmup, path_steps).mean()
+    )
+    out["goal_reached_rate"] = float(reached.mean())
+    nan = float("nan")
+    out["goal_left_rate"] = (
+        nan if ends_at_goal is None else float((reached & ~np.asarray(ends_at_goal, bool)).mean())
+    )
+    out["goal_arm_left_rate"] = (
+        nan if success is None else float((reached & ~np.asarray(success, bool)).mean())
+    )
+    group = cue_group(sees_sign, warmup)
+    for g, name in enumerate(CUE_GROUPS):
+        members = group == g
+        out[f"n_cue_{name}"] = float(members.sum())
+        out[f"success_cue_{name}"] = (
+            float(np.asarray(success, bool)[members].mean())
+            if success is not None and members.any()
+            else nan
+        )
     return out

@@ -55,6 +55,8 @@ class EpisodeResults:
         the expert stops in, ``env.goal_depth`` from the arm's end wall); NaN if never.
     warmup : int
         Stand-still steps at the start of every episode.
+    ends_at_goal : ndarray of bool, shape (E,)
+        Whether the final position is at the goal of the episode's sign side.
     """
 
     controller: np.ndarray
@@ -67,6 +69,7 @@ class EpisodeResults:
     outcome: np.ndarray
     steps_to_goal: np.ndarray
     warmup: int
+    ends_at_goal: np.ndarray
 
     @property
     def success(self) -> np.ndarray:
@@ -95,6 +98,8 @@ class EpisodeResults:
             self.collisions,
             self.steps_to_goal,
             self.success if gap_mask is None else gap_mask,
+            success=self.success,
+            ends_at_goal=self.ends_at_goal,
         )
 
     def select(self, mask: np.ndarray) -> EpisodeResults:
@@ -217,6 +222,7 @@ def _run(
         outcome=sim.outcome(),
         steps_to_goal=steps_to_goal,
         warmup=w,
+        ends_at_goal=at_goal[:, -1],
     )
 
 

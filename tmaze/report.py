@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tmaze.difficulty import CUE_GROUPS
 from tmaze.sim.geometry import LEFT, MazeGeometry
 
 
@@ -313,7 +314,8 @@ def _difficulty_row(label: str, d: dict) -> str:
         f"| {label} | {num('cue_warmup_rate', '{:.0%}')} | {num('cue_first_mean')} / "
         f"{num('cue_last_mean')} | {num('turn_start_mean')} | {num('gap_mean')} ± "
         f"{num('gap_sd')} | {num('path_steps_mean')} ± {num('path_steps_sd')} | "
-        f"{num('collision_rate', '{:.0%}')} |"
+        f"{num('collision_before_goal_rate', '{:.0%}')} | {num('collision_rate', '{:.0%}')} | "
+        f"{num('goal_arm_left_rate', '{:.0%}')} |"
     )
 
 
@@ -329,8 +331,9 @@ def difficulty_markdown(cells: Sequence[dict]) -> str:
         "test = closed-loop runs, gap over the successful ones)",
         "",
         "| episodes | sign in view in warm-up | first / last sight of the sign | turn start "
-        "| cue-to-turn gap | path to goal | episodes with a collision |",
-        "|---|---|---|---|---|---|---|",
+        "| cue-to-turn gap | path to goal | collided before the goal | collided at all "
+        "| reached the goal, then left its arm |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     seen = set()
     for cell in sorted(cells, key=lambda c: (c["env"], c["sensors"], c["noise"])):
@@ -346,4 +349,38 @@ def difficulty_markdown(cells: Sequence[dict]) -> str:
         if "difficulty" in cell:
             label = f"{pair[0]}, {pair[1]} sensors, test {cell['noise']:.0%}"
             lines.append(_difficulty_row(label, cell["difficulty"]))
+    return "\n".join(lines)
+
+
+def cue_split_markdown(cells: Sequence[dict]) -> str:
+    """Each cell's success rate split by how its episodes received the cue
+    (:data:`tmaze.difficulty.CUE_GROUPS`), with the number of episodes in each group and
+    the 95 % Wilson interval: a rate that averages a stand-still exposure with a glimpse
+    while driving shows here as two."""
+    heads = {
+        "warmup": "sign in view during the warm-up",
+        "driving": "seen only while driving",
+        "never": "never seen",
+    }
+    lines = [
+        "**Success by how the cue was received** (success [95 % interval] (episodes))",
+        "",
+        "| cell | all | " + " | ".join(heads[g] for g in CUE_GROUPS) + " |",
+        "|---|---|" + "---|" * len(CUE_GROUPS),
+    ]
+    for cell in sorted(cells, key=lambda c: (c["env"], c["sensors"], c["noise"])):
+        d = cell.get("difficulty", {})
+        row = [f"| {cell['env']}, {cell['sensors']} sensors, {cell['noise']:.0%} |"]
+        lo, hi = cell["overall_ci"]
+        n_all = cell["n_left"] + cell["n_right"]
+        row.append(f" {cell['overall']:.0%} [{lo:.0%}, {hi:.0%}] ({n_all}) |")
+        for g in CUE_GROUPS:
+            n = int(d.get(f"n_cue_{g}", 0) or 0)
+            rate = d.get(f"success_cue_{g}")
+            if not n or rate is None or not math.isfinite(rate):
+                row.append(" – (0) |" if not n else f" – ({n}) |")
+                continue
+            lo, hi = wilson_interval(round(rate * n), n)
+            row.append(f" {rate:.0%} [{lo:.0%}, {hi:.0%}] ({n}) |")
+        lines.append("".join(row))
     return "\n".join(lines)

@@ -28,6 +28,7 @@ from tmaze.config import (
     validate,
 )
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
+from tmaze.difficulty import CUE_GROUPS, cue_group
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
 from tmaze.models.store import load_controllers, save_controllers
@@ -41,6 +42,7 @@ from tmaze.protocol import (
     training_key,
 )
 from tmaze.report import (
+    cue_split_markdown,
     difficulty_markdown,
     plot_episode,
     plot_final_positions,
@@ -335,6 +337,7 @@ def write_tables(cells: list[dict], out: Path) -> list[Path]:
     noises = sorted({c["noise"] for c in cells})
     numbers = {0.01: "I", 0.05: "II"}
     md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
+    md.append(cue_split_markdown(cells))
     md.append(difficulty_markdown(cells))
     paths[1].write_text("\n\n".join(md) + "\n")
     return paths
@@ -398,7 +401,7 @@ def plot_episode_of(
     named = {}
     if marks:
         for name, step in (
-            ("cue lost", results.cue_lost[j]),
+            ("sign last seen", results.cue_lost[j]),
             ("turn starts", results.turn_start[j]),
         ):
             if np.isfinite(step) and step >= 0:
@@ -551,8 +554,9 @@ def write_paper_figures(
     final_positions: Path | None = None,
 ) -> list[Path]:
     """The paper's figures of ``env`` (:data:`FIGURES`) from the cell that shows them
-    (:func:`figure_cells`): a successful left run in the Fig. 4 layout (with the time gap
-    marked in env B) and the final positions of every run.
+    (:func:`figure_cells`): a successful left run in the Fig. 4 layout — one that saw the
+    sign only while driving, where there is one — with the last sight of the sign and the
+    turn start circled, and the final positions of every run.
 
     ``demos`` are the first controller's demonstrations (the dashed reference of Fig. 4).
     ``final_positions`` is the cell's own final-positions figure (:func:`write_cell_outputs`),
@@ -563,12 +567,15 @@ def write_paper_figures(
     episode_png, final_png = FIGURES[env]
     geometry = MazeGeometry.from_config(to_object(cfg.env, EnvConfig))
     robot = to_object(cfg.robot, RobotConfig)
-    ok = np.flatnonzero(results.success & (results.sign_side == 0))
+    left_ok = results.success & (results.sign_side == 0)
+    driving = cue_group(results.sees_sign, results.warmup) == CUE_GROUPS.index("driving")
+    ok = np.flatnonzero(left_ok & driving)
+    ok = ok if ok.size else np.flatnonzero(left_ok)
     j = int(ok[0]) if ok.size else 0
     gap = results.turn_start[j] - results.cue_lost[j]
     title = f"{name}: run {j}" + (f", time gap {gap:.0f} steps" if np.isfinite(gap) else "")
     written.append(
-        plot_episode_of(geometry, robot, results, j, out / episode_png, title, demos, env == "B")
+        plot_episode_of(geometry, robot, results, j, out / episode_png, title, demos, True)
     )
     if final_positions is not None:
         written.append(Path(shutil.copyfile(final_positions, out / final_png)))
@@ -832,7 +839,8 @@ def result_text(stage: str, out: Path) -> str:
         return (
             f"demonstrations: {s['n_demos']} episodes, success {s['success_rate']:.0%}, "
             f"steps to goal {s['steps_mean']:.1f} ± {s['steps_sd']:.1f}, "
-            f"collisions {s['collision_rate']:.0%}"
+            f"collided before the goal {s['difficulty.collision_before_goal_rate']:.0%}, "
+            f"sign in view during the warm-up {s['difficulty.cue_warmup_rate']:.0%}"
         )
     if stage == "train":
         m = json.loads((out / "metrics.json").read_text())
