@@ -160,3 +160,22 @@ def test_a_bad_job_in_a_multirun_fails_alone(tmp_path: Path):
     assert "robot.n_sensors: got 0; allowed: an int >= 1" in proc.stderr
     assert not (sweep_dir / "0").exists()  # the bad job left nothing
     assert (sweep_dir / "1" / "summary.json").exists()  # the good one still ran
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_world_standstill_is_one_override_of_every_stage(stage):
+    """``world=standstill`` restores the world before issue 17 in every stage: the sign lit
+    during the warm-up, where that calibration put it, with its collision rule."""
+    driving = compose_config(stage, [])
+    standstill = compose_config(stage, ["world=standstill", "env=B", "robot=sensors3"])
+    validate(standstill)
+    assert driving.env.sign_lit_from == "drive"
+    assert standstill.env.sign_lit_from == "start"
+    assert (standstill.env.sign_y_min, standstill.env.sign_y_max) == (30.0, 50.0)
+    assert (standstill.robot.collision_step_back, standstill.robot.collision_turn_deg) == (
+        10.0,
+        10.0,
+    )
+    # the world changes only the cue and the collision rule, never the chosen env or robot
+    assert (standstill.env.name, standstill.robot.n_sensors) == ("B", 3)
+    assert standstill.env.corridor_scale == compose_config(stage, ["env=B"]).env.corridor_scale

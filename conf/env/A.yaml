@@ -8,8 +8,8 @@ corridor_scale: 1.0        # [1] junction_y = corridor_length * corridor_scale
 arm_width: 100.0           # [d.u.] arms span y in [junction_y, junction_y + arm_width]
 arm_left_end_x: 50.0       # [d.u.] end wall of the left arm (goal G1 side)
 arm_right_end_x: 650.0     # [d.u.] end wall of the right arm (goal G2 side)
-sign_y_min: 30.0           # [d.u.] the red sign covers this stretch of one corridor wall (calibrated: the search
-sign_y_max: 50.0           # [d.u.]  in experiments/calibrate.py; seen while driving, lost >= 5 steps before the turn)
+sign_y_min: 40.0           # [d.u.] the red sign covers this stretch of one corridor wall (calibrated: the search
+sign_y_max: 60.0           # [d.u.]  in experiments/calibrate.py; seen while driving, lost >= 5 steps before the turn)
 sign_lit_from: drive       # the light sign comes on with the drive ("a temporal sign ... received while driving");
                            #   start: lit during the 20-step stand-still too (the stand-still world, env.sign_lit_from=start)
 wall_hue: 0.6666666666666666  # [1] normalised HSV hue of the walls (blue, 240 deg)

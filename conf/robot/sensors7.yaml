@@ -12,5 +12,5 @@ min_speed: 0.0             # [d.u. per step]
 max_speed: 17.0            # [d.u. per step] speed command clipped to [0, 17]
 turn_noise_deg: 2.0        # [deg] sigma of actuator noise on the executed turn
 speed_noise: 0.5           # [d.u.] sigma of actuator noise on the executed speed
-collision_step_back: 10.0  # [d.u.] "a step back": a collision undoes the move and steps back this far
-collision_turn_deg: 10.0   # [deg] "and a small change on the direction of movement", away from the wall
+collision_step_back: 3.0   # [d.u.] "a step back": a collision undoes the move and steps back this far (calibrated)
+collision_turn_deg: 5.0    # [deg] "and a small change on the direction of movement", away from the wall (calibrated)
