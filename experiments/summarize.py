@@ -138,6 +138,65 @@ def cue_split_table(runs: dict[str, dict[int, list[dict]]]) -> str:
     return "\n".join(lines)
 
 
+#: The paper's findings (§III.B) as (label, function of a cell lookup -> value), each compared
+#: with the same function of Tables I and II.
+def _side_mean(get, env: str, sensors: int, noise: float) -> float:
+    c = get(env, sensors, noise)
+    return (c["left"] + c["right"]) / 2
+
+
+FINDINGS = (
+    (
+        '7 sensors − 3 sensors, env A, left goal, 1 % (paper: "by 37%")',
+        lambda get: get("A", 7, 0.01)["left"] - get("A", 3, 0.01)["left"],
+    ),
+    (
+        '7 sensors − 3 sensors, env B, left goal, 1 % (paper: "by 45%")',
+        lambda get: get("B", 7, 0.01)["left"] - get("B", 3, 0.01)["left"],
+    ),
+    *(
+        (
+            f'5 % − 1 % noise, {env}{n} (mean of L, R; paper: B7 "up to 13%" worse)',
+            lambda get, env=env, n=n: _side_mean(get, env, n, 0.05) - _side_mean(get, env, n, 0.01),
+        )
+        for env in ("A", "B")
+        for n in (3, 7)
+    ),
+    *(
+        (
+            f"env B − env A, {n} sensors (mean of both sides and noises; B is harder)",
+            lambda get, n=n: (
+                np.mean([_side_mean(get, "B", n, x) for x in (0.01, 0.05)])
+                - np.mean([_side_mean(get, "A", n, x) for x in (0.01, 0.05)])
+            ),
+        )
+        for n in (3, 7)
+    ),
+)
+
+
+def findings_table(runs: dict[str, dict[int, list[dict]]]) -> str:
+    """The paper's findings, each as the paper's own figure and ours per seed."""
+    names = list(runs)
+    any_run = next(iter(runs[names[0]].values()))
+
+    def paper_get(env: str, sensors: int, noise: float) -> dict:
+        c = cell(any_run, env, sensors, noise)
+        return {"left": c["paper_left"], "right": c["paper_right"]}
+
+    head = "| finding | paper | " + " | ".join(f"{n} (per seed)" for n in names) + " |"
+    lines = [head, "|---|---|" + "---|" * len(names)]
+    for label, f in FINDINGS:
+        vals = []
+        for n in names:
+            per_seed = [
+                f(lambda e, k, x, cells=runs[n][s]: cell(cells, e, k, x)) for s in sorted(runs[n])
+            ]
+            vals.append(" / ".join(f"{v:+.2f}" for v in per_seed))
+        lines.append(f"| {label} | {f(paper_get):+.2f} | " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
 def expert_table(runs: dict[str, dict[int, list[dict]]]) -> str:
     lines = [
         "| experiment | env | sensors | expert steps (paper: A 26.3 ± 1.6, B 34.9 ± 1.5) |",
@@ -162,6 +221,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"no <experiment>_s<seed>/tables.json under {args.root}")
     print(success_table(runs), end="\n\n")
     print(cue_split_table(runs), end="\n\n")
+    print(findings_table(runs), end="\n\n")
     print(expert_table(runs), end="\n\n")
     print(difficulty_table(runs))
 

@@ -9,6 +9,7 @@ from tmaze.difficulty import (
     CUE_GROUPS,
     DIFFICULTY_KEYS,
     TURN_HEADING_THRESHOLD_DEG,
+    TURNED_HEADING_DEG,
     collided_before_goal,
     cue_group,
     cue_in_warmup,
@@ -48,18 +49,33 @@ def test_cue_steps_count_driving_steps_from_the_start_of_the_drive() -> None:
     np.testing.assert_array_equal(last_cue_step(seen, WARMUP), [4, -1, 1, np.nan])
 
 
-def test_turn_start_is_the_last_straight_step_of_a_robot_that_turned() -> None:
+def test_turn_start_is_the_last_straight_step_before_the_robot_turns_out() -> None:
     h = headings([3, None, 0])
-    h[1, 5] = 90.0 + TURN_HEADING_THRESHOLD_DEG  # within the threshold: still straight
-    h[1, -1] = 90.0 - TURN_HEADING_THRESHOLD_DEG - 1  # turned only at the very end
+    h[1, 5] = 90.0 + TURN_HEADING_THRESHOLD_DEG  # within the straight band
+    h[1, -1] = 90.0 + TURNED_HEADING_DEG + 1  # turned out only at the very end
     np.testing.assert_array_equal(turn_start_step(h), [3, HORIZON - 1, 0])
-    # a robot that never goes straight, or ends straight, has no turn start
+    # a wobble beyond the straight band but short of a turn is no turn
+    wobble = np.full((1, HORIZON + 1), 90.0)
+    wobble[0, 4:] = 90.0 - TURNED_HEADING_DEG
+    assert np.isnan(turn_start_step(wobble)).all()
+    # a robot that never goes straight, or never turns, has no turn start
     never = np.full((2, HORIZON + 1), 180.0)
     never[1] = 90.0
     assert np.isnan(turn_start_step(never)).all()
     # headings wrap: -270 deg is straight up
     wrapped = headings([2]) - 360.0
     np.testing.assert_array_equal(turn_start_step(wrapped), [2])
+
+
+def test_turn_start_ignores_what_the_robot_does_after_the_turn() -> None:
+    """A controller never shown a stop drives into the arm's end wall; the collisions turn it
+    back towards straight up. Its turn still started where it left the corridor."""
+    h = headings([4], turned_deg=90.0)  # into the left arm after driving step 4
+    h[0, 8:] = [150.0, 120.0, 95.0][: HORIZON + 1 - 8]  # turned back by the end wall
+    np.testing.assert_array_equal(turn_start_step(h), [4])
+    # ... and straight steps after the turn are not taken for the turn start
+    h[0, 9:] = 90.0
+    np.testing.assert_array_equal(turn_start_step(h), [4])
 
 
 def test_difficulty_stats_of_known_episodes() -> None:

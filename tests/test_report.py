@@ -82,3 +82,54 @@ def test_episode_and_final_positions_figures_are_written(tmp_path: Path) -> None
     )
     with Image.open(final) as image:
         assert image.size == (770, 605)
+
+
+def _cell_of(success: np.ndarray, sees: np.ndarray, warmup: int) -> dict:
+    """A table cell of hand-built episodes (sign side alternating), as cell_summary makes it."""
+    from tmaze.difficulty import difficulty_stats
+    from tmaze.report import wilson_interval
+
+    n = success.size
+    headings = np.full((n, sees.shape[1] - warmup + 1), 90.0)
+    stats = difficulty_stats(
+        sees,
+        headings,
+        warmup,
+        np.zeros_like(sees),
+        np.full(n, np.nan),
+        success=success,
+        ends_at_goal=success,
+    )
+    k = int(success.sum())
+    return {
+        "env": "A",
+        "sensors": 7,
+        "noise": 0.01,
+        "overall": k / n,
+        "overall_ci": wilson_interval(k, n),
+        "n_left": (n + 1) // 2,
+        "n_right": n // 2,
+        "difficulty": stats,
+    }
+
+
+def test_cue_split_table_shows_each_group_with_its_count() -> None:
+    from tmaze.report import cue_split_markdown
+
+    warmup, T = 3, 8
+    sees = np.zeros((10, T), bool)
+    sees[:4, 1] = True  # 4 episodes see the sign during the warm-up ...
+    sees[4:9, warmup + 1] = True  # ... 5 only while driving, 1 never
+    success = np.array([1, 1, 1, 1, 1, 0, 0, 0, 0, 1], bool)
+    md = cue_split_markdown([_cell_of(success, sees, warmup)])
+    row = md.splitlines()[-1]
+    cols = [c.strip() for c in row.strip("|").split("|")]
+    assert cols[0] == "A, 7 sensors, 1%"
+    assert cols[1].startswith("60% ") and cols[1].endswith("(10)")
+    assert cols[2].startswith("100% ") and cols[2].endswith("(4)")
+    assert cols[3].startswith("20% ") and cols[3].endswith("(5)")
+    assert cols[4].startswith("100% ") and cols[4].endswith("(1)")
+    # an empty group is a dash with its zero count, not a rate of nothing
+    md = cue_split_markdown([_cell_of(success[4:9], sees[4:9], warmup)])
+    cols = [c.strip() for c in md.splitlines()[-1].strip("|").split("|")]
+    assert cols[2] == "– (0)" and cols[4] == "– (0)"

@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import numpy as np
 
-# |heading - 90 deg| [deg] beyond which the robot counts as turning out of the corridor
+# |heading - 90 deg| [deg] within which the robot counts as driving straight up the corridor
 TURN_HEADING_THRESHOLD_DEG = 10.0
+# |heading - 90 deg| [deg] beyond which it has turned out of the corridor (into an arm)
+TURNED_HEADING_DEG = 45.0
 
 
 def cue_in_warmup(sees_sign: np.ndarray, warmup: int) -> np.ndarray:
@@ -128,7 +130,10 @@ def turn_start_step(headings: np.ndarray) -> np.ndarray:
     """Driving step at which the turn out of the corridor begins (the paper's Fig. 5).
 
     The last step whose heading is within :data:`TURN_HEADING_THRESHOLD_DEG` of straight up
-    the corridor (90 deg), for episodes that end turned away from it; NaN otherwise.
+    the corridor (90 deg) before the heading first turns more than
+    :data:`TURNED_HEADING_DEG` away from it; NaN for episodes that never turn that far. What
+    the robot does after the turn (a controller never shown a stop drives into the arm's end
+    wall and is turned by the collisions, back towards 90 deg) does not move it.
 
     Parameters
     ----------
@@ -141,11 +146,14 @@ def turn_start_step(headings: np.ndarray) -> np.ndarray:
     """
     headings = np.asarray(headings, dtype=np.float64)
     off = np.abs((headings - 90.0 + 180.0) % 360.0 - 180.0)
-    straight = off <= TURN_HEADING_THRESHOLD_DEG
-    n = straight.shape[1]
-    last = n - 1 - np.argmax(straight[:, ::-1], axis=1)
-    turned = ~straight[:, -1] & straight.any(axis=1)
-    return np.where(turned, last, np.nan)
+    turned = off > TURNED_HEADING_DEG
+    first_turned = np.where(turned.any(axis=1), np.argmax(turned, axis=1), -1)
+    n = off.shape[1]
+    straight_before = (off <= TURN_HEADING_THRESHOLD_DEG) & (
+        np.arange(n)[None, :] < first_turned[:, None]
+    )
+    last = n - 1 - np.argmax(straight_before[:, ::-1], axis=1)
+    return np.where(straight_before.any(axis=1), last, np.nan)
 
 
 def _mean_sd(values: np.ndarray) -> tuple[float, float]:
