@@ -55,6 +55,9 @@ import numpy as np  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "calibration.json"
+#: The stand-still world's calibration (issue 8: the sign lit during the warm-up too), kept
+#: for the side-by-side in docs/calibration.md; ``--output`` it to rerun that world.
+STANDSTILL_RESULTS = HERE / "calibration_standstill.json"
 
 #: The paper's expert: mean and SD of its path length [steps] (section III.A).
 PAPER_EXPERT = {"A": (26.3, 1.6), "B": (34.9, 1.5)}
@@ -70,7 +73,7 @@ EXPERT_TURN_DISTANCES = (90.0, 100.0, 110.0)
 EXPERT_GOAL_DEPTHS = (35.0, 40.0, 45.0)
 
 #: The ``search`` grid: each axis a choice the paper leaves open, with its plausible values.
-SIGN_Y_MIN = (30.0, 40.0, 50.0)  # [d.u.] from just above the start to a third of A's corridor
+SIGN_Y_MIN = (20.0, 30.0, 40.0, 50.0)  # [d.u.] beside the start to a third of A's corridor
 SIGN_LENGTH = (20.0, 25.0, 35.0, 50.0)  # [d.u.]
 SENSOR_MODELS: dict[str, list[str]] = {
     "cone 20 deg": ["robot.aperture_deg=20", "robot.rays_per_sensor=3"],
@@ -84,6 +87,9 @@ COLLISION_RULES: dict[str, list[str]] = {
 #: A world fits Figs. 4 and 5 only if (nearly) every demonstration sees the sign while
 #: driving: an episode that never sees it cannot be solved but by chance.
 MIN_CUE_DRIVE_RATE = 0.995
+#: The paper's cue is "received while driving": at most this fraction of the demonstrations
+#: and of the test episodes of any cell may have the sign in view during the stand-still.
+MAX_CUE_WARMUP_RATE = 0.02
 SEARCH_SEEDS = (1000, 1001)
 CONFIRM_SEEDS = (1002, 1003, 1004, 1005)
 CONFIRM_TOP = 6
@@ -98,6 +104,8 @@ def sensitivity_worlds() -> dict[str, list[str]]:
     y0, y1 = float(env.sign_y_min), float(env.sign_y_max)
     rows: dict[str, list[str]] = {
         "calibrated world (conf/ defaults)": [],
+        # the cue: the light sign on during the stand-still too (issue 8's world)
+        "sign lit from the start (the stand-still world)": ["env.sign_lit_from=start"],
         # the demonstrations
         "demos run the full horizon, expert standing at the goal": [
             "demonstrator.end_at_goal=false"
@@ -174,13 +182,22 @@ def best_grid() -> dict[str, list[str]]:
 
 def best_rank_key(agg: dict) -> tuple:
     """``best``'s targets: every entry at least the paper's, 7-sensor entries >= 0.95 (A) /
-    0.90 (B), then the highest mean of 16 (on validation episodes)."""
+    0.90 (B), robots that stay in the arm they reached (in no cell do more than
+    :data:`MAX_GOAL_ARM_LEFT_RATE` of the runs reach the goal and leave its arm), then the
+    highest mean of 16 (on validation episodes)."""
     mean = np.array(agg["entries_mean"])
     paper = np.array(agg["paper"])
     seven = [i for i, lab in enumerate(agg["labels"]) if lab[1] == "7"]
     floor = np.array([0.95 if agg["labels"][i][0] == "A" else 0.90 for i in seven])
     misses = int((mean < paper).sum() + (mean[seven] < floor).sum())
+    left = agg["facts"].get("cell_goal_arm_left_rate_max", float("nan"))
+    misses += int(bool(left > MAX_GOAL_ARM_LEFT_RATE))
     return (misses, -agg["mean16"])
+
+
+#: ``best``'s robots stay where they arrived: at most this fraction of a cell's runs may reach
+#: the goal and then end outside its arm.
+MAX_GOAL_ARM_LEFT_RATE = 0.01
 
 
 #: ``ablation`` stage: each of ``best``'s levers alone from the paper's settings, and each
@@ -211,8 +228,12 @@ ABLATION: dict[str, list[str]] = {
         "demonstrator.turn_cue=front",
         "demonstrator.goal_cue=front",
     ],
-    "best trained on full-horizon demos (stand still at the goal)": [
+    "best trained on demos that end at the goal (never shown a stop)": [
         "experiment=best",
+        "demonstrator.end_at_goal=true",
+    ],
+    "+ expert shown standing at the goal to the horizon": [
+        "experiment=paper",
         "demonstrator.end_at_goal=false",
     ],
 }
@@ -387,6 +408,15 @@ def aggregate(overrides: list[str], runs: list[dict], seeds: Sequence[int]) -> d
         "demo_gap_mean": {p: demo("difficulty.gap_mean", p) for p in pairs},
         "cell_cue_warmup_rate_7": diff("cue_warmup_rate", sensors=7),
         "cell_cue_warmup_rate_3": diff("cue_warmup_rate", sensors=3),
+        "cue_warmup_rate_max": max(
+            [demo("difficulty.cue_warmup_rate", p) for p in pairs]
+            + [c["difficulty"]["cue_warmup_rate"] for r in runs for c in r["cells"]]
+        ),
+        "cell_goal_arm_left_rate_max": max(
+            c["difficulty"].get("goal_arm_left_rate", float("nan"))
+            for r in runs
+            for c in r["cells"]
+        ),
         "cell_gap_mean_A": diff("gap_mean", "A"),
         "cell_gap_mean_B": diff("gap_mean", "B"),
     }
@@ -404,6 +434,7 @@ def aggregate(overrides: list[str], runs: list[dict], seeds: Sequence[int]) -> d
         "cue_perceived_while_driving": facts["demo_cue_drive_rate"] >= MIN_CUE_DRIVE_RATE
         and min(facts["demo_cue_last_mean"].values()) >= 1.0,
         "gap_A_at_least_5": facts["cell_gap_mean_A"] >= 5.0,
+        "cue_not_in_warmup": _cue_not_in_warmup(facts),
     }
     groups = {f"{e}{n}": _group(cells, mean, e, n) for e in ("A", "B") for n in (3, 7) if pairs}
     neither = {
@@ -449,8 +480,18 @@ def recheck(agg: dict) -> dict:
         facts["demo_cue_drive_rate"] >= MIN_CUE_DRIVE_RATE
         and min(facts["demo_cue_last_mean"].values()) >= 1.0
     )
+    agg["checks"]["cue_not_in_warmup"] = _cue_not_in_warmup(facts)
     agg["plausible"] = all(agg["checks"].values())
     return agg
+
+
+def _cue_not_in_warmup(facts: dict) -> bool:
+    # records of the stand-still calibration predate the fact: computed from its rates
+    worst = facts.get(
+        "cue_warmup_rate_max",
+        max([*facts["demo_cue_warmup_rate"].values(), facts["cell_cue_warmup_rate_7"]]),
+    )
+    return worst <= MAX_CUE_WARMUP_RATE
 
 
 def rank_key(agg: dict) -> tuple:
@@ -544,6 +585,72 @@ def stage_expert(quick: bool) -> dict:
             f"goal_depth {chosen['goal_depth']:g} (closest mean path to the paper's)"
         )
     return {"n_demos": n_demos, "seed": CALIBRATION_SEEDS[0], "rows": rows, "chosen": chosen}
+
+
+#: ``visibility`` stage: a sign lit from the start, 20 d.u. long, at each of these positions
+#: along A's corridor wall [d.u.], seen from how many jittered start poses.
+VISIBILITY_SIGN_Y_MIN = tuple(float(y) for y in range(0, 127, 10))
+VISIBILITY_SIGN_LENGTH = 20.0
+
+
+def stage_visibility(quick: bool) -> dict:
+    """Why the sign must be lit with the drive: the fraction of jittered start poses from
+    which a sign that is always lit is in view, for every position along A's corridor wall
+    (no static sign in A's corridor is out of sight of every start pose of the 7-sensor
+    robot). Pure geometry: one sensor reading per start pose, no noise."""
+    from tmaze.app import compose_config
+    from tmaze.config import EnvConfig, RobotConfig, to_object
+    from tmaze.protocol import CALIBRATION_SEEDS
+    from tmaze.sim.geometry import MazeGeometry
+    from tmaze.sim.sensors import read_sensors
+
+    n = 500 if quick else 20_000
+    rng = np.random.default_rng(CALIBRATION_SEEDS[0])
+    jitter = rng.uniform(-1.0, 1.0, size=(n, 3))
+    sides = np.arange(n) % 2
+    rows = []
+    for y0 in VISIBILITY_SIGN_Y_MIN:
+        row = {"sign_y_min": y0, "sign_y_max": y0 + VISIBILITY_SIGN_LENGTH}
+        for sensors in (3, 7):
+            cfg = compose_config(
+                "paper",
+                [
+                    "env=A",
+                    f"robot=sensors{sensors}",
+                    f"env.sign_y_min={y0}",
+                    f"env.sign_y_max={y0 + VISIBILITY_SIGN_LENGTH}",
+                    "env.sign_lit_from=start",
+                ],
+            )
+            env, robot = to_object(cfg.env, EnvConfig), to_object(cfg.robot, RobotConfig)
+            poses = np.column_stack(
+                [
+                    env.start_x + env.start_jitter_xy * jitter[:, 0],
+                    env.start_y + env.start_jitter_xy * jitter[:, 1],
+                    env.start_heading_deg + env.start_jitter_heading_deg * jitter[:, 2],
+                ]
+            )
+            _, sees = read_sensors(MazeGeometry.from_config(env), robot, poses, sides)
+            row[f"sensors{sensors}"] = float(sees.any(axis=1).mean())
+        rows.append(row)
+        print(
+            f"sign {y0:5.0f}-{y0 + VISIBILITY_SIGN_LENGTH:<5.0f} in view from the start: "
+            f"3 sensors {row['sensors3']:6.1%}, 7 sensors {row['sensors7']:6.1%}"
+        )
+    return {"n_poses": n, "seed": CALIBRATION_SEEDS[0], "rows": rows}
+
+
+def markdown_visibility(vis: dict) -> str:
+    rows = [
+        "| sign (lit from the start) [d.u.] | in view from the start pose, 3 sensors | 7 sensors |",
+        "|---|---|---|",
+    ]
+    for r in vis["rows"]:
+        rows.append(
+            f"| {r['sign_y_min']:g}–{r['sign_y_max']:g} | {r['sensors3']:.1%} | "
+            f"{r['sensors7']:.1%} |"
+        )
+    return "\n".join(rows)
 
 
 def search_grid() -> dict[str, list[str]]:
@@ -680,6 +787,8 @@ def markdown_report(store: dict) -> str:
     parts = []
     if "expert" in store:
         parts += ["### Expert", "", markdown_expert(store["expert"])]
+    if "visibility" in store:
+        parts += ["", "### Visibility from the start", "", markdown_visibility(store["visibility"])]
     for stage in ("search", "confirm", "sensitivity", "best", "ablation", "protocol"):
         if stage not in store:
             continue
@@ -710,6 +819,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--stage",
         choices=[
             "expert",
+            "visibility",
             "search",
             "confirm",
             "sensitivity",
@@ -727,7 +837,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     extra = QUICK if args.quick else []
     stages = (
-        ["expert", "search", "confirm", "sensitivity", "best", "ablation", "protocol"]
+        ["expert", "visibility", "search", "confirm", "sensitivity", "best", "ablation", "protocol"]
         if args.stage == "all"
         else [args.stage]
     )
@@ -740,6 +850,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         t0 = time.perf_counter()
         if stage == "expert":
             store["expert"] = stage_expert(args.quick)
+        elif stage == "visibility":
+            store["visibility"] = stage_visibility(args.quick)
         elif stage == "search":
             worlds = search_grid()
             if args.quick:

@@ -26,6 +26,10 @@ demonstrator:
   # takes the validation mean of 16 from 0.950 to 0.972 (B 7 sensors 0.93 -> 0.96).
   n_demos: 400
   perturb_speed: 0.0
+  # The expert is shown standing at its goal until the horizon (the paper's demonstrations
+  # end there, so its controllers drive on into the arm's end wall): a run's outcome no
+  # longer depends on how long the test goes on after arrival.
+  end_at_goal: false
 model:
   nodes:
     reservoir:
