@@ -10,6 +10,7 @@ from tmaze.difficulty import (
     DIFFICULTY_KEYS,
     TURN_HEADING_THRESHOLD_DEG,
     TURNED_HEADING_DEG,
+    arm_entry_step,
     collided_before_goal,
     cue_group,
     cue_in_warmup,
@@ -228,3 +229,20 @@ def test_difficulty_stats_without_outcomes_still_count_the_groups() -> None:
     assert stats["success_cue_warmup"] == 1.0 and stats["success_cue_driving"] == 0.5
     assert stats["goal_left_rate"] == 0.0
     assert stats["goal_arm_left_rate"] == pytest.approx(1 / 3)
+
+
+def test_turn_start_at_the_junction_ignores_a_collision_in_the_corridor() -> None:
+    """A robot knocked sideways by a collision in the corridor (heading off by more than the
+    turn threshold) has not turned at the T-junction: with the step it first entered an arm,
+    the turn starts at the last straight step before that entry."""
+    h = headings([7], turned_deg=90.0)  # the real turn: into the arm after driving step 7
+    h[0, 2:4] = 90.0 + TURNED_HEADING_DEG + 5  # knocked sideways at steps 2-3, then straight
+    in_arm = np.zeros((1, HORIZON + 1), bool)
+    in_arm[0, 9:] = True
+    entry = arm_entry_step(in_arm)
+    np.testing.assert_array_equal(entry, [9])
+    np.testing.assert_array_equal(turn_start_step(h, entry), [7])
+    # by the heading alone the collision would be taken for the turn
+    np.testing.assert_array_equal(turn_start_step(h), [1])
+    # a robot that never enters an arm has no turn start, however it turns
+    assert np.isnan(turn_start_step(h, arm_entry_step(np.zeros_like(in_arm)))).all()

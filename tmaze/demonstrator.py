@@ -32,11 +32,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig
-from tmaze.difficulty import difficulty_stats
+from tmaze.difficulty import arm_entry_step, difficulty_stats
 from tmaze.errors import ConfigError
 from tmaze.rng import generator
 from tmaze.sim.batch import BatchSim
-from tmaze.sim.geometry import LEFT, MazeGeometry
+from tmaze.sim.geometry import LEFT, NEITHER, MazeGeometry
 from tmaze.sim.sensors import sensor_angles
 
 # largest heading offset [deg] the centre-line correction asks for; keeps the expert pointing
@@ -216,6 +216,8 @@ class Demonstrations:
         """:func:`tmaze.difficulty.difficulty_stats` of the demonstrations (the gap over the
         correct ones); ``warmup`` [steps] as in the episodes' env."""
         headings = np.concatenate([self.poses[:, warmup:, 2], self.final_poses[:, None, 2]], 1)
+        xy = np.concatenate([self.poses[:, warmup:, :2], self.final_poses[:, None, :2]], 1)
+        in_arm = geometry.classify(xy.reshape(-1, 2)).reshape(xy.shape[:2]) != NEITHER
         return difficulty_stats(
             self.sees_sign,
             headings,
@@ -227,6 +229,7 @@ class Demonstrations:
             # the expert's goal is where it judged it had arrived (from its noisy sensors,
             # ``demonstrator.goal_cue``) and stopped: it is still there if it is in the arm
             ends_at_goal=self.correct(geometry),
+            arm_entry=arm_entry_step(in_arm),
         )
 
     def correct(self, geometry: MazeGeometry) -> np.ndarray:

@@ -126,19 +126,40 @@ def last_cue_step(sees_sign: np.ndarray, warmup: int) -> np.ndarray:
     return np.where(sees_sign.any(axis=1), last - warmup, np.nan)
 
 
-def turn_start_step(headings: np.ndarray) -> np.ndarray:
-    """Driving step at which the turn out of the corridor begins (the paper's Fig. 5).
+def arm_entry_step(in_arm: np.ndarray) -> np.ndarray:
+    """First driving step at which the robot is in an arm (NaN: never).
+
+    Parameters
+    ----------
+    in_arm : ndarray of bool, shape (E, K)
+        Whether the pose at driving steps ``0 .. K-1`` lies in either arm
+        (:meth:`tmaze.sim.geometry.MazeGeometry.classify` is not ``NEITHER``).
+
+    Returns
+    -------
+    ndarray, shape (E,)  [driving steps]
+    """
+    in_arm = np.asarray(in_arm, dtype=bool)
+    return np.where(in_arm.any(axis=1), np.argmax(in_arm, axis=1), np.nan)
+
+
+def turn_start_step(headings: np.ndarray, arm_entry: np.ndarray | None = None) -> np.ndarray:
+    """Driving step at which the turn at the T-junction begins (the paper's Fig. 5: "the
+    starting time of the turning at the T-junction").
 
     The last step whose heading is within :data:`TURN_HEADING_THRESHOLD_DEG` of straight up
-    the corridor (90 deg) before the heading first turns more than
-    :data:`TURNED_HEADING_DEG` away from it; NaN for episodes that never turn that far. What
-    the robot does after the turn (a controller never shown a stop drives into the arm's end
-    wall and is turned by the collisions, back towards 90 deg) does not move it.
+    the corridor (90 deg) before the robot first enters an arm (``arm_entry``), so neither a
+    robot knocked sideways by a collision in the corridor nor one turned back by the arm's
+    end wall after arrival moves it. Without ``arm_entry``, before the heading first turns
+    more than :data:`TURNED_HEADING_DEG` away from straight up. NaN for episodes that never
+    enter an arm (or never turn that far), or were never straight before.
 
     Parameters
     ----------
     headings : ndarray, shape (E, K)
         Heading [deg] at driving steps ``0 .. K-1``.
+    arm_entry : ndarray, shape (E,), optional
+        :func:`arm_entry_step` of the same episodes.
 
     Returns
     -------
@@ -146,12 +167,14 @@ def turn_start_step(headings: np.ndarray) -> np.ndarray:
     """
     headings = np.asarray(headings, dtype=np.float64)
     off = np.abs((headings - 90.0 + 180.0) % 360.0 - 180.0)
-    turned = off > TURNED_HEADING_DEG
-    first_turned = np.where(turned.any(axis=1), np.argmax(turned, axis=1), -1)
+    if arm_entry is None:
+        turned = off > TURNED_HEADING_DEG
+        end = np.where(turned.any(axis=1), np.argmax(turned, axis=1), -1)
+    else:
+        entry = np.asarray(arm_entry, dtype=np.float64)
+        end = np.where(np.isfinite(entry), np.nan_to_num(entry, nan=-1.0), -1).astype(np.int64)
     n = off.shape[1]
-    straight_before = (off <= TURN_HEADING_THRESHOLD_DEG) & (
-        np.arange(n)[None, :] < first_turned[:, None]
-    )
+    straight_before = (off <= TURN_HEADING_THRESHOLD_DEG) & (np.arange(n)[None, :] < end[:, None])
     last = n - 1 - np.argmax(straight_before[:, ::-1], axis=1)
     return np.where(straight_before.any(axis=1), last, np.nan)
 
@@ -196,6 +219,7 @@ def difficulty_stats(
     gap_mask: np.ndarray | None = None,
     success: np.ndarray | None = None,
     ends_at_goal: np.ndarray | None = None,
+    arm_entry: np.ndarray | None = None,
 ) -> dict[str, float]:
     """How hard a set of episodes was: cue visibility, cue-to-turn gap, path, collisions,
     and the success rate split by how the cue was received.
@@ -221,6 +245,9 @@ def difficulty_stats(
     ends_at_goal : ndarray of bool, shape (E,), optional
         Whether each episode's final position is at its goal; gives ``goal_left_rate``
         (NaN without it).
+    arm_entry : ndarray, shape (E,), optional
+        :func:`arm_entry_step` of each episode: the turn start is taken before it
+        (:func:`turn_start_step`).
 
     Returns
     -------
@@ -246,7 +273,7 @@ def difficulty_stats(
     sees_sign = np.asarray(sees_sign, dtype=bool)
     mask = np.ones(sees_sign.shape[0], bool) if gap_mask is None else np.asarray(gap_mask, bool)
     last = last_cue_step(sees_sign, warmup)
-    turn = turn_start_step(headings)
+    turn = turn_start_step(headings, arm_entry)
     gap = (turn - last)[mask]
     out = {
         "cue_warmup_rate": float(cue_in_warmup(sees_sign, warmup).mean()),

@@ -22,11 +22,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from tmaze.config import EnvConfig, RobotConfig
-from tmaze.difficulty import difficulty_stats, last_cue_step, turn_start_step
+from tmaze.difficulty import arm_entry_step, difficulty_stats, last_cue_step, turn_start_step
 from tmaze.models.batched import compile_batched
 from tmaze.models.controller import Controller
 from tmaze.rng import generator
 from tmaze.sim.batch import BatchSim
+from tmaze.sim.geometry import NEITHER
 
 
 @dataclass
@@ -57,6 +58,8 @@ class EpisodeResults:
         Stand-still steps at the start of every episode.
     ends_at_goal : ndarray of bool, shape (E,)
         Whether the final position is at the goal of the episode's sign side.
+    arm_entry : ndarray, shape (E,)
+        Driving step at which the robot was first in an arm (NaN: never).
     """
 
     controller: np.ndarray
@@ -70,6 +73,7 @@ class EpisodeResults:
     steps_to_goal: np.ndarray
     warmup: int
     ends_at_goal: np.ndarray
+    arm_entry: np.ndarray
 
     @property
     def success(self) -> np.ndarray:
@@ -86,7 +90,7 @@ class EpisodeResults:
     def turn_start(self) -> np.ndarray:
         """Driving step at which the turn out of the corridor began (the paper's Fig. 5),
         NaN if the robot never turned, shape (E,); see :func:`tmaze.difficulty.turn_start_step`."""
-        return turn_start_step(self.trajectory[:, self.warmup :, 2])
+        return turn_start_step(self.trajectory[:, self.warmup :, 2], self.arm_entry)
 
     def difficulty(self, gap_mask: np.ndarray | None = None) -> dict[str, float]:
         """:func:`tmaze.difficulty.difficulty_stats` of these episodes (the cue-to-turn gap over
@@ -100,6 +104,7 @@ class EpisodeResults:
             self.success if gap_mask is None else gap_mask,
             success=self.success,
             ends_at_goal=self.ends_at_goal,
+            arm_entry=self.arm_entry,
         )
 
     def select(self, mask: np.ndarray) -> EpisodeResults:
@@ -211,6 +216,8 @@ def _run(
         trajectory[:, w + 1 :, :2].reshape(-1, 2), np.repeat(sides, T - w)
     ).reshape(E, T - w)
     steps_to_goal = np.where(at_goal.any(axis=1), np.argmax(at_goal, axis=1) + 1.0, np.nan)
+    driving = trajectory[:, w:, :2]
+    in_arm = sim.geometry.classify(driving.reshape(-1, 2)).reshape(E, -1) != NEITHER
     return EpisodeResults(
         controller=index,
         sign_side=sides,
@@ -223,6 +230,7 @@ def _run(
         steps_to_goal=steps_to_goal,
         warmup=w,
         ends_at_goal=at_goal[:, -1],
+        arm_entry=arm_entry_step(in_arm),
     )
 
 
