@@ -47,6 +47,9 @@ serve:
   engine: batched          # batched (one vectorised step for all waiting sessions) | reference (per-session reservoirpy Model.step)
   max_sessions: 10000      # [1] open sessions across all connections
   max_connections: 64      # [1] open client connections
+  max_pending_connections: 16  # [1] of those, at most this many before HELLO; a new connection beyond it evicts the oldest one still without HELLO (docs/serve.md)
+  hello_timeout_s: 5       # [s] a connection that has not completed HELLO (with the token, if one is set) this long after it connected is closed
+  max_sessions_per_connection: 1000  # [1] open sessions one connection may hold (more: a SESSION_LIMIT error reply)
   idle_timeout_s: 600      # [s] a session unused this long is closed (and a silent connection without sessions)
   max_message_bytes: 4194304  # [bytes] longest message taken; longer ones get a TOO_LARGE error reply
   token_env: TMAZE_SERVE_TOKEN  # environment variable whose value clients must send (unset/empty: no token)

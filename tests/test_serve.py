@@ -8,6 +8,7 @@ subprocesses, as a user would.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import pickle
 import signal
@@ -649,6 +650,122 @@ def test_a_token_is_required_when_set(serve, monkeypatch) -> None:
     assert wait_for(lambda: served.server.n_connections == 0)
 
 
+# --- what a client may hold: HELLO deadline, slots, session quota (issue 19) ------------
+
+
+def test_connections_without_hello_are_closed_at_the_hello_deadline(serve, sensors) -> None:
+    """Silent connections (and one that talks but never says a good HELLO) are closed
+    ``serve.hello_timeout_s`` after they connected, with one error line, although
+    ``serve.idle_timeout_s`` (600 s) is far away; clients that said HELLO stay."""
+    served = serve("serve.hello_timeout_s=1", token="s3cret")
+    silent = [Raw(served.endpoint, hello=False) for _ in range(5)]
+    chatty = Raw(served.endpoint, hello=False)
+    assert chatty.request(MessageType.OPEN, 1, wire.ids_body([0])).type == MessageType.ERROR
+    quiet = Raw(served.endpoint, hello=False)  # says HELLO, then nothing (no sessions)
+    assert quiet.request(MessageType.HELLO, 0, b"s3cret").type == MessageType.HELLO | wire.REPLY_BIT
+    with connect(served.endpoint, token="s3cret") as client:
+        robot = client.open(0)
+        assert served.server.n_connections == 8
+        assert wait_for(lambda: served.server.n_connections == 2, timeout=10)
+        assert served.server.n_pending == 0
+        for raw in [*silent, chatty]:
+            code, index, text = raw.error()
+            assert (code, index) == (ErrorCode.UNAUTHORIZED, wire.NO_INDEX)
+            assert text == "no HELLO within 1 s of connecting"
+            assert raw.sock.recv(1) == b""  # closed
+        robot.step(sensors[0, 0])
+        opened = quiet.request(MessageType.OPEN, 1, wire.ids_body([1]))
+        assert opened.type == MessageType.OPEN | wire.REPLY_BIT
+    assert served.server.stats.hello_timeouts == 6
+    for raw in [*silent, chatty, quiet]:
+        raw.sock.close()
+
+
+def test_connections_without_hello_cannot_lock_out_a_token_holder(serve, sensors, caplog) -> None:
+    """Issue 19: silent connections held every slot for idle_timeout_s, a token holder
+    included. Now they take at most serve.max_pending_connections slots and a newcomer
+    evicts the oldest of them; a client that said HELLO is never evicted, and only clients
+    that said HELLO can fill the server. The evictions are summed up in the log, not one
+    line each."""
+    caplog.set_level(logging.DEBUG, logger="tmaze.serve.server")
+    served = serve(
+        "serve.max_connections=8",
+        "serve.max_pending_connections=4",
+        "serve.hello_timeout_s=60",  # the deadline is not what lets the token holder in
+        token="s3cret",
+    )
+    silent = [Raw(served.endpoint, hello=False) for _ in range(20)]
+    # the kernel queues connections in order: the server takes all 20 before this one
+    first = connect(served.endpoint, token="s3cret", timeout=5)
+    robot = first.open(0)
+    robot.step(sensors[0, 0])
+    assert (served.server.n_connections, served.server.n_pending) == (4, 3)
+    silent += [Raw(served.endpoint, hello=False) for _ in range(20)]
+    assert wait_for(lambda: served.server.stats.connections == 41)
+    assert (served.server.n_connections, served.server.n_pending) == (5, 4)
+    robot.step(sensors[0, 1])  # still served
+    others = [connect(served.endpoint, token="s3cret", timeout=5) for _ in range(7)]
+    for client in others:
+        client.open(1).step(sensors[1, 0])
+    assert (served.server.n_connections, served.server.n_pending) == (8, 0)
+    with pytest.raises(RemoteError) as err:  # every slot is a token holder's: full
+        connect(served.endpoint, token="s3cret", timeout=5)
+    assert err.value.code == ErrorCode.CONNECTION_LIMIT
+    for raw in silent:
+        code, _, text = raw.error()
+        assert code == ErrorCode.CONNECTION_LIMIT and text.startswith("evicted before HELLO")
+        assert raw.sock.recv(1) == b""
+    assert served.server.stats.connections_evicted == 40
+    for client in [first, *others]:
+        client.close()
+    served.stop()
+    records = [r for r in caplog.records if r.name == "tmaze.serve.server"]
+    info = [r.getMessage() for r in records if r.levelno >= logging.INFO]
+    assert sum("connected" in m for m in info) == 8  # the clients that said HELLO
+    summaries = [m for m in info if "before HELLO since the last such line" in m]
+    assert summaries == [  # the first at once, the rest at most every 10 s (here: at stop)
+        "connections closed before HELLO since the last such line: 1 evicted for a newer "
+        "connection",
+        "connections closed before HELLO since the last such line: 39 evicted for a newer "
+        "connection; 1 refused (every slot held by a client that said HELLO)",
+    ]
+    for raw in silent:
+        raw.sock.close()
+
+
+def test_a_connection_past_its_session_quota_is_refused_and_others_go_on(
+    serve, controllers, sensors
+) -> None:
+    served = serve("serve.max_sessions_per_connection=3")
+    with connect(served.endpoint) as greedy, connect(served.endpoint) as other:
+        mine = list(greedy.open_sessions([0, 1]))
+        with pytest.raises(RemoteError) as err:
+            greedy.open_sessions([0, 1])
+        assert (err.value.code, err.value.index) == (ErrorCode.SESSION_LIMIT, 1)
+        assert str(err.value) == (
+            "SESSION_LIMIT: 2 more sessions would exceed this connection's quota of 3 "
+            "(2 open on it)"
+        )
+        assert served.server.n_sessions == 2  # all or nothing
+        mine += list(greedy.open_sessions([1]))  # the third fits
+        with pytest.raises(RemoteError) as err:
+            greedy.open(0)
+        assert (err.value.code, err.value.index) == (ErrorCode.SESSION_LIMIT, 0)
+        plan = [0, 1, 1]  # the controllers of ``mine``
+        theirs = other.open_sessions(plan)  # another connection has a quota of its own
+        u = sensors[:3, :4]
+        got_mine = np.stack([greedy.step(mine, u[:, t]) for t in range(4)], axis=1)
+        got_theirs = np.stack([other.step(theirs, u[:, t]) for t in range(4)], axis=1)
+        for j, c in enumerate(plan):  # the refusals changed no session
+            expected = reference_commands(controllers[c], u[j])
+            assert np.array_equal(got_mine[j], expected)
+            assert np.array_equal(got_theirs[j], expected)
+        greedy.close_sessions(mine[:1])
+        greedy.open(0)  # closing made room
+        assert greedy.info.details["max_sessions_per_connection"] == 3  # said in HELLO
+    assert served.server.stats.errors["session_limit"] == 2
+
+
 # --- the server goes away: one clear error, not a hang ----------------------------------
 
 
@@ -693,6 +810,10 @@ def test_serve_config_composes_and_its_bad_values_name_the_key(monkeypatch) -> N
     for override, key in [
         ("serve.port=70000", "serve.port"),
         ("serve.max_sessions=0", "serve.max_sessions"),
+        ("serve.max_sessions_per_connection=0", "serve.max_sessions_per_connection"),
+        ("serve.max_pending_connections=0", "serve.max_pending_connections"),
+        ("serve.hello_timeout_s=0", "serve.hello_timeout_s"),
+        ("serve.hello_timeout_s=-1", "serve.hello_timeout_s"),
         ("serve.engine=gpu", "serve.engine"),
         ("serve.realtime_priority=100", "serve.realtime_priority"),
         ("serve.require_token=true", "serve.require_token"),

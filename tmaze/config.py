@@ -433,6 +433,10 @@ class ServeConfig:
     engine: str = MISSING  # session engine: batched | reference (per-session Model.step)
     max_sessions: int = MISSING  # [1] open sessions across all connections
     max_connections: int = MISSING  # [1] open client connections
+    # [1] of those, at most this many before HELLO; a newcomer beyond it evicts the oldest
+    max_pending_connections: int = MISSING
+    hello_timeout_s: float = MISSING  # [s] a connection without a good HELLO this long is closed
+    max_sessions_per_connection: int = MISSING  # [1] open sessions one connection may hold
     idle_timeout_s: float = MISSING  # [s] a session unused this long is closed
     max_message_bytes: int = MISSING  # [bytes] longest message accepted (longer: error reply)
     token_env: str = MISSING  # environment variable holding the token clients must send
@@ -453,6 +457,19 @@ class ServeConfig:
         _require(self.max_sessions >= 1, f"{prefix}.max_sessions", self.max_sessions, ">= 1")
         _require(
             self.max_connections >= 1, f"{prefix}.max_connections", self.max_connections, ">= 1"
+        )
+        _require(
+            self.max_pending_connections >= 1,
+            f"{prefix}.max_pending_connections",
+            self.max_pending_connections,
+            f">= 1 (at most {prefix}.max_connections take effect)",
+        )
+        _require(self.hello_timeout_s > 0, f"{prefix}.hello_timeout_s", self.hello_timeout_s, "> 0")
+        _require(
+            self.max_sessions_per_connection >= 1,
+            f"{prefix}.max_sessions_per_connection",
+            self.max_sessions_per_connection,
+            ">= 1",
         )
         _require(self.idle_timeout_s > 0, f"{prefix}.idle_timeout_s", self.idle_timeout_s, "> 0")
         _require(

@@ -15,6 +15,14 @@ STEP steps none of its sessions. A connection that closes frees its sessions; se
 for ``idle_timeout_s`` are closed, as are connections without sessions idle that long;
 ``max_sessions`` and ``max_connections`` bound memory. :meth:`ControllerServer.stop` (e.g. from
 a SIGTERM handler) ends the loop and closes every connection, so clients see the server go.
+
+What a client may hold is bounded too, so that idle or hostile clients cannot lock out the
+others (issue 19): a connection that has not completed HELLO (with the right token, if one is
+set) ``hello_timeout_s`` after it was accepted is closed; at most ``max_pending_connections``
+connections may be without HELLO at once, and a newcomer beyond that (or beyond
+``max_connections``) evicts the oldest of them rather than being refused — so every other slot
+is kept for clients that said HELLO, and a client that says HELLO at once always gets in;
+one connection holds at most ``max_sessions_per_connection`` sessions.
 """
 
 from __future__ import annotations
@@ -26,7 +34,7 @@ import os
 import selectors
 import socket
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -42,7 +50,13 @@ from tmaze.serve.wire import ErrorCode, Message, MessageType, WireError
 log = logging.getLogger(__name__)
 
 RECV_BYTES = 1 << 18  # [bytes] read per recv call
-_BACKLOG = 64
+# The kernel drops a SYN when the accept queue is full and the client retries only after
+# TCP's 1 s initial retransmission timeout: a flood of connections would delay every honest
+# client by >= 1 s. The server drains the queue quickly (evicting as needed), so it may be long.
+_BACKLOG = 1024
+# [s] connections closed before HELLO are logged as one summary line at most this often: a
+# flood of them must not flood the log (or block a server whose stderr is a full pipe)
+UNHEARD_LOG_INTERVAL_S = 10.0
 
 
 def _yield() -> None:
@@ -78,6 +92,7 @@ class _PendingStep:
 class _Connection:
     def __init__(self, sock: socket.socket, peer: str, now: float) -> None:
         self.sock, self.peer = sock, peer
+        self.accepted = now  # monotonic [s]: the HELLO deadline counts from here
         self.inbuf, self.outbuf = bytearray(), bytearray()
         self.pending: deque[tuple[float, bytes | _Refused]] = deque()
         self.skip = 0  # bytes of an oversized frame still to discard
@@ -135,7 +150,9 @@ class ControllerServer:
         Holds every session's reservoir state and steps them.
     settings : ServeConfig
         ``host``, ``port`` (0: any free port), ``max_sessions``, ``max_connections``,
-        ``idle_timeout_s``, ``max_message_bytes``, ``report_interval_s``, ``busy_poll_s``.
+        ``max_pending_connections``, ``hello_timeout_s`` [s], ``max_sessions_per_connection``,
+        ``idle_timeout_s`` [s], ``max_message_bytes``, ``report_interval_s`` [s],
+        ``busy_poll_s`` [s].
     token : str, optional
         If given, a client's HELLO must carry exactly this token.
     details : dict, optional
@@ -171,12 +188,25 @@ class ControllerServer:
                 "protocol": wire.PROTOCOL_VERSION,
                 "engine": engine.name,
                 "idle_timeout_s": settings.idle_timeout_s,
+                "hello_timeout_s": settings.hello_timeout_s,
+                "max_sessions_per_connection": settings.max_sessions_per_connection,
                 **(details or {}),
             },
         )
         self._hello_body = self.info.body()
         self.stats = ServerStats()
         self._conns: dict[socket.socket, _Connection] = {}
+        # connections without HELLO yet, in the order they were accepted (oldest first: the
+        # next to reach the HELLO deadline, and the first to be evicted)
+        self._pending: dict[_Connection, None] = {}
+        # connections with requests waiting: the loop visits only these, not every idle one
+        self._ready: dict[_Connection, None] = {}
+        self._pending_cap = max(1, min(settings.max_pending_connections, settings.max_connections))
+        # accepting at most half the pending slots per loop iteration means a connection
+        # accepted in one iteration is still there when the next one reads its HELLO
+        self._accept_batch = max(1, self._pending_cap // 2)
+        self._unheard: Counter[str] = Counter()  # why -> closed before HELLO since the last line
+        self._unheard_logged = -float("inf")  # monotonic [s] of the last summary line
         self._n_sessions = 0
         self._next_id = 1
         self._listener: socket.socket | None = None
@@ -219,6 +249,11 @@ class ControllerServer:
         return len(self._conns)
 
     @property
+    def n_pending(self) -> int:
+        """Open connections that have not completed HELLO yet."""
+        return len(self._pending)
+
+    @property
     def token_required(self) -> bool:
         """Whether a client's HELLO must carry a token."""
         return self._token is not None
@@ -239,6 +274,7 @@ class ControllerServer:
         sel.register(self._listener, selectors.EVENT_READ, "listener")
         sel.register(self._wake_r, selectors.EVENT_READ, "wake")
         idle = float(self.settings.idle_timeout_s)
+        hello = float(self.settings.hello_timeout_s)
         tick = min(1.0, idle / 4)
         interval = float(self.settings.report_interval_s)
         busy_poll = float(self.settings.busy_poll_s)
@@ -253,15 +289,19 @@ class ControllerServer:
                 if time.perf_counter() - last_event < busy_poll:
                     timeout = 0.0
                 else:
-                    timeout = max(0.0, next_tick - time.monotonic())
+                    wake_at = next_tick
+                    if self._pending:  # the oldest connection without HELLO: its deadline
+                        wake_at = min(wake_at, next(iter(self._pending)).accepted + hello)
+                    timeout = max(0.0, wake_at - time.monotonic())
                 events = sel.select(timeout)
                 if events:
                     last_event = time.perf_counter()
                 elif timeout == 0.0:
                     _yield()  # polite polling: a busy machine runs the clients meanwhile
+                accepting = False
                 for key, mask in events:
                     if key.data == "listener":
-                        self._accept()
+                        accepting = True
                     elif key.data == "wake":
                         self._drain_wake()
                     else:
@@ -271,9 +311,17 @@ class ControllerServer:
                         if mask & selectors.EVENT_WRITE and conn.sock in self._conns:
                             self._flush(conn)
                 self._process()
+                # Accept after the HELLOs that have arrived were answered: a newcomer may
+                # evict the oldest connection without HELLO, and one whose HELLO is already
+                # read must not be that one.
+                if accepting:
+                    self._accept()
                 now = time.monotonic()
+                if self._pending:
+                    self._expire_hello(now, hello)
                 if now >= next_tick:
                     self._expire(now, idle)
+                    self._summarise_unheard(now)
                     next_tick = now + tick
                 if report is not None and interval > 0 and now >= next_report:
                     try:
@@ -284,6 +332,7 @@ class ControllerServer:
         finally:
             for conn in list(self._conns.values()):
                 self._drop(conn, "server stopping")
+            self._summarise_unheard(time.monotonic(), force=True)
             sel.close()
             self._listener.close()
             self._listener = None
@@ -306,8 +355,16 @@ class ControllerServer:
             pass
 
     def _accept(self) -> None:
+        """Accept waiting connections, at most ``_accept_batch`` (the rest next iteration).
+
+        A newcomer is refused (``CONNECTION_LIMIT``) only when every slot is held by a client
+        that said HELLO; otherwise, if the pending slots or all slots are taken, the oldest
+        connection without HELLO is evicted to make room — a client that cannot say HELLO
+        can delay nobody, and one that says it at once is never locked out.
+        """
         assert self._listener is not None
-        while True:
+        limit = self.settings.max_connections
+        for _ in range(self._accept_batch):
             try:
                 sock, address = self._listener.accept()
             except (BlockingIOError, InterruptedError):
@@ -317,24 +374,78 @@ class ControllerServer:
                 return
             peer = wire.format_endpoint(str(address[0]), int(address[1]))
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            if len(self._conns) >= self.settings.max_connections:
+            full = len(self._conns) >= limit
+            if full and not self._pending:
                 self.stats.error(ErrorCode.CONNECTION_LIMIT)
-                text = (
-                    f"the server holds its maximum of {self.settings.max_connections} connections"
-                )
+                text = f"the server holds its maximum of {limit} connections"
                 try:
                     sock.send(wire.error_frame(0, ErrorCode.CONNECTION_LIMIT, text))
                 except OSError:
                     pass
                 sock.close()
-                log.warning("refused %s: %s", peer, text)
+                log.debug("refused %s: %s", peer, text)
+                self._note_unheard("refused (every slot held by a client that said HELLO)")
                 continue
+            if full or len(self._pending) >= self._pending_cap:
+                self._evict_oldest_pending()
             sock.setblocking(False)
             conn = _Connection(sock, peer, time.monotonic())
             self._conns[sock] = conn
+            self._pending[conn] = None
             self._selector.register(sock, selectors.EVENT_READ, conn)
             self.stats.connections += 1
-            log.info("client %s connected", peer)
+            log.debug("client %s connected", peer)  # logged at INFO once it says HELLO
+
+    def _evict_oldest_pending(self) -> None:
+        conn = next(iter(self._pending))
+        self.stats.connections_evicted += 1
+        self._note_unheard("evicted for a newer connection")
+        self._close_unheard(
+            conn,
+            ErrorCode.CONNECTION_LIMIT,
+            "evicted before HELLO: a newer connection took its slot (this server keeps "
+            f"{self.settings.max_connections} slots, at most {self._pending_cap} of them for "
+            "connections that have not said HELLO)",
+        )
+
+    def _expire_hello(self, now: float, hello: float) -> None:
+        """Close the connections that have not completed HELLO ``hello`` [s] after they
+        were accepted (oldest first, so only those past the deadline are looked at)."""
+        while self._pending:
+            conn = next(iter(self._pending))
+            if now - conn.accepted < hello:
+                return
+            self.stats.hello_timeouts += 1
+            self._note_unheard(f"without HELLO {hello:g} s after connecting")
+            self._close_unheard(
+                conn, ErrorCode.UNAUTHORIZED, f"no HELLO within {hello:g} s of connecting"
+            )
+
+    def _close_unheard(self, conn: _Connection, code: ErrorCode, text: str) -> None:
+        """Tell a connection without HELLO why (one error frame, best effort: it is not
+        waited for) and close it."""
+        self.stats.error(code)
+        # behind whatever replies are still queued, so the client's stream stays parseable
+        conn.outbuf += wire.error_frame(0, code, text)
+        try:
+            conn.sock.send(conn.outbuf)
+        except OSError:
+            pass
+        self._drop(conn, text)
+
+    def _note_unheard(self, why: str) -> None:
+        self._unheard[why] += 1
+        self._summarise_unheard(time.monotonic())
+
+    def _summarise_unheard(self, now: float, force: bool = False) -> None:
+        """One warning for the connections closed before HELLO since the last one, at
+        most every ``UNHEARD_LOG_INTERVAL_S`` (each is logged at DEBUG)."""
+        if not self._unheard or (not force and now - self._unheard_logged < UNHEARD_LOG_INTERVAL_S):
+            return
+        reasons = "; ".join(f"{n} {why}" for why, n in self._unheard.most_common())
+        log.warning("connections closed before HELLO since the last such line: %s", reasons)
+        self._unheard.clear()
+        self._unheard_logged = now
 
     def _read(self, conn: _Connection) -> None:
         try:
@@ -376,6 +487,8 @@ class ControllerServer:
                 break
             conn.pending.append((arrived, bytes(buf[wire.LENGTH.size : end])))
             del buf[:end]
+        if conn.pending:
+            self._ready[conn] = None
 
     def _send(self, conn: _Connection, data: bytes) -> None:
         conn.outbuf += data
@@ -409,6 +522,8 @@ class ControllerServer:
     def _drop(self, conn: _Connection, why: str) -> None:
         if self._conns.pop(conn.sock, None) is None:
             return
+        self._pending.pop(conn, None)
+        self._ready.pop(conn, None)
         try:
             self._selector.unregister(conn.sock)
         except (KeyError, ValueError):
@@ -421,16 +536,23 @@ class ControllerServer:
         conn.pending.clear()
         self._n_sessions -= freed
         self.stats.sessions_dropped += freed
-        log.info("client %s left (%s): %d sessions freed", conn.peer, why, freed)
+        # only clients that said HELLO are worth a line each (the others: _summarise_unheard)
+        level = logging.INFO if conn.hello else logging.DEBUG
+        log.log(level, "client %s left (%s): %d sessions freed", conn.peer, why, freed)
 
     # --- requests ------------------------------------------------------------------------
 
     def _process(self) -> None:
         """Answer everything that has arrived; STEP requests waiting together share one
-        engine call (one per connection per round, so each connection's order holds)."""
-        while True:
+        engine call (one per connection per round, so each connection's order holds).
+
+        Only connections with requests waiting are visited, so a thousand idle connections
+        cost nothing per request of the busy ones.
+        """
+        ready = self._ready
+        while ready:
             batch: list[_PendingStep] = []
-            for conn in list(self._conns.values()):
+            for conn in list(ready):
                 while conn.pending and not conn.closing and conn.sock in self._conns:
                     arrived, item = conn.pending.popleft()
                     step = self._handle(conn, item, arrived)
@@ -439,10 +561,11 @@ class ControllerServer:
                         break
             if batch:
                 self._step(batch)
-            for conn in list(self._conns.values()):
-                self._flush(conn)
-            if not any(c.pending and not c.closing for c in self._conns.values()):
-                return
+            for conn in list(ready):
+                if conn.sock in self._conns:
+                    self._flush(conn)  # may drop it (a refused HELLO)
+                if not conn.pending or conn.closing or conn.sock not in self._conns:
+                    ready.pop(conn, None)
 
     def _refuse(self, conn: _Connection, request_id: int, err: WireError) -> None:
         self.stats.error(err.code)
@@ -503,6 +626,8 @@ class ControllerServer:
             log.warning("client %s: wrong or missing token; closing", conn.peer)
             raise WireError(ErrorCode.UNAUTHORIZED, "wrong or missing token")
         conn.hello = True
+        self._pending.pop(conn, None)  # it holds a client's slot now: no deadline, no eviction
+        log.info("client %s connected", conn.peer)
         reply = MessageType.HELLO | wire.REPLY_BIT
         self._send(conn, wire.frame(reply, msg.request_id, 0, self._hello_body))
 
@@ -516,6 +641,14 @@ class ControllerServer:
                 ErrorCode.BAD_CONTROLLER,
                 f"item {i}: controller {controllers[i]}; this server has 0..{n_controllers - 1}",
                 i,
+            )
+        quota, held = self.settings.max_sessions_per_connection, len(conn.sessions)
+        if held + len(controllers) > quota:
+            raise WireError(
+                ErrorCode.SESSION_LIMIT,
+                f"{len(controllers)} more sessions would exceed this connection's quota of "
+                f"{quota} ({held} open on it)",
+                max(0, quota - held),  # the first item beyond the quota
             )
         limit = self.settings.max_sessions
         if self._n_sessions + len(controllers) > limit:

@@ -69,6 +69,8 @@ class ServerStats:
 
     started: float = field(default_factory=time.monotonic)
     connections: int = 0
+    connections_evicted: int = 0  # closed without HELLO to make room for a newer connection
+    hello_timeouts: int = 0  # closed without HELLO at serve.hello_timeout_s
     sessions_opened: int = 0
     sessions_closed: int = 0
     sessions_expired: int = 0
@@ -95,6 +97,8 @@ class ServerStats:
         out: dict[str, float] = {
             "uptime_s": uptime,
             "connections": self.connections,
+            "connections_evicted": self.connections_evicted,
+            "hello_timeouts": self.hello_timeouts,
             "sessions_opened": self.sessions_opened,
             "sessions_closed": self.sessions_closed,
             "sessions_expired": self.sessions_expired,

@@ -61,15 +61,15 @@ class ErrorCode(IntEnum):
     MALFORMED = 1  # header or body does not parse (short, bad magic, size against count)
     TOO_LARGE = 2  # the frame is longer than the server's max message size (it is skipped)
     VERSION = 3  # a protocol version this server does not speak
-    UNAUTHORIZED = 4  # no HELLO yet, or a wrong token (the server then closes)
+    UNAUTHORIZED = 4  # no HELLO yet, a wrong token, or no HELLO by the deadline (then closes)
     UNKNOWN_TYPE = 5
     UNKNOWN_SESSION = 6  # not open on this connection (never opened, closed, or expired)
     BAD_WIDTH = 7  # a sensor vector of the wrong length
     NOT_FINITE = 8  # NaN or inf in a sensor vector
-    SESSION_LIMIT = 9  # the server holds its maximum number of sessions
+    SESSION_LIMIT = 9  # the server, or this connection (its quota), holds its maximum of sessions
     BAD_CONTROLLER = 10  # a controller index the server does not have
     DUPLICATE_SESSION = 11  # one session listed twice in one request
-    CONNECTION_LIMIT = 12  # the server holds its maximum number of connections (it closes)
+    CONNECTION_LIMIT = 12  # no slot (or evicted before HELLO by a newcomer); the server closes
     INTERNAL = 13  # the server failed on a valid request (a bug; the server goes on)
 
 
@@ -231,7 +231,8 @@ class ServerInfo:
         The server's limits (a frame's byte count; sessions across all connections).
     details : dict
         The JSON part: ``controllers`` (source, sha256, names), ``engine``,
-        ``idle_timeout_s``, ``server`` and ``protocol``.
+        ``idle_timeout_s``, ``hello_timeout_s``, ``max_sessions_per_connection``, ``server``
+        and ``protocol``.
     """
 
     n_controllers: int
