@@ -169,12 +169,19 @@ def test_rgb_array_frames_show_the_maze_the_sign_and_the_robot(env_a, robot7) ->
     env.reset(seed=0, options={"sign_side": 1})
     first = env.render()
     assert first.dtype == np.uint8 and first.ndim == 3 and first.shape[2] == 3
-    red = (first[..., 0] > 200) & (first[..., 1] < 80) & (first[..., 2] < 80)
-    right_half = red[:, first.shape[1] // 2 :].sum()
-    assert right_half > 0 and red[:, : first.shape[1] // 2].sum() == 0  # sign on the right wall
+
+    def red(frame: np.ndarray) -> np.ndarray:
+        return (frame[..., 0] > 200) & (frame[..., 1] < 80) & (frame[..., 2] < 80)
+
+    # the light sign is off during the stand-still: nothing red in the warm-up's frames
+    assert not red(first).any()
     dark = (first < 40).all(axis=-1)
     rows = np.flatnonzero(dark.any(axis=1))
-    for _ in range(env_a.warmup_steps + 5):
+    for _ in range(env_a.warmup_steps):
+        env.step(np.array([0.0, robot7.max_speed]))
+    lit = red(env.render())  # the first driving step: the sign is lit, on the right wall
+    assert lit[:, lit.shape[1] // 2 :].sum() > 0 and lit[:, : lit.shape[1] // 2].sum() == 0
+    for _ in range(5):
         env.step(np.array([0.0, robot7.max_speed]))
     later = (env.render() < 40).all(axis=-1)
     assert np.flatnonzero(later.any(axis=1)).mean() < rows.mean()  # the robot drove up
