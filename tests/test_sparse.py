@@ -92,7 +92,8 @@ def test_a_reservoirs_sum_of_products_adds_as_numpy_does(dtype, n_vecs):
 
 
 def _term(a: scipy.sparse.csr_array, x: np.ndarray) -> tuple:
-    return (a.indptr.astype(np.int32), a.indices.astype(np.int32), a.data, a.shape[1], x)
+    matrix = sparse._csr.prepare(a.indptr.astype(np.int32), a.indices.astype(np.int32), a.shape[1])
+    return (matrix, a.data, x)
 
 
 @pytest.mark.skipif(sparse._csr is None, reason="extension not built")
@@ -104,18 +105,16 @@ def test_extension_refuses_inconsistent_buffers():
     product(out, None, [_term(a, x)])
     np.testing.assert_array_equal(out, a @ x)
     good = _term(a, x)
-    with pytest.raises(TypeError, match="int32"):
-        product(out, None, [(a.indptr.astype(np.int64), *good[1:])])
     with pytest.raises(TypeError, match="float64 or all float32"):
-        product(out, None, [(*good[:4], x.astype(np.float32))])
+        product(out, None, [(*good[:2], x.astype(np.float32))])
     with pytest.raises(ValueError, match="n_rows"):
         product(np.empty((5, 8)), None, [good])
     with pytest.raises(ValueError, match="n_cols"):
-        product(out, None, [(*good[:3], 3, x)])
+        product(out, None, [(good[0], good[1], np.ones((4, 8)))])
     with pytest.raises(ValueError, match="inconsistent"):
-        product(out, None, [(good[0], good[1], a.data[:-1], 5, x)])
-    with pytest.raises(ValueError, match="run from 0"):
-        product(out, None, [(good[0] + 1, *good[1:])])
+        product(out, None, [(good[0], a.data[:-1], x)])
+    with pytest.raises(ValueError, match="inconsistent"):  # terms of different row counts
+        product(out, None, [good, _term(random_csr(rng, 7, 5, np.float64), x)])
     with pytest.raises(ValueError, match="one value per row"):
         product(out, np.ones(5), [good])
     with pytest.raises(TypeError, match="bias"):
@@ -126,19 +125,91 @@ def test_extension_refuses_inconsistent_buffers():
         product(out, None, [good, _term(a, np.ones((5, 9)))])
     with pytest.raises(TypeError, match="tuple"):
         product(out, None, [list(good)])
+    with pytest.raises(TypeError, match=r"prepare\(\)"):  # raw index arrays are not a matrix
+        product(out, None, [(a.indptr.astype(np.int32), a.data, x)])
     ro = np.empty((6, 8))
     ro.flags.writeable = False
     with pytest.raises(ValueError, match=r"writable|read-only"):
         product(ro, None, [good])
 
 
-def test_malformed_index_arrays_are_refused_once():
-    if sparse._csr is None:
-        pytest.skip("extension not built: scipy checks its own arrays")
+def _bad_index_arrays() -> list:
+    eye = scipy.sparse.csr_array(np.eye(4))
+    p, j = eye.indptr.astype(np.int32), eye.indices.astype(np.int32)
+
+    def edited(a: np.ndarray, at: int, value: int) -> np.ndarray:
+        a = a.copy()
+        a[at] = value
+        return a
+
+    return [
+        ((p, edited(j, 2, 4), 4), ValueError, r"column index 4 at entry 2 is outside \[0, 4\)"),
+        ((p, edited(j, 2, 10**9), 4), ValueError, r"column index 1000000000 at entry 2"),
+        ((p, edited(j, 0, -1), 4), ValueError, r"column index -1 at entry 0"),
+        ((p, j, 2), ValueError, r"column index 2 at entry 2 is outside \[0, 2\)"),
+        ((edited(p, 2, 4), j, 4), ValueError, r"indptr decreases at row 2 \(4 -> 3\)"),
+        ((p + 1, j, 4), ValueError, r"run from 0"),
+        ((edited(p, 4, 3), j, 4), ValueError, r"run from 0"),
+        ((edited(p, 4, 2**30), j, 4), ValueError, r"run from 0"),
+        ((p[:1], j[:0], 4), ValueError, r"n_rows \+ 1 >= 2"),
+        ((p, j, 0), ValueError, r"n_cols must be in"),
+        ((p, j, 2**31), ValueError, r"n_cols must be in"),
+        ((p.astype(np.int64), j, 4), TypeError, r"int32"),
+        ((p, j.astype(np.float32), 4), TypeError, r"int32"),
+        ((p, j[::2], 4), ValueError, r"contiguous"),
+    ]
+
+
+@pytest.mark.skipif(sparse._csr is None, reason="extension not built")
+@pytest.mark.parametrize(("args", "error", "match"), _bad_index_arrays())
+def test_the_kernel_refuses_bad_index_arrays_on_its_own(args, error, match):
+    """Defence in depth: whatever its caller checked, the extension never reads out of
+    bounds -- a bad index array is an exception from prepare(), never a crash."""
+    with pytest.raises(error, match=match):
+        sparse._csr.prepare(*args)
+
+
+@pytest.mark.skipif(sparse._csr is None, reason="extension not built")
+def test_a_prepared_matrix_keeps_its_own_checked_copy():
+    rng = np.random.default_rng(5)
+    a = random_csr(rng, 30, 20, np.float64)
+    indptr, indices = a.indptr.astype(np.int32), a.indices.astype(np.int32)
+    matrix = sparse._csr.prepare(indptr, indices, 20)
+    indices[:] = 10**6  # a later write to the caller's arrays never reaches the kernel
+    indptr[:] = 0
+    x = rng.standard_normal((20, 16))
+    out = np.empty((30, 16))
+    sparse._csr.product(out, None, [(matrix, a.data, x)])
+    np.testing.assert_array_equal(bits(out), bits(a @ x))
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda a: a.indices.__setitem__(2, 7), r"column index 7 at entry 2 is outside \[0, 4\)"),
+        (lambda a: a.indices.__setitem__(0, -3), r"column index -3"),
+        (lambda a: a.indptr.__setitem__(2, 4), r"indptr decreases at row 2 \(4 -> 3\)"),
+    ],
+)
+def test_malformed_index_arrays_are_refused_once(edit, match):
+    """With or without the extension: scipy's own product does not check the indices."""
     a = scipy.sparse.csr_array(np.eye(4))
-    a.indices[2] = 7  # past the last column
-    with pytest.raises(ValueError, match="malformed"):
+    edit(a)
+    with pytest.raises(ValueError, match=rf"^CsrOperator: malformed CSR index arrays \(.*{match}"):
         CsrOperator(a)
+
+
+def test_an_operator_keeps_a_private_read_only_copy():
+    rng = np.random.default_rng(6)
+    a = random_csr(rng, 30, 20, np.float64)
+    op = CsrOperator(a)
+    narrow, wide = rng.standard_normal((20, 3)), rng.standard_normal((20, 16))
+    expected = [a @ narrow, a @ wide]
+    a.indices[:] = 10**6  # the caller's matrix changes after the check
+    a.indptr[:] = 0
+    for x, want in zip((narrow, wide), expected, strict=True):  # scipy's path, the kernel's
+        np.testing.assert_array_equal(bits(op.matmul(x)), bits(want))
+    assert not op.matrix.indices.flags.writeable and not op.matrix.data.flags.writeable
 
 
 def test_the_extensions_are_built_where_a_compiler_is():

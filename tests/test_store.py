@@ -60,7 +60,10 @@ def test_delayed_edges_and_a_custom_node_survive_the_round_trip(tmp_path):
     readout.Wout, readout.bias = rng.normal(size=(readout.input_dim, 2)), rng.normal(size=2)
     original = Controller(model, np.array([15.0, 17.0]))
     save_controllers([original], cfg, tmp_path / "c")
-    loaded = load_controllers(tmp_path / "c")[0]
+    # the product records its module, but only the user's allowlist (their config) trusts it
+    with pytest.raises(ProductError, match=r"\['tests\.test_batched'\] is not honoured"):
+        load_controllers(tmp_path / "c")
+    loaded = load_controllers(tmp_path / "c", allowed_modules=["tests.test_batched"])[0]
     u = rng.random((25, original.n_inputs))
     assert np.array_equal(original.run(u), loaded.run(u))
 
@@ -193,3 +196,29 @@ def test_a_consistent_manifest_over_a_bad_npz_is_still_one_product_error(tmp_pat
     with pytest.raises(ProductError) as err:
         load()
     assert "\n" not in str(err.value)
+
+
+def test_the_stages_load_a_custom_node_product_under_the_users_allowlist_only(tmp_path):
+    """evaluate's and serve's loaders pass the allowlist of the run's own config (its YAML and
+    command line), never one read from the product."""
+    from omegaconf import OmegaConf
+
+    from tests.test_models import initialised, model_config
+    from tmaze.models.graph import user_allowlist
+    from tmaze.serve.stage import load_served_controllers
+
+    cfg = model_config("esn", units=20)
+    cfg.nodes["double"] = {"_target_": "tests.test_batched.Doubler"}
+    cfg.allowed_modules = ["tests.test_batched"]
+    cfg.edges = [["input", "double"], ["double", "reservoir"], ["reservoir", "readout"]]
+    model = initialised(build_model(cfg, seed=3))
+    readout = model.named_nodes["readout"]
+    readout.Wout, readout.bias = np.zeros((readout.input_dim, 2)), np.zeros(2)
+    save_controllers([Controller(model, np.array([15.0, 17.0]))], cfg, tmp_path / "c")
+    trusting = OmegaConf.create({"model": {"allowed_modules": ["tests.test_batched"]}})
+    assert user_allowlist(trusting) == ("tests.test_batched",)
+    assert user_allowlist(OmegaConf.create({"model": {}})) == ()
+    served = load_served_controllers(tmp_path / "c", None, trusting, "a folder")
+    assert len(served.controllers) == 1
+    with pytest.raises(ProductError, match="not honoured"):
+        load_served_controllers(tmp_path / "c", None, OmegaConf.create({}), "a folder")

@@ -31,6 +31,7 @@ from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.difficulty import CUE_GROUPS, cue_group
 from tmaze.evaluate import EpisodeResults
 from tmaze.models.controller import Controller
+from tmaze.models.graph import user_allowlist
 from tmaze.models.store import load_controllers, save_controllers
 from tmaze.parallel import TaskPool, available_workers
 from tmaze.products import ProductError, read_manifest, write_manifest
@@ -141,8 +142,11 @@ def load_demos_input(
 def load_controllers_input(
     path: Path, expected_sha256: str | None, cfg: DictConfig, source: str
 ) -> list[Controller]:
-    """The ``controllers`` a stage consumes: checksums verified, rebuilt, fitted to ``cfg``."""
-    controllers = load_controllers(path, expected_sha256)
+    """The ``controllers`` a stage consumes: checksums verified, rebuilt, fitted to ``cfg``.
+
+    Node classes outside reservoirpy's come only from the user's ``model.allowed_modules``
+    (this run's config and command line), never from the product's own ``model.yaml``."""
+    controllers = load_controllers(path, expected_sha256, allowed_modules=user_allowlist(cfg))
     check_controllers_fit(controllers, cfg, source)
     return controllers
 

@@ -5,14 +5,20 @@
  * -ffp-contract=off). Only the robots (columns of X) are computed side by side, in SIMD
  * lanes, which changes no sum; that is the whole speed-up (about 2x on a 500-unit reservoir).
  *
+ * prepare(indptr, indices, n_cols) -> matrix
+ *     A CSR matrix's index arrays, checked once and copied into memory of its own (so no later
+ *     write to the arrays can reach the kernels): indptr, indices int32, C-contiguous; indptr
+ *     holds n_rows + 1 >= 2 values rising (never falling) from 0 to len(indices), and every
+ *     column index lies in [0, n_cols), n_cols in [1, 2**31). Anything else is a ValueError
+ *     or TypeError naming what is wrong -- the kernels never index out of bounds, whatever
+ *     the caller passes (tmaze.models.sparse checks the same before, with its own message).
  * product(out, bias, terms) -> None
  *     out = (A_0 @ x_0 + A_1 @ x_1 + ...) + bias[:, None], in that order: what numpy computes
  *     for `out = A_0 @ x_0; out += A_1 @ x_1; out += bias` (a reservoir's W @ x + Win @ u +
- *     bias). terms: 1 to 4 tuples (indptr, indices, data, n_cols, x); indptr, indices int32,
- *     data, x, out (and bias, or None) all float64 or all float32, C-contiguous; every x
- *     holds n_cols * n_vecs values, out n_rows * n_vecs. Buffer sizes are checked here; that
- *     every index lies in [0, n_cols) and indptr rises from 0 to len(indices) is the caller's
- *     to check once (tmaze.models.sparse).
+ *     bias). terms: 1 to 4 tuples (matrix, data, x), matrix from prepare(); data, x, out (and
+ *     bias, or None) all float64 or all float32, C-contiguous; data holds one value per
+ *     entry, every x n_cols * n_vecs values, out n_rows * n_vecs. Every size is checked here
+ *     on each call (a few comparisons); the index arrays were checked by prepare().
  * isa() -> str
  *     The instruction set the kernels use on this CPU: "avx512f", "avx2" or "generic"
  *     (TMAZE_CSR_ISA=avx2|generic in the environment at import asks for a narrower one).
@@ -187,10 +193,97 @@ static int is_int32(const Py_buffer *b) {
 
 #define MAX_TERMS 4
 
+/* A CSR matrix's index arrays, checked by prepare() and owned by its capsule. */
+typedef struct {
+    Py_ssize_t n_rows, n_cols, nnz;
+    int32_t *Ap, *Aj;
+} csr_t;
+
+#define CSR_CAPSULE "tmaze.models._csr.matrix"
+
+static void csr_free(PyObject *capsule) {
+    csr_t *m = (csr_t *)PyCapsule_GetPointer(capsule, CSR_CAPSULE);
+    if (m == NULL) return;
+    free(m->Ap);
+    free(m->Aj);
+    free(m);
+}
+
 /* Get a C-contiguous buffer of `o` with its format (writable if asked); -1 with an error set. */
 static int view_of(PyObject *o, Py_buffer *view, int writable) {
     const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     return PyObject_GetBuffer(o, view, flags);
+}
+
+static PyObject *prepare(PyObject *self, PyObject *args) {
+    PyObject *indptr_obj, *indices_obj;
+    Py_ssize_t n_cols;
+    if (!PyArg_ParseTuple(args, "OOn", &indptr_obj, &indices_obj, &n_cols)) return NULL;
+    Py_buffer p, j;
+    if (view_of(indptr_obj, &p, 0) != 0) return NULL;
+    if (view_of(indices_obj, &j, 0) != 0) {
+        PyBuffer_Release(&p);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    csr_t *m = NULL;
+    if (!is_int32(&p) || !is_int32(&j)) {
+        PyErr_SetString(PyExc_TypeError, "indptr and indices must be int32");
+        goto done;
+    }
+    const Py_ssize_t n_rows = p.len / 4 - 1, nnz = j.len / 4;
+    const int32_t *Ap = (const int32_t *)p.buf, *Aj = (const int32_t *)j.buf;
+    if (n_rows < 1) {
+        PyErr_SetString(PyExc_ValueError, "indptr must hold n_rows + 1 >= 2 values");
+        goto done;
+    }
+    if (n_cols <= 0 || n_cols > INT32_MAX) {
+        PyErr_SetString(PyExc_ValueError, "n_cols must be in [1, 2**31)");
+        goto done;
+    }
+    if (Ap[0] != 0 || (Py_ssize_t)Ap[n_rows] != nnz) {
+        PyErr_SetString(PyExc_ValueError, "indptr must run from 0 to len(indices)");
+        goto done;
+    }
+    for (Py_ssize_t i = 0; i < n_rows; i++) {
+        if (Ap[i + 1] < Ap[i]) {
+            PyErr_Format(PyExc_ValueError, "indptr decreases at row %zd (%d -> %d)", i,
+                         (int)Ap[i], (int)Ap[i + 1]);
+            goto done;
+        }
+    }
+    for (Py_ssize_t jj = 0; jj < nnz; jj++) {
+        if (Aj[jj] < 0 || (Py_ssize_t)Aj[jj] >= n_cols) {
+            PyErr_Format(PyExc_ValueError, "column index %d at entry %zd is outside [0, %zd)",
+                         (int)Aj[jj], jj, n_cols);
+            goto done;
+        }
+    }
+    m = (csr_t *)calloc(1, sizeof(csr_t));
+    if (m != NULL) {
+        m->Ap = (int32_t *)malloc((size_t)(n_rows + 1) * sizeof(int32_t));
+        m->Aj = (int32_t *)malloc((size_t)(nnz > 0 ? nnz : 1) * sizeof(int32_t));
+    }
+    if (m == NULL || m->Ap == NULL || m->Aj == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    memcpy(m->Ap, Ap, (size_t)(n_rows + 1) * sizeof(int32_t));
+    if (nnz > 0) memcpy(m->Aj, Aj, (size_t)nnz * sizeof(int32_t));
+    m->n_rows = n_rows;
+    m->n_cols = n_cols;
+    m->nnz = nnz;
+    result = PyCapsule_New(m, CSR_CAPSULE, csr_free);
+    if (result != NULL) m = NULL; /* the capsule owns it now */
+done:
+    if (m != NULL) {
+        free(m->Ap);
+        free(m->Aj);
+        free(m);
+    }
+    PyBuffer_Release(&j);
+    PyBuffer_Release(&p);
+    return result;
 }
 
 static PyObject *product(PyObject *self, PyObject *args) {
@@ -199,10 +292,12 @@ static PyObject *product(PyObject *self, PyObject *args) {
     PyObject *terms_seq = PySequence_Fast(terms_obj, "terms must be a sequence");
     if (terms_seq == NULL) return NULL;
     const Py_ssize_t n_terms = PySequence_Fast_GET_SIZE(terms_seq);
-    Py_buffer views[2 + 4 * MAX_TERMS];
+    Py_buffer views[2 + 2 * MAX_TERMS];
     int got = 0;
     PyObject *result = NULL;
-    Py_ssize_t n_cols[MAX_TERMS];
+    PyObject *held[MAX_TERMS]; /* the matrices' capsules, held while the kernel runs */
+    const csr_t *mats[MAX_TERMS];
+    int n_held = 0;
     if (n_terms < 1 || n_terms > MAX_TERMS) {
         PyErr_SetString(PyExc_ValueError, "need 1 to 4 product terms");
         goto done;
@@ -216,18 +311,20 @@ static PyObject *product(PyObject *self, PyObject *args) {
     }
     for (Py_ssize_t q = 0; q < n_terms; q++) {
         PyObject *term = PySequence_Fast_GET_ITEM(terms_seq, q);
-        PyObject *parts[5];
-        if (!PyTuple_Check(term) || PyTuple_GET_SIZE(term) != 5) {
-            PyErr_SetString(PyExc_TypeError,
-                            "a term is a tuple (indptr, indices, data, n_cols, x)");
+        if (!PyTuple_Check(term) || PyTuple_GET_SIZE(term) != 3) {
+            PyErr_SetString(PyExc_TypeError, "a term is a tuple (matrix, data, x)");
             goto done;
         }
-        for (int j = 0; j < 5; j++) parts[j] = PyTuple_GET_ITEM(term, j);
-        n_cols[q] = PyLong_AsSsize_t(parts[3]);
-        if (n_cols[q] == -1 && PyErr_Occurred()) goto done;
-        const int which[4] = {0, 1, 2, 4};
-        for (int j = 0; j < 4; j++) {
-            if (view_of(parts[which[j]], &views[got], 0) != 0) goto done;
+        PyObject *matrix = PyTuple_GET_ITEM(term, 0);
+        if (!PyCapsule_IsValid(matrix, CSR_CAPSULE)) {
+            PyErr_SetString(PyExc_TypeError, "a term's matrix must come from prepare()");
+            goto done;
+        }
+        mats[q] = (const csr_t *)PyCapsule_GetPointer(matrix, CSR_CAPSULE);
+        Py_INCREF(matrix);
+        held[n_held++] = matrix;
+        for (int j = 1; j < 3; j++) {
+            if (view_of(PyTuple_GET_ITEM(term, j), &views[got], 0) != 0) goto done;
             got++;
         }
     }
@@ -245,35 +342,26 @@ static PyObject *product(PyObject *self, PyObject *args) {
     Py_ssize_t n_rows = -1;
     int64_t nv = -1;
     for (Py_ssize_t q = 0; q < n_terms; q++) {
-        const Py_buffer *indptr = &views[(has_bias ? 2 : 1) + 4 * q];
-        const Py_buffer *indices = indptr + 1, *data = indptr + 2, *x = indptr + 3;
-        const Py_ssize_t rows = indptr->len / 4 - 1;
-        if (!is_int32(indptr) || !is_int32(indices)) {
-            PyErr_SetString(PyExc_TypeError, "indptr and indices must be int32");
-            goto done;
-        }
+        const Py_buffer *data = &views[(has_bias ? 2 : 1) + 2 * q], *x = data + 1;
+        const csr_t *m = mats[q];
         if (float_kind(data) != kind || float_kind(x) != kind) {
             PyErr_SetString(PyExc_TypeError, "data, x and out must be all float64 or all float32");
             goto done;
         }
-        if (rows < 1 || n_cols[q] <= 0 || data->len / kind != indices->len / 4 ||
-            (n_rows >= 0 && rows != n_rows)) {
-            PyErr_SetString(PyExc_ValueError, "inconsistent CSR arrays");
+        if (data->len / kind != m->nnz || (n_rows >= 0 && m->n_rows != n_rows)) {
+            PyErr_SetString(PyExc_ValueError,
+                            "inconsistent CSR arrays (data must hold one value per entry, "
+                            "every matrix the same rows)");
             goto done;
         }
-        n_rows = rows;
-        if ((x->len / kind) % n_cols[q] != 0 ||
-            (nv >= 0 && (int64_t)((x->len / kind) / n_cols[q]) != nv)) {
+        n_rows = m->n_rows;
+        if ((x->len / kind) % m->n_cols != 0 ||
+            (nv >= 0 && (int64_t)((x->len / kind) / m->n_cols) != nv)) {
             PyErr_SetString(PyExc_ValueError, "x must hold n_cols * n_vecs values");
             goto done;
         }
-        nv = (int64_t)((x->len / kind) / n_cols[q]);
-        const int32_t *Ap = (const int32_t *)indptr->buf;
-        if (Ap[0] != 0 || (int64_t)Ap[rows] != (int64_t)(indices->len / 4)) {
-            PyErr_SetString(PyExc_ValueError, "indptr must run from 0 to len(indices)");
-            goto done;
-        }
-        terms[q] = (term_t){Ap, (const int32_t *)indices->buf, data->buf, x->buf};
+        nv = (int64_t)((x->len / kind) / m->n_cols);
+        terms[q] = (term_t){m->Ap, m->Aj, data->buf, x->buf};
     }
     if ((int64_t)(out->len / kind) != (int64_t)n_rows * nv) {
         PyErr_SetString(PyExc_ValueError, "out must hold n_rows * n_vecs values");
@@ -295,6 +383,7 @@ static PyObject *product(PyObject *self, PyObject *args) {
     Py_INCREF(result);
 done:
     for (int i = 0; i < got; i++) PyBuffer_Release(&views[i]);
+    for (int i = 0; i < n_held; i++) Py_DECREF(held[i]);
     Py_DECREF(terms_seq);
     return result;
 }
@@ -302,9 +391,12 @@ done:
 static PyObject *isa(PyObject *self, PyObject *noargs) { return PyUnicode_FromString(chosen_isa); }
 
 static PyMethodDef methods[] = {
+    {"prepare", prepare, METH_VARARGS,
+     "prepare(indptr, indices, n_cols) -> matrix: a CSR matrix's index arrays, checked "
+     "(indptr rising from 0 to len(indices), every index in [0, n_cols)) and copied."},
     {"product", product, METH_VARARGS,
      "product(out, bias, terms): out = (A0 @ x0 + A1 @ x1 + ...) + bias in numpy's and "
-     "scipy's summation order; a term is (indptr, indices, data, n_cols, x)."},
+     "scipy's summation order; a term is (matrix, data, x), matrix from prepare()."},
     {"isa", isa, METH_NOARGS, "isa() -> the instruction set the kernels use on this CPU."},
     {NULL, NULL, 0, NULL}};
 

@@ -19,7 +19,10 @@ and, as a skip connection, the readout.
 
 A model config is data, never code: a ``_target_`` names a reservoirpy ``Node`` subclass under
 ``reservoirpy.nodes`` or under a module listed in ``allowed_modules``, and this is checked on
-the dotted string before anything is imported; node arguments are plain values (numbers,
+the dotted string before anything is imported.  ``allowed_modules`` is the user's: it comes
+from the config and command line, never from a model file read from a store or a product
+(:func:`tmaze.models.store.load_controllers` refuses a product that names its own); node
+arguments are plain values (numbers,
 strings, booleans, lists of them), checked against the class's signature and the ranges of
 :data:`ARGUMENT_RULES`; nothing is instantiated recursively.  :func:`validate_model` runs every
 check (arguments and graph structure) without drawing a weight, so a stage can reject a bad
@@ -265,11 +268,39 @@ def _plain_config(model_cfg: Any, prefix: str) -> dict[str, Any]:
     return cfg
 
 
-def _allowed_modules(value: Any, prefix: str) -> tuple[str, ...]:
+def user_allowlist(cfg: DictConfig) -> tuple[str, ...]:
+    """The node modules the user trusts: ``model.allowed_modules`` of the composed stage
+    config (its YAML and command line), checked by :func:`module_allowlist`; the one
+    allowlist a product read from a store is loaded under."""
+    return module_allowlist(OmegaConf.select(cfg, "model.allowed_modules", default=None))
+
+
+def module_allowlist(value: Any, prefix: str = "model") -> tuple[str, ...]:
+    """The checked ``allowed_modules`` of a model config: module names, dotted identifiers.
+
+    Parameters
+    ----------
+    value : list of str or None
+        ``model.allowed_modules`` as the user's config gives it (None: no module beyond
+        :data:`NODE_MODULES`).
+    prefix : str, default "model"
+        Config key of the model (for the error message).
+
+    Returns
+    -------
+    tuple of str
+
+    Raises
+    ------
+    ConfigError
+        When ``value`` is not a list of dotted identifiers.
+    """
     key = f"{prefix}.allowed_modules"
     allowed = "a list of module names (dotted identifiers)"
     if value is None:
         return ()
+    if isinstance(value, (tuple, ListConfig)):
+        value = list(value)
     if not isinstance(value, list):
         raise ConfigError(key, f"got {shown(value)}", allowed)
     for i, m in enumerate(value):
@@ -315,7 +346,7 @@ def graph_spec(model_cfg: Any, prefix: str = "model") -> GraphSpec:
     name = cfg.get("name", "model")
     if not is_safe_name(name):
         raise ConfigError(f"{prefix}.name", f"got {shown(name)}", NAME_ALLOWED)
-    modules = _allowed_modules(cfg.get("allowed_modules"), prefix)
+    modules = module_allowlist(cfg.get("allowed_modules"), prefix)
     nodes_cfg = cfg.get("nodes")
     if not isinstance(nodes_cfg, Mapping) or len(nodes_cfg) == 0:
         raise ConfigError(

@@ -17,6 +17,7 @@ from omegaconf import DictConfig
 from tmaze.config import ServeConfig, to_object
 from tmaze.errors import ConfigError
 from tmaze.models.controller import Controller
+from tmaze.models.graph import user_allowlist
 from tmaze.models.store import load_controllers
 from tmaze.products import manifest_sha256
 from tmaze.serve.engine import make_engine
@@ -46,8 +47,9 @@ def load_served_controllers(
     """The serve stage's input loader (``stage_main(consumes=...)``): checksums verified
     against the digest MLflow recorded (or, for a local folder, its own manifest) and the
     controllers rebuilt. Unlike a table cell's, they are not fitted to the config's robot
-    or ``protocol.reservoirs``: a server serves whatever it is given and says so in HELLO."""
-    controllers = load_controllers(path, expected_sha256)
+    or ``protocol.reservoirs``: a server serves whatever it is given and says so in HELLO.
+    Custom node classes come only from the user's ``model.allowed_modules``."""
+    controllers = load_controllers(path, expected_sha256, allowed_modules=user_allowlist(cfg))
     return ServedControllers(controllers, source, manifest_sha256(path))
 
 

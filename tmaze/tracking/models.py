@@ -506,7 +506,7 @@ def download_model_controller(model_uri: str, dst: Path) -> tuple[Path, str]:
     return Path(local), sha
 
 
-def load_model_controller(model_uri: str) -> Any:
+def load_model_controller(model_uri: str, allowed_modules: Sequence[str] = ()) -> Any:
     """The Controller of a logged model, without running any of the model's code.
 
     Downloads the model's ``controller/`` artifact (arrays + YAML), verifies it against the
@@ -517,6 +517,9 @@ def load_model_controller(model_uri: str) -> Any:
     ----------
     model_uri : str
         ``models:/<model_id>`` (or a registered ``models:/<name>/<version>``, ``@<alias>``).
+    allowed_modules : sequence of str, default ()
+        The modules of custom node classes you trust (your ``model.allowed_modules``); the
+        model's own ``model.yaml`` never extends them.
 
     Returns
     -------
@@ -527,5 +530,5 @@ def load_model_controller(model_uri: str) -> Any:
 
     with tempfile.TemporaryDirectory(prefix="tmaze-model-") as tmp:
         local, sha = download_model_controller(model_uri, Path(tmp))
-        (controller,) = load_controllers(local, sha)
+        (controller,) = load_controllers(local, sha, allowed_modules=allowed_modules)
     return controller
