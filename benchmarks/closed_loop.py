@@ -219,8 +219,8 @@ def _paper_run(tree: Path, overrides: list[str], run_dir: Path) -> tuple[float, 
     return wall, cpu
 
 
-TABLES_COMMIT = "a8a895b"
-"""The last commit that changed the tables on purpose (the calibrated world, issue 8): this
+TABLES_COMMIT = "836f61c"
+"""The last commit that changed the tables on purpose (the driving world, issue 17): this
 tree must give its ``tables.json`` byte for byte. A change to the world that changes the
 tables moves this constant; a speed-up never does."""
 

@@ -156,7 +156,7 @@ FINDINGS = (
     ),
     *(
         (
-            f'5 % − 1 % noise, {env}{n} (mean of L, R; paper: B7 "up to 13%" worse)',
+            f"5 % − 1 % test noise, {env}{n} (mean of L, R)",
             lambda get, env=env, n=n: _side_mean(get, env, n, 0.05) - _side_mean(get, env, n, 0.01),
         )
         for env in ("A", "B")
