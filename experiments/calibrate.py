@@ -203,19 +203,19 @@ MAX_GOAL_ARM_LEFT_RATE = 0.01
 #: ``ablation`` stage: each of ``best``'s levers alone from the paper's settings, and each
 #: removed from ``best``, on validation episodes of calibration seeds.
 _DART = [
-    "demonstrator.perturb_turn_deg=15",
+    "demonstrator.perturb_turn_deg=20",
     "demonstrator.turn_cue=pose",
     "demonstrator.goal_cue=pose",
     "demonstrator.only_correct=false",
 ]
 ABLATION: dict[str, list[str]] = {
     "paper settings (experiment=paper)": ["experiment=paper"],
-    "+ DART 15 deg (pose-cued expert)": ["experiment=paper", *_DART],
+    "+ DART 20 deg (pose-cued expert)": ["experiment=paper", *_DART],
     "+ pose-cued expert only (no DART)": ["experiment=paper", *_DART[1:]],
-    "+ leaky reservoir lr 0.3": [
+    "+ leaky reservoir lr 0.2": [
         "experiment=paper",
         "model=leaky_esn",
-        "model.nodes.reservoir.lr=0.3",
+        "model.nodes.reservoir.lr=0.2",
     ],
     "+ 400 demonstrations": ["experiment=paper", "demonstrator.n_demos=400"],
     "+ ridge 1e-5": ["experiment=paper", "model.nodes.readout.ridge=1e-5"],
