@@ -146,7 +146,7 @@ def test_bad_override_is_one_line_exit_2_and_writes_nothing(tmp_path: Path, over
 
 
 @pytest.mark.slow
-def test_a_bad_job_in_a_multirun_fails_alone(tmp_path: Path):
+def test_a_bad_job_in_a_multirun_refuses_the_sweep_before_any_job(tmp_path: Path):
     sweep_dir = tmp_path / "sweep"
     proc = demonstrate(
         tmp_path,
@@ -156,10 +156,14 @@ def test_a_bad_job_in_a_multirun_fails_alone(tmp_path: Path):
         "tracking=off",
         f"hydra.sweep.dir={sweep_dir}",
     )
-    assert proc.returncode != 0
-    assert "robot.n_sensors: got 0; allowed: an int >= 1" in proc.stderr
-    assert not (sweep_dir / "0").exists()  # the bad job left nothing
-    assert (sweep_dir / "1" / "summary.json").exists()  # the good one still ran
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert lines[0] == (
+        "config error: job 0 (robot.n_sensors=0): robot.n_sensors: got 0; allowed: an int >= 1"
+    )
+    assert lines[1].startswith("config error: multirun refused: 1 of 2 jobs fail their checks")
+    assert len(lines) == 2
+    assert not sweep_dir.exists()  # no job ran, no sweep folder was made
 
 
 @pytest.mark.parametrize("stage", STAGES)

@@ -126,8 +126,9 @@ def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
     assert not {r.info.run_id for r in forced} & {r.info.run_id for r in kids}
 
 
-def test_a_bad_job_under_joblib_fails_alone(tmp_path: Path) -> None:
-    """One job with a bad value: the others finish, their models load, the parent is FAILED."""
+def test_a_bad_job_under_joblib_refuses_the_sweep_then_the_good_jobs_run(tmp_path: Path) -> None:
+    """One job with a bad value: the sweep is refused before any job starts (no parent run, no
+    sweep folder); without it the jobs finish and their models load."""
     proc = run_stage(
         tmp_path,
         "train",
@@ -136,17 +137,26 @@ def test_a_bad_job_under_joblib_fails_alone(tmp_path: Path) -> None:
         "env.horizon=38,0,40",
         check=False,
     )
-    assert proc.returncode != 0  # Hydra reports the failed job
+    assert proc.returncode == 2, proc.stderr[-3000:]
     assert "BrokenProcessPool" not in proc.stderr and "TypeError" not in proc.stderr
-    assert "config error: env.horizon" in proc.stderr
+    assert proc.stderr.strip().splitlines()[0] == (
+        "config error: job 1 (env.horizon=0): env.horizon: got 0; allowed: an int >= 1"
+    )
+    assert not (tmp_path / "multirun").exists() and not (tmp_path / "mlruns").exists()
+    run_stage(
+        tmp_path,
+        "train",
+        "hydra/launcher=joblib",
+        "model.nodes.reservoir.units=20",
+        "env.horizon=38,40",
+    )
     parents, children = sweep_runs(tmp_path)
     assert len(parents) == 1
     parent = parents[0]
     kids = {r.data.params["env.horizon"]: r for r in children[parent.info.run_id]}
-    assert set(kids) == {"38", "40"}  # the bad job failed before any run of its own
+    assert set(kids) == {"38", "40"}
     assert {r.info.status for r in kids.values()} == {"FINISHED"}
-    assert parent.info.status == "FAILED"
-    assert "env.horizon=0 -> ConfigError: env.horizon" in parent.data.tags["tmaze.failed_jobs"]
+    assert parent.info.status == "FINISHED"
     assert parent.info.end_time is not None
 
     # a finished job's controllers are models of their own, loadable without their code

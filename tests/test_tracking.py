@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import shutil
 import signal
 import socket
@@ -964,3 +965,125 @@ def test_tracking_server(store: Path, tmp_path: Path) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(server.pid, signal.SIGKILL)
             server.wait(timeout=20)
+
+
+# -- issue 19, item 3: reuse says what it uses, and whose ------------------------------------
+
+
+def _written_by(run_id: str, user: str) -> None:
+    """Make ``run_id`` look written by ``user`` (what anyone who can write the store can do)."""
+    client().set_tag(run_id, "mlflow.user", user)
+
+
+def test_implicit_lookup_and_reuse_take_only_the_current_users_runs(store: Path) -> None:
+    from tmaze.stages import load_demos_input
+
+    cfg = quick_cfg()
+    theirs = _finished_train(cfg, store / "theirs")
+    experiment = tracking.configure(cfg.tracking).experiment_id
+    evaluate = quick_cfg(stage="evaluate")
+    found = tracking.resolve_inputs(evaluate, ["controllers"], experiment)["controllers"]
+    assert found is not None and found.run_id == theirs  # mine: found
+    with tracking.stage_run(
+        cfg, "train", store / "mine", consumes={"demos": load_demos_input}
+    ) as mine:
+        assert mine.reused and mine.run_id == theirs  # and reused
+    _written_by(theirs, "mallory")
+    # the same run written by someone else: never picked up unasked ...
+    assert tracking.resolve_inputs(evaluate, ["controllers"], experiment) == {"controllers": None}
+    with tracking.stage_run(
+        cfg, "train", store / "again", consumes={"demos": load_demos_input}
+    ) as again:
+        assert not again.reused  # ... nor reused as this stage's own result
+    # ... but used when named, and then it says whose it is
+    named = quick_cfg(f"inputs.controllers={theirs}", stage="evaluate")
+    found = tracking.resolve_inputs(named, ["controllers"], experiment)["controllers"]
+    assert found.run_id == theirs and found.explicit
+    assert found.origin.startswith(f"run {theirs} (named by inputs.controllers) of experiment ")
+    assert found.origin.endswith(" UTC by mallory")
+
+
+def test_every_upstream_run_is_printed_and_recorded_on_the_consuming_run(
+    store: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    import logging
+
+    from tmaze.app import report
+    from tmaze.stages import load_controllers_input
+
+    cfg = quick_cfg()
+    upstream = _finished_train(cfg, store / "train")
+    me = provenance.current_user()
+    evaluate = quick_cfg(stage="evaluate")
+    with caplog.at_level(logging.INFO, logger="tmaze.tracking.runs"):
+        with tracking.stage_run(
+            evaluate, "evaluate", store / "eval", consumes={"controllers": load_controllers_input}
+        ) as run:
+            pass
+    origin = run.upstream["controllers"].origin
+    assert origin.startswith(f"run {upstream} (the latest matching run of yours) of experiment ")
+    assert re.search(r", started \d{4}-\d\d-\d\d \d\d:\d\d:\d\d UTC by ", origin), origin
+    assert origin.endswith(f" by {me}")
+    assert f"inputs.controllers: {origin}" in caplog.text  # printed when it is chosen
+    assert f"input:      controllers: {origin}" in report("evaluate", store, run, "")
+    tags = client().get_run(run.run_id).data.tags
+    assert tags["tmaze.input_run.controllers"] == origin  # recorded on the consuming run
+    assert tracking.read_run_record(store / "eval")["inputs"] == {"controllers": origin}
+    # a reused run says which run it is and whose
+    from tmaze.stages import load_demos_input
+
+    with tracking.stage_run(
+        cfg, "train", store / "reuse", consumes={"demos": load_demos_input}
+    ) as reused:
+        assert reused.reused and reused.run_id == upstream
+    assert reused.origin.startswith(f"run {upstream} (the finished run of this config, yours)")
+    assert f"reused:     {reused.origin}" in report("train", store, reused, "")
+    assert tracking.read_run_record(store / "reuse")["origin"] == reused.origin
+
+
+def test_a_user_name_with_a_quote_is_matched_exactly(store: Path) -> None:
+    cfg = make_cfg()
+    with tracking.stage_run(cfg, "demonstrate", store) as run:
+        pass
+    _written_by(run.run_id, "o'brien")
+    experiment = run.experiment_id
+    tags = {"tmaze.kind": "stage", "tmaze.stage": "demonstrate"}
+    assert [r.info.run_id for r in provenance.find_runs([experiment], tags, user="o'brien")] == [
+        run.run_id
+    ]
+    assert provenance.find_runs([experiment], tags, user="o'brie") == []
+    assert provenance.find_runs([experiment], tags, user=provenance.current_user()) == []
+
+
+def test_with_a_signing_key_only_signed_products_are_picked_up(
+    store: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("TMAZE_TEST_SIGN_KEY", "s3cret-key")
+    signed = "tracking.sign_key_env=TMAZE_TEST_SIGN_KEY"
+    run_id = _finished_train(quick_cfg(signed), store / "signed")
+    tags = client().get_run(run_id).data.tags
+    assert len(tags["tmaze.hmac.controllers"]) == 64
+    assert "s3cret-key" not in str(tags)  # the key never reaches the store
+    evaluate = quick_cfg(signed, stage="evaluate")
+    experiment = tracking.configure(evaluate.tracking).experiment_id
+    found = tracking.resolve_inputs(evaluate, ["controllers"], experiment)["controllers"]
+    assert found.run_id == run_id and "signature verified" in found.origin
+    # a run whose signature does not verify (planted, or signed with another key) is not taken
+    client().set_tag(run_id, "tmaze.hmac.controllers", "0" * 64)
+    assert tracking.resolve_inputs(evaluate, ["controllers"], experiment) == {"controllers": None}
+    monkeypatch.setenv("TMAZE_TEST_SIGN_KEY", "another-key")
+    client().set_tag(run_id, "tmaze.hmac.controllers", tags["tmaze.hmac.controllers"])
+    assert tracking.resolve_inputs(evaluate, ["controllers"], experiment) == {"controllers": None}
+    # without a key, the same run is found as before
+    plain = quick_cfg(stage="evaluate")
+    assert tracking.resolve_inputs(plain, ["controllers"], experiment)["controllers"] is not None
+
+
+def test_a_signing_key_variable_must_be_set(monkeypatch: pytest.MonkeyPatch) -> None:
+    from tmaze.config import validate
+
+    monkeypatch.delenv("TMAZE_TEST_SIGN_KEY", raising=False)
+    with pytest.raises(ConfigError, match=r"^tracking\.sign_key_env: got 'TMAZE_TEST_SIGN_KEY'"):
+        validate(make_cfg("tracking.sign_key_env=TMAZE_TEST_SIGN_KEY"))
+    with pytest.raises(ConfigError, match=r"^tracking\.sign_key_env: got 'not a name'"):
+        validate(make_cfg("tracking.sign_key_env='not a name'"))

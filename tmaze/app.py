@@ -3,10 +3,11 @@
 :func:`stage_main` wraps ``hydra.main``: it registers the config schemas, checks every value
 and every input before the stage does any work (a :class:`~tmaze.config.ConfigError`, any
 error Hydra raises while composing, an unusable store or a bad upstream product becomes one
-line on stderr, exit status 2 and no output directory left behind; in a multirun only that
-job fails), opens the stage's MLflow run, short-cuts a stage whose finished run can be
-reused, and ends by printing the result, the output folder, the run and the command that
-opens it in the UI. :func:`compose_config` composes the same configs outside a running stage
+line on stderr, exit status 2 and no output directory left behind; a multirun checks every
+job before launching any, :func:`check_sweep`), opens the stage's MLflow run, short-cuts a
+stage whose finished run can be reused, and ends by printing the result, the output folder,
+the run (and every upstream run it used, with whose it is) and the command that opens it in
+the UI. :func:`compose_config` composes the same configs outside a running stage
 (tests, notebooks, the gymnasium view).
 
 Each launching process gets its own output folder: ``hydra.run.dir`` / ``hydra.sweep.dir``
@@ -31,8 +32,10 @@ from typing import Any
 from omegaconf import DictConfig
 
 from tmaze.config import ConfigError, register_configs, shown, validate, validate_choices
+from tmaze.errors import NAME_MAX_LENGTH
 from tmaze.parallel import WorkerError
 from tmaze.tracking.runs import Terminated, sigterm_raises
+from tmaze.tracking.store import is_disk_full
 
 
 def _conf_dir() -> Path:
@@ -88,12 +91,16 @@ def task_overrides() -> list[str]:
     """The running stage's overrides that a config composed for one of its cells needs:
     the task overrides and ``hydra.searchpath`` (a user's own config folders)."""
     from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
 
     if not HydraConfig.initialized():
         return []
     overrides = HydraConfig.get().overrides
-    searchpath = [o for o in overrides.hydra if o.split("=")[0].lstrip("+~") == "hydra.searchpath"]
-    return [*searchpath, *overrides.task]
+    # as written: an override's value ``${nope}`` is text here, never resolved
+    hydra_args = OmegaConf.to_container(overrides.hydra, resolve=False)
+    task = OmegaConf.to_container(overrides.task, resolve=False)
+    searchpath = [o for o in hydra_args if o.split("=")[0].lstrip("+~") == "hydra.searchpath"]
+    return [*searchpath, *task]
 
 
 def _in_multirun() -> bool:
@@ -199,7 +206,9 @@ def check_group_overrides(args: Sequence[str]) -> None:
         if override.key_or_group not in groups or override.is_sweep_override():
             continue
         value = override.value()
-        if value is not None and not isinstance(value, str):
+        # a name longer than any file name: Hydra's look-up would raise ENAMETOOLONG
+        too_long = isinstance(value, str) and len(value) > NAME_MAX_LENGTH
+        if value is not None and (not isinstance(value, str) or too_long):
             options = sorted(p.stem for p in (CONF_DIR / override.key_or_group).glob("*.yaml"))
             raise ConfigError(
                 override.key_or_group, f"got {shown(value)}", f"null or one of {', '.join(options)}"
@@ -209,8 +218,12 @@ def check_group_overrides(args: Sequence[str]) -> None:
 def _discard_output_dir() -> None:
     try:
         path = output_dir()
-    except ValueError:  # not running under Hydra
+    except Exception:  # not running under Hydra
         return
+    _discard_folder(path)
+
+
+def _discard_folder(path: Path) -> None:
     # Only what Hydra itself wrote is there yet; remove it so a bad config leaves nothing.
     if path.exists() and all(p.name in {".hydra"} or p.suffix == ".log" for p in path.iterdir()):
         shutil.rmtree(path)
@@ -258,6 +271,11 @@ def report(stage: str, out: Path, run: Any, result: str) -> str:
         store = run.store
         how = "reused (force=true recomputes)" if run.reused else "new"
         lines.append(f"MLflow run: {run.run_id} ({how}), experiment {store.experiment}")
+        if run.reused and getattr(run, "origin", ""):
+            lines.append(f"reused:     {run.origin}")
+        for name, upstream in (getattr(run, "upstream", None) or {}).items():
+            if upstream is not None and upstream.origin:
+                lines.append(f"input:      {name}: {upstream.origin}")
         lines.append(f"store:      {store.display_uri}")
         lines.append(f"open:       {store.ui_command()}   ->  {store.run_url(run.run_id)}")
         lines.append(f"all runs:   {store.view_url()}")
@@ -289,8 +307,74 @@ def _report_fault(err: BaseException, out: Path, run: Any) -> None:
     run_id = getattr(run, "run_id", None)
     ended = f"; MLflow run {run_id} ended FAILED" if run_id and not run.reused else ""
     trace = f"; traceback in {where}" if where is not None else ""
-    print(f"error: {type(err).__name__}: {err}{ended}{trace}", file=sys.stderr)
+    if is_disk_full(err):
+        what = f"error: disk full (ENOSPC): {err}"
+    else:
+        what = f"error: {type(err).__name__}: {err}"
+    print(f"{what}{ended}{trace}", file=sys.stderr)
     err.printed = True
+
+
+#: Whether the running stage's task wrapper has been entered (Hydra made its folder).
+_ENTERED = [False]
+
+
+def _multirun_args(args: Sequence[str]) -> bool:
+    return any(a in ("-m", "--multirun") for a in args) or "hydra.mode=MULTIRUN" in args
+
+
+def disk_full_line(err: OSError, when: str) -> str:
+    """The one line a full disk gets: what could not be written, never "corrupt"."""
+    where = f" writing {err.filename}" if getattr(err, "filename", None) else ""
+    return (
+        f"error: disk full (ENOSPC){where} {when}; free space on that file system and run "
+        "again -- nothing else is wrong"
+    )
+
+
+def _report_folder_error(err: OSError, multirun: bool) -> int:
+    """A failure of Hydra making or writing the output folder, before the stage: one line
+    (a full disk: exit 1; an unwritable folder: a config error on ``hydra.run.dir``, exit 2),
+    and the folder removed if Hydra left only its own files in it."""
+    import errno
+
+    filename = Path(str(err.filename)) if getattr(err, "filename", None) else None
+    if filename is not None:
+        folder = filename.parent.parent if filename.parent.name == ".hydra" else None
+        if folder is not None and folder.is_dir():
+            with contextlib.suppress(OSError):
+                _discard_folder(folder)
+    if err.errno == errno.ENOSPC:
+        print(disk_full_line(err, "before the stage started"), file=sys.stderr)
+        return 1
+    key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
+    where = f"{filename}" if filename is not None else "the output folder"
+    print(
+        f"config error: {key}: cannot create or write {where} ({err.strerror or err}); "
+        "allowed: a folder this user can create and write",
+        file=sys.stderr,
+    )
+    return 2
+
+
+def check_hydra(hydra_cfg: Any, chdir_back: bool = True) -> None:
+    """Refuse the ``hydra.*`` settings that break the store or the folders.
+
+    ``hydra.job.chdir=true`` runs each job inside its output folder: the relative default
+    store (``sqlite:///mlruns/mlflow.db``) and every relative path would move there (a fresh
+    empty store per run, no reuse, no warning). The directory is changed back first, so the
+    folder Hydra made can be removed.
+    """
+    if hydra_cfg.job.get("chdir"):
+        if chdir_back:
+            with contextlib.suppress(OSError):
+                os.chdir(hydra_cfg.runtime.cwd)
+        raise ConfigError(
+            "hydra.job.chdir",
+            "got true: each job would run inside its output folder, and the relative default "
+            "store (sqlite:///mlruns/mlflow.db) and relative paths with it",
+            "false (the default: outputs go to hydra.run.dir, the launch directory stays)",
+        )
 
 
 StageTask = Callable[[DictConfig, Any, Path], float]
@@ -342,6 +426,48 @@ def check_stage(
             if bad_input is None:
                 raise
             raise bad_input from err
+
+
+def check_sweep(config: DictConfig, jobs: Sequence[Sequence[str]]) -> list[str]:
+    """Every check each job of a multirun would make before its work (:func:`check_hydra`,
+    :func:`check_stage`, the paper stage's cells), in the launching process before any job
+    is launched; one line per job that fails them (``job <n> (<overrides>): <error>``).
+
+    Needs the running Hydra (its config loader composes each job as the launcher will);
+    without one nothing is checked here and each job checks itself.
+    """
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf, open_dict
+
+    from tmaze.products import ProductError
+
+    if not GlobalHydra.instance().is_initialized():
+        return []
+    loader = GlobalHydra.instance().config_loader()
+    stage = str(config.hydra.job.config_name)
+    hydra_args = OmegaConf.to_container(config.hydra.overrides.hydra, resolve=False) or []
+    searchpath = [o for o in hydra_args if o.split("=")[0].lstrip("+~") == "hydra.searchpath"]
+    problems = []
+    width = min(len(j) for j in jobs) if jobs else 0
+    varying = [i for i in range(width) if len({j[i] for j in jobs}) > 1]
+    for num, overrides in enumerate(jobs):
+        label = " ".join(overrides[i] for i in varying) or " ".join(overrides)
+        try:
+            job = loader.load_sweep_config(config, list(overrides))
+            check_hydra(job.hydra, chdir_back=False)
+            choices = dict(job.hydra.runtime.choices)
+            with open_dict(job):
+                del job["hydra"]
+            precheck = check_paper_cells if stage == "paper" else None
+            check_stage(job, stage, choices, [*searchpath, *overrides], precheck)
+        except ProductError as err:
+            problems.append(f"job {num} ({label}): input: {err}")
+        except Exception as err:
+            bad_input = as_config_error(err)
+            if bad_input is None:
+                raise
+            problems.append(f"job {num} ({label}): {bad_input}")
+    return problems
 
 
 def check_paper_cells(cfg: DictConfig, overrides: list[str]) -> None:
@@ -418,9 +544,11 @@ def stage_main(
             hydra_cfg = HydraConfig.get()
             out = output_dir()
             started = None
+            _ENTERED[0] = True
             # SIGTERM unwinds like Ctrl-C: started workers are stopped, a run ends KILLED
             with contextlib.ExitStack() as stack, sigterm_raises():
                 try:
+                    check_hydra(hydra_cfg)
                     check_stage(cfg, config_name, dict(hydra_cfg.runtime.choices), task_overrides())
                     cells = None
                     if covers is not None:
@@ -460,6 +588,20 @@ def stage_main(
                     if _in_multirun():
                         raise  # a failed job: Hydra runs the rest of the sweep, then reports it
                     sys.exit(2)
+                except OSError as err:  # the machine, before the run opened (a full disk)
+                    if started is not None:
+                        started.cancel()
+                    _discard_output_dir()
+                    line = (
+                        disk_full_line(err, "before the stage's run opened")
+                        if is_disk_full(err)
+                        else f"error: {type(err).__name__}: {err}; nothing was started"
+                    )
+                    print(line, file=sys.stderr)
+                    err.printed = True
+                    if _in_multirun():
+                        raise
+                    sys.exit(1)
                 with console():
                     try:
                         if run.reused:
@@ -492,9 +634,23 @@ def stage_main(
             # Hydra re-raises instead of printing a composition error over several lines and
             # exiting 1; a bad input then gets one line and exit status 2 like a ConfigError.
             os.environ["HYDRA_FULL_ERROR"] = "1"
+            _ENTERED[0] = False
             try:
                 check_group_overrides(sys.argv[1:])
                 return app()
+            except OSError as err:
+                from hydra.errors import HydraException
+
+                if _ENTERED[0] or isinstance(err, HydraException):  # MissingConfigException
+                    bad_input = as_config_error(err)
+                    if bad_input is None:
+                        raise
+                    if not getattr(err, "printed", False):
+                        print(f"config error: {bad_input}", file=sys.stderr)
+                    sys.exit(2)
+                # Hydra could not make or write the output folder: before any stage work
+                code = _report_folder_error(err, multirun=_multirun_args(sys.argv[1:]))
+                sys.exit(code)
             except KeyboardInterrupt:
                 print(f"interrupted: {config_name} stopped by Ctrl-C", file=sys.stderr)
                 sys.exit(128 + signal.SIGINT)
@@ -507,6 +663,8 @@ def stage_main(
                     raise
                 if not getattr(err, "printed", False):  # a sweep job printed its own
                     print(f"config error: {bad_input}", file=sys.stderr)
+                if not _in_multirun():
+                    _discard_output_dir()  # what Hydra made for the job, if anything
                 sys.exit(2)
             finally:
                 os.environ.pop("HYDRA_FULL_ERROR", None)

@@ -210,6 +210,40 @@ _LIMITS = (
 )
 
 
+PROBE_SHARE = 0.01
+"""Share of ``limits.max_robot_steps`` the up-front expert probe may take: validation runs it
+before every stage (the serve stage too, whose own work is its clients'), so it must stay a
+check of seconds, whatever the stage's budget lets the stage itself do."""
+
+
+def probe_steps(cfg: DictConfig) -> float:
+    """[robot-steps] of the expert probe that validation drives before any work
+    (:func:`tmaze.demonstrator.check_expert_solves`: every episode to the full horizon)."""
+    from tmaze.demonstrator import _PROBE_EPISODES
+
+    env = cfg.env
+    return float(_PROBE_EPISODES * (int(env.warmup_steps) + int(env.horizon)))
+
+
+def check_probe(cfg: DictConfig) -> None:
+    """Refuse a config whose expert probe exceeds :data:`PROBE_SHARE` of
+    ``limits.max_robot_steps`` (``env.horizon=1000000``: minutes before the first line)."""
+    if any(cfg.get(k) is None for k in ("env", "robot", "demonstrator")):
+        return
+    limit = PROBE_SHARE * float(cfg.limits.max_robot_steps)
+    need = probe_steps(cfg)
+    if need > limit:
+        episodes = int(need) // (int(cfg.env.warmup_steps) + int(cfg.env.horizon))
+        raise ConfigError(
+            "limits.max_robot_steps",
+            f"the expert probe that checks this {cfg.stage} run's world needs ~{need:.2g} "
+            f"robot-steps ({episodes} episodes of env.warmup_steps + env.horizon = "
+            f"{int(cfg.env.warmup_steps) + int(cfg.env.horizon)} steps)",
+            f"<= {limit:.2g} ({PROBE_SHARE:.0%} of limits.max_robot_steps; raise it to run "
+            "it anyway)",
+        )
+
+
 def check_budget(cfg: DictConfig) -> WorkEstimate:
     """Refuse a stage whose :func:`estimate_work` exceeds ``cfg.limits``.
 
@@ -234,4 +268,5 @@ def check_budget(cfg: DictConfig) -> WorkEstimate:
                 f"this {cfg.stage} run needs ~{need:.2g} {unit} ({split})",
                 f"<= {limit:g} (raise limits.{limit_key} to run it anyway)",
             )
+    check_probe(cfg)
     return work

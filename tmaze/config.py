@@ -68,6 +68,51 @@ INPUT_SPEC_ALLOWED = (
 #: A tracking URI names its scheme (MLflow 3 refuses a bare path as a file store).
 TRACKING_URI_PATTERN = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*:\S+")
 
+#: The tracking-store schemes MLflow 3 opens here (its tracking store registry without the
+#: file store); a database scheme may name its driver (``postgresql+psycopg2://``).
+TRACKING_SCHEMES = (
+    "sqlite",
+    "postgresql",
+    "mysql",
+    "mssql",
+    "http",
+    "https",
+    "databricks",
+    "databricks-uc",
+    "uc",
+)
+TRACKING_URI_ALLOWED = (
+    "a URI of scheme sqlite:///<path>, http(s)://host:port, postgresql://, mysql://, "
+    "mssql://, databricks, databricks-uc or uc"
+)
+
+
+def check_tracking_uri(uri: Any, key: str = "tracking.uri") -> None:
+    """``uri`` is a tracking URI of a scheme in :data:`TRACKING_SCHEMES`; ``file:`` and a bare
+    path are explained (MLflow 3 no longer opens a file store)."""
+    text = uri if isinstance(uri, str) else ""
+    match = TRACKING_URI_PATTERN.fullmatch(text)
+    scheme = match.group(0).split(":", 1)[0].lower() if match else ""
+    if scheme == "file" or (text and match is None and "://" not in text):
+        raise ConfigError(
+            key,
+            f"got {shown(uri)}: MLflow 3 no longer opens a file store (an mlruns/ folder); "
+            "tracking=sqlite keeps runs in a file on disk",
+            TRACKING_URI_ALLOWED,
+        )
+    if scheme.split("+", 1)[0] not in TRACKING_SCHEMES:
+        why = f"scheme {scheme!r} is not one MLflow opens" if scheme else "no URI scheme"
+        raise ConfigError(key, f"got {shown(uri)}: {why}", TRACKING_URI_ALLOWED)
+    if scheme == "sqlite" and not text.lower().startswith("sqlite:///"):
+        raise ConfigError(key, f"got {shown(uri)}: not sqlite:///<path>", TRACKING_URI_ALLOWED)
+
+
+#: A colour cue must differ from the walls by this many standard deviations of the largest
+#: sensor noise (and by at least :data:`MIN_HUE_GAP`): a midpoint threshold then misreads
+#: one reading in ~40 (Phi(-2)), and a cue closer than that is the walls' colour to the robot.
+HUE_GAP_SIGMAS = 4.0
+MIN_HUE_GAP = 0.01
+
 
 #: When the light sign is on: with the first driving step (the paper's cue "received while
 #: driving along the corridor") or from the first stand-still observation.
@@ -357,14 +402,28 @@ class TrackingConfig:
     artifact_root: str = MISSING
     experiment: str = MISSING
     register: bool = MISSING  # also register every logged controller in the Model Registry
+    # environment variable holding a secret key: products are signed with it (HMAC-SHA256)
+    # and the implicit look-up takes only products whose signature verifies; null = off
+    sign_key_env: str | None = MISSING
 
     def validate(self, prefix: str = "tracking") -> None:
+        import os
+
         if self.enabled:
+            check_tracking_uri(self.uri, f"{prefix}.uri")
+        key_env = self.sign_key_env
+        if key_env is not None:
             _require(
-                TRACKING_URI_PATTERN.match(self.uri) is not None,
-                f"{prefix}.uri",
-                self.uri,
-                "a URI with a scheme (sqlite:///path, http://host:port, postgresql://...)",
+                re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", key_env) is not None,
+                f"{prefix}.sign_key_env",
+                key_env,
+                "null or the name of an environment variable (letters, digits, '_')",
+            )
+            _require(
+                bool(os.environ.get(key_env)),
+                f"{prefix}.sign_key_env",
+                key_env,
+                f"null, or set the environment variable {key_env} to the secret key",
             )
         _require(
             is_safe_name(self.experiment), f"{prefix}.experiment", self.experiment, NAME_ALLOWED
@@ -760,6 +819,33 @@ def _check_output_scale(cfg: DictConfig) -> None:
             _require(value > 0, f"robot.{key}", value, "> 0 (it scales the readout's targets)")
 
 
+def sensor_noises(cfg: DictConfig) -> list[float]:
+    """Every sensor-noise sigma the stage's robots read with: the training data's
+    (``robot.sensor_noise``), the test's (``evaluator.sensor_noise``) and, in the paper
+    stage, each of ``protocol.noises``."""
+    noises = [float(cfg.robot.sensor_noise)]
+    if cfg.get("evaluator") is not None:
+        noises.append(float(cfg.evaluator.sensor_noise))
+    if cfg.get("stage") == "paper" and cfg.get("protocol") is not None:
+        noises += [float(n) for n in cfg.protocol.noises]
+    return noises
+
+
+def _check_cue_visible(cfg: DictConfig) -> None:
+    """The sign's hue differs from the walls' by more than the sensors' noise can blur."""
+    wall, sign = float(cfg.env.wall_hue), float(cfg.env.sign_hue)
+    sigma = max(sensor_noises(cfg))
+    gap = max(HUE_GAP_SIGMAS * sigma, MIN_HUE_GAP)
+    if abs(wall - sign) < gap:
+        raise ConfigError(
+            "env.sign_hue",
+            f"got {sign:g} with env.wall_hue {wall:g}: a cue the sensors cannot tell from the "
+            f"walls (sensor noise sigma up to {sigma:g})",
+            f"a hue at least {gap:g} from env.wall_hue ({HUE_GAP_SIGMAS:g} x the largest "
+            f"sensor noise, >= {MIN_HUE_GAP:g})",
+        )
+
+
 def _check_inputs(cfg: DictConfig) -> None:
     inputs = cfg.get("inputs")
     if inputs is None:
@@ -831,6 +917,7 @@ def validate(cfg: DictConfig) -> None:
     if cfg.get("env") is not None and cfg.get("robot") is not None:
         robot = to_object(cfg.robot, RobotConfig)
         to_object(cfg.env, EnvConfig).validate_robot(robot, "env")
+        _check_cue_visible(cfg)
         if cfg.get("demonstrator") is not None:
             to_object(cfg.demonstrator, DemonstratorConfig).validate_robot(robot, "demonstrator")
     if cfg.get("model") is not None:

@@ -35,13 +35,20 @@ def shown(value: Any, limit: int = 80) -> str:
 
 #: Names used in paths, MLflow experiment/run/model names and cell keys.
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_.-]+")
-NAME_ALLOWED = "a name of letters, digits, '_', '.' and '-' (not '.' or '..')"
+#: Longest name: it becomes a path component (255 bytes) and part of MLflow run, experiment
+#: and model names (250 characters) together with other parts.
+NAME_MAX_LENGTH = 100
+NAME_ALLOWED = (
+    f"a name of at most {NAME_MAX_LENGTH} letters, digits, '_', '.' and '-' (not '.' or '..')"
+)
 
 
 def is_safe_name(value: Any) -> bool:
-    """Whether ``value`` is a string matching :data:`NAME_PATTERN`, other than ``.``/``..``."""
+    """Whether ``value`` is a string matching :data:`NAME_PATTERN`, other than ``.``/``..``,
+    of at most :data:`NAME_MAX_LENGTH` characters."""
     return (
         isinstance(value, str)
+        and len(value) <= NAME_MAX_LENGTH
         and NAME_PATTERN.fullmatch(value) is not None
         and value not in (".", "..")
     )

@@ -5,3 +5,4 @@ uri: ${oc.env:MLFLOW_TRACKING_URI,sqlite:///mlruns/mlflow.db}
 artifact_root: ""        # SQLite: artifacts/ beside the database (mlruns/artifacts); servers decide
 experiment: ${study}
 register: false          # also register every logged controller in the Model Registry (alias best)
+sign_key_env: null       # env variable holding a secret: products signed (HMAC), only signed ones looked up

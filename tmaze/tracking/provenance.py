@@ -22,13 +22,17 @@ identity
     ``sha256:<manifest digest>`` for a local folder, or ``none`` when the stage made its own.
 upstream lookup
     An input left at ``inputs.<name>=null`` is the latest FINISHED run *of the current
-    experiment* with the same product hash and code version; a run id from anywhere in the
-    store is used only when named explicitly (``inputs.<name>=<run id>``).
+    experiment*, *written by the current user* (MLflow's ``mlflow.user`` tag), with the same
+    product hash and code version; a run id from anywhere in the store is used only when
+    named explicitly (``inputs.<name>=<run id>``). Either way the run used is printed (id,
+    experiment, start time, user) and recorded on the consuming run as tag
+    ``tmaze.input_run.<name>`` (:attr:`Upstream.origin`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import hashlib
 import json
@@ -64,6 +68,9 @@ TAG_EXPERIMENT = "tmaze.experiment"
 TAG_PRODUCT = "tmaze.product."  # + product name: its product hash
 TAG_SHA256 = "tmaze.sha256."  # + product name: sha256 of its manifest.json
 TAG_INPUT = "tmaze.input."  # + product name: identity of the consumed product
+TAG_INPUT_RUN = "tmaze.input_run."  # + product name: which run it was, whose, how chosen
+TAG_USER = "mlflow.user"  # MLflow's: the user who wrote a run
+TAG_HMAC = "tmaze.hmac."  # + product name: HMAC-SHA256 of it under tracking.sign_key_env
 
 # MLflow limits (mlflow/utils/validation.py, 3.x).
 MAX_PARAM_VALUE = 6000
@@ -350,6 +357,10 @@ class Upstream:
         The local folder (a local input, or after :func:`fetch`).
     explicit : bool
         Named by ``inputs.<product>`` rather than found by the lookup.
+    origin : str
+        One line saying which run (or folder, or model) it is, how it was chosen, its
+        experiment, when it started and who wrote it (:func:`run_origin`): printed and
+        recorded on the consuming run.
     """
 
     product: str
@@ -358,6 +369,7 @@ class Upstream:
     expected_sha256: str | None
     path: Path | None = None
     explicit: bool = False
+    origin: str = ""  # what it is and whose: "run <id> (how chosen) of experiment ..., by <user>"
 
     @property
     def identity(self) -> str:
@@ -379,23 +391,99 @@ def product_hash(cfg: DictConfig, product: Product, upstream: Mapping[str, Upstr
     return config_hash(cfg, keys=product.keys, extra=extra)
 
 
+def current_user() -> str:
+    """The user MLflow records as ``mlflow.user`` on the runs this process writes."""
+    from mlflow.tracking.context.default_context import _get_user
+
+    return str(_get_user())
+
+
+def run_user(run: Any) -> str:
+    """Who wrote ``run``: its ``mlflow.user`` tag (else MLflow's ``user_id``, else unknown)."""
+    return str(run.data.tags.get(TAG_USER) or getattr(run.info, "user_id", "") or "unknown")
+
+
+@functools.lru_cache(maxsize=64)
+def _experiment_name(uri: str, experiment_id: str) -> str:
+    from mlflow.tracking import MlflowClient
+
+    try:
+        return str(MlflowClient().get_experiment(experiment_id).name)
+    except Exception:
+        return f"id {experiment_id}"
+
+
+def _tracking_uri() -> str:
+    import mlflow
+
+    return str(mlflow.get_tracking_uri())
+
+
+def run_origin(run: Any, how: str) -> str:
+    """One line naming ``run``, how it was chosen, its experiment, start time and user."""
+    import datetime
+
+    started = datetime.datetime.fromtimestamp(run.info.start_time / 1000, datetime.timezone.utc)
+    return (
+        f"run {run.info.run_id} ({how}) of experiment "
+        f"{_experiment_name(_tracking_uri(), run.info.experiment_id)}, started "
+        f"{started:%Y-%m-%d %H:%M:%S} UTC by {run_user(run)}"
+    )
+
+
+def signing_key(env_name: str | None) -> bytes | None:
+    """The secret in environment variable ``env_name`` (``tracking.sign_key_env``), or None."""
+    import os
+
+    value = os.environ.get(env_name) if env_name else None
+    return value.encode() if value else None
+
+
+def product_signature(key: bytes, product: str, product_hash: str, sha256: str) -> str:
+    """HMAC-SHA256 binding a product's manifest digest to its name and product hash."""
+    import hmac
+
+    message = f"tmaze-product-v1\n{product}\n{product_hash}\n{sha256}".encode()
+    return hmac.new(key, message, hashlib.sha256).hexdigest()
+
+
+def signature_verifies(key: bytes, tags: Mapping[str, str], product: str) -> bool:
+    """Whether a producing run's tags carry a valid signature of its ``product``."""
+    import hmac
+
+    sha = tags.get(TAG_SHA256 + product)
+    product_tag = tags.get(TAG_PRODUCT + product)
+    signature = tags.get(TAG_HMAC + product)
+    if not (sha and product_tag and signature):
+        return False
+    return hmac.compare_digest(signature, product_signature(key, product, product_tag, sha))
+
+
 def find_runs(
     experiment_ids: Sequence[str],
     tags: Mapping[str, str],
     max_results: int = 1,
     status: str = "FINISHED",
+    user: str | None = None,
 ) -> list[Any]:
-    """Runs of ``experiment_ids`` with ``status`` and these tag values, newest first."""
+    """Runs of ``experiment_ids`` with ``status`` and these tag values, newest first; only
+    those written by ``user`` (their ``mlflow.user`` tag) when it is given."""
     from mlflow.tracking import MlflowClient
 
     clauses = [f"attributes.status = '{status}'"]
     clauses += [f"tags.`{k}` = '{v}'" for k, v in tags.items()]
-    return MlflowClient().search_runs(
+    quotable = user is not None and "'" not in user and "\\" not in user
+    if quotable:
+        clauses.append(f"tags.`{TAG_USER}` = '{user}'")
+    runs = MlflowClient().search_runs(
         experiment_ids=list(experiment_ids),
         filter_string=" and ".join(clauses),
         order_by=["attributes.start_time DESC"],
-        max_results=max_results,
+        max_results=max_results if user is None or quotable else 1000,
     )
+    if user is not None:  # also checked here: the filter is exact, never a pattern
+        runs = [r for r in runs if r.data.tags.get(TAG_USER) == user][:max_results]
+    return runs
 
 
 def _explicit(spec: str, product: Product, tracking_on: bool) -> Upstream:
@@ -405,7 +493,8 @@ def _explicit(spec: str, product: Product, tracking_on: bool) -> Upstream:
         from tmaze.tracking.models import download_model_controller
 
         folder, sha = download_model_controller(spec, Path(tempfile.mkdtemp(prefix="tmaze-model-")))
-        return Upstream(product.name, spec, None, sha, folder, explicit=True)
+        origin = f"logged model {spec} (named by inputs.{product.name})"
+        return Upstream(product.name, spec, None, sha, folder, explicit=True, origin=origin)
     path = Path(spec)
     if path.exists():
         folder = path if path.is_dir() else path.parent
@@ -414,7 +503,8 @@ def _explicit(spec: str, product: Product, tracking_on: bool) -> Upstream:
                 f"inputs.{product.name}: {spec} is not a {product.name} folder written by the "
                 f"{product.stage} stage (no manifest.json)"
             )
-        return Upstream(product.name, spec, None, None, folder, explicit=True)
+        origin = f"local folder {folder} (named by inputs.{product.name})"
+        return Upstream(product.name, spec, None, None, folder, explicit=True, origin=origin)
     if not tracking_on:
         raise ProductError(
             f"inputs.{product.name}: {spec!r} is not an existing path (and tracking is off, so "
@@ -453,7 +543,8 @@ def _explicit(spec: str, product: Product, tracking_on: bool) -> Upstream:
             f"inputs.{product.name}: run {spec} records no sha256 of its {product.name}; "
             f"refusing to use it"
         )
-    return Upstream(product.name, spec, spec, sha, None, explicit=True)
+    origin = run_origin(run, f"named by inputs.{product.name}")
+    return Upstream(product.name, spec, spec, sha, None, explicit=True, origin=origin)
 
 
 def resolve_inputs(
@@ -491,13 +582,22 @@ def resolve_inputs(
                 TAG_PRODUCT + name: product_hash(cfg, product, upstream),
                 TAG_CODE_VERSION: code_version()[2],
             }
-            runs = find_runs([experiment_id], tags)
+            # only the current user's runs: another writer's is used only when named
+            key = signing_key(OmegaConf.select(cfg, "tracking.sign_key_env", default=None))
+            runs = find_runs([experiment_id], tags, 1 if key is None else 50, user=current_user())
+            how = "the latest matching run of yours"
+            if key is not None:  # and only products signed with the key
+                runs = [r for r in runs if signature_verifies(key, r.data.tags, name)][:1]
+                how = "the latest matching run of yours, signature verified"
             found = None
             if runs:
                 run = runs[0]
                 sha = run.data.tags.get(TAG_SHA256 + name)
+                origin = run_origin(run, how)
                 found = (
-                    None if sha is None else Upstream(name, run.info.run_id, run.info.run_id, sha)
+                    None
+                    if sha is None
+                    else Upstream(name, run.info.run_id, run.info.run_id, sha, origin=origin)
                 )
         resolved[name] = found
         return found
@@ -534,14 +634,7 @@ def fetch(upstream: Upstream, dst: Path) -> Upstream:
         return upstream
     assert upstream.run_id is not None
     path = download_artifact(upstream.run_id, upstream.product, dst / upstream.run_id)
-    return Upstream(
-        upstream.product,
-        upstream.source,
-        upstream.run_id,
-        upstream.expected_sha256,
-        path,
-        upstream.explicit,
-    )
+    return dataclasses.replace(upstream, path=path)
 
 
 def lineage_dataset(product: str, folder: Path, run_id: str | None) -> Any:

@@ -39,7 +39,9 @@ from tmaze.tracking.provenance import (
     PRODUCTS,
     TAG_CONFIG_HASH,
     TAG_EXPERIMENT,
+    TAG_HMAC,
     TAG_INPUT,
+    TAG_INPUT_RUN,
     TAG_KIND,
     TAG_OVERRIDES,
     TAG_PRODUCT,
@@ -50,6 +52,7 @@ from tmaze.tracking.provenance import (
     clip,
     config_hash,
     covered_params,
+    current_user,
     download_artifact,
     fetch,
     find_runs,
@@ -59,7 +62,10 @@ from tmaze.tracking.provenance import (
     lineage_dataset,
     metric_key,
     product_hash,
+    product_signature,
     resolve_inputs,
+    run_origin,
+    signing_key,
 )
 from tmaze.tracking.store import NOTE_TAG, Store, StoreError, configure, redact_credentials
 
@@ -294,6 +300,9 @@ class StageRun:
         Where each consumed product came from (:class:`~tmaze.tracking.provenance.Upstream`).
     cells : list of DictConfig or None
         The cell configs a multi-cell run covers (its params list their axes).
+    origin : str
+        For a reused run: which run it is, its experiment, start time and user
+        (:func:`~tmaze.tracking.provenance.run_origin`).
     """
 
     run_id: str | None
@@ -302,6 +311,7 @@ class StageRun:
     inputs: dict[str, Any] = field(default_factory=dict)
     upstream: dict[str, Upstream | None] = field(default_factory=dict)
     cells: list[DictConfig] | None = None
+    origin: str = ""
     _live: bool = field(default=False, repr=False)
 
     @property
@@ -410,7 +420,12 @@ class StageRun:
         """
         if not self._writable("log_product"):
             return
-        self.set_tags({TAG_SHA256 + name: sha256})
+        tags = {TAG_SHA256 + name: sha256}
+        key = signing_key(self.store.sign_key_env if self.store is not None else None)
+        product_tag = self.tags().get(TAG_PRODUCT + name) if key is not None else None
+        if key is not None and product_tag:
+            tags[TAG_HMAC + name] = product_signature(key, name, product_tag, sha256)
+        self.set_tags(tags)
         self.log_artifacts(folder, name)
         self.log_datasets([(lineage_dataset(name, Path(folder), self.run_id), "produced")])
 
@@ -571,6 +586,11 @@ def write_run_record(output_dir: Path | None, run: StageRun, stage: str, status:
         "ui": run.store.ui_command(),
         "url": run.store.run_url(run.run_id),
     }
+    if run.origin:
+        record["origin"] = run.origin
+    inputs = {n: u.origin for n, u in run.upstream.items() if u is not None and u.origin}
+    if inputs:
+        record["inputs"] = inputs
     (output_dir / RUN_RECORD).write_text(json.dumps(record, indent=2) + "\n")
 
 
@@ -663,6 +683,9 @@ def stage_run(
     if store is not None and not store.read_only:
         reap_dead_runs(store.experiment_id)
     upstream = resolve_inputs(cfg, list(consumes), store.experiment_id if store else None)
+    for name, found_input in upstream.items():
+        if found_input is not None and found_input.origin:
+            log.info("inputs.%s: %s", name, found_input.origin)
     identities = {name: identity(u) for name, u in upstream.items()}
     digest = config_hash(cfg, extra=identities or None)
     tags_base = base_tags()
@@ -677,11 +700,15 @@ def stage_run(
                 TAG_CONFIG_HASH: digest,
                 "tmaze.code_version": tags_base["tmaze.code_version"],
             },
+            user=current_user(),  # only the current user's runs are reused unasked
         )
         if found:
             run_id = found[0].info.run_id
-            log.info("stage %s: reusing finished run %s (force=true recomputes)", stage, run_id)
-            handle = StageRun(run_id, reused=True, store=store, upstream=upstream, cells=cells)
+            origin = run_origin(found[0], "the finished run of this config, yours")
+            log.info("stage %s: reusing %s (force=true recomputes)", stage, origin)
+            handle = StageRun(
+                run_id, reused=True, store=store, upstream=upstream, cells=cells, origin=origin
+            )
             _restore(run_id, results, output)
             write_run_record(output, handle, stage, "FINISHED")
             yield handle
@@ -746,6 +773,11 @@ def _started(
         TAG_CONFIG_HASH: digest,
         **tags_base,
         **{TAG_INPUT + name: identity(u) for name, u in upstream.items()},
+        **{
+            TAG_INPUT_RUN + name: clip(redact_credentials(u.origin), MAX_TAG_VALUE)
+            for name, u in upstream.items()
+            if u is not None and u.origin
+        },
     }
     if produces is not None:
         product = PRODUCTS[produces]

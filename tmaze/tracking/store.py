@@ -95,6 +95,44 @@ class StoreError(RuntimeError):
     """The tracking store cannot be used as configured (one line, naming the store)."""
 
 
+def is_disk_full(err: BaseException) -> bool:
+    """Whether ``err`` (or what caused it) is a full disk: ``ENOSPC``/``EDQUOT``, or SQLite's
+    "database or disk is full" as MLflow and SQLAlchemy wrap it."""
+    import errno
+
+    seen: set[int] = set()
+    cause: BaseException | None = err
+    while cause is not None and id(cause) not in seen:
+        seen.add(id(cause))
+        if isinstance(cause, OSError) and cause.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        text = str(cause)
+        if "disk is full" in text or "No space left on device" in text:
+            return True
+        cause = cause.__cause__ or cause.__context__
+    return False
+
+
+def _no_space(folder: Path) -> bool:
+    """Whether the file system holding ``folder`` has no block left for this user."""
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        return os.statvfs(folder).f_bavail == 0
+    except OSError:
+        return False
+
+
+def disk_full_error(where: Path | str, err: BaseException) -> StoreError:
+    """The store's one line for a full disk: the store is not called corrupt."""
+    lines = str(err).strip().splitlines()
+    reason = lines[0] if lines else type(err).__name__
+    return StoreError(
+        f"{where}: the disk is full ({reason}); the store is intact and was not changed -- "
+        "free space on its file system and run again"
+    )
+
+
 @dataclass(frozen=True)
 class Store:
     """A configured tracking store and experiment.
@@ -111,6 +149,8 @@ class Store:
     read_only : bool
         True when the store's files cannot be written: finished runs can be reused, no new
         run can be started.
+    sign_key_env : str or None
+        ``tracking.sign_key_env``: the environment variable holding the products' signing key.
     """
 
     uri: str
@@ -118,6 +158,7 @@ class Store:
     experiment: str
     experiment_id: str
     read_only: bool = False
+    sign_key_env: str | None = None
 
     def ui_command(self) -> str:
         """The shell command that opens this store in MLflow's UI."""
@@ -250,6 +291,13 @@ def check_sqlite(db: Path, artifacts: Path) -> None:
                     r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")
                 }
         except sqlite3.DatabaseError as err:
+            if is_disk_full(err) or _no_space(db.parent):
+                raise disk_full_error(db, err) from None
+            if isinstance(err, sqlite3.OperationalError):  # I/O, locking, permissions
+                raise StoreError(
+                    f"{db}: cannot be read now ({err}); it was not changed -- check the disk "
+                    "and its permissions and run again"
+                ) from None
             raise StoreError(
                 f"{db}: not a readable SQLite database ({err}); refusing to open it -- restore "
                 f"it from a backup or move it aside to start a new store"
@@ -419,7 +467,12 @@ def configure(tracking_cfg: Any) -> Store | None:
             uri = f"sqlite:///{db}"
         check_sqlite(db, artifacts)
         if not read_only:
-            db.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                db.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                if is_disk_full(err):
+                    raise disk_full_error(db.parent, err) from None
+                raise
     else:
         if configured.startswith(("http://", "https://")):
             check_server(configured)
@@ -435,5 +488,20 @@ def configure(tracking_cfg: Any) -> Store | None:
         os.environ.pop(ENV_URI, None)
     else:
         os.environ[ENV_URI] = previous
-    experiment_id = _ensure_experiment(uri, name, artifact_location, read_only)
-    return Store(uri, redact_credentials(configured), name, experiment_id, read_only)
+    try:
+        experiment_id = _ensure_experiment(uri, name, artifact_location, read_only)
+    except StoreError:
+        raise
+    except Exception as err:
+        if is_disk_full(err):
+            raise disk_full_error(redact_credentials(configured), err) from None
+        raise
+    sign_key_env = tracking_cfg.get("sign_key_env") if hasattr(tracking_cfg, "get") else None
+    return Store(
+        uri,
+        redact_credentials(configured),
+        name,
+        experiment_id,
+        read_only,
+        str(sign_key_env) if sign_key_env else None,
+    )

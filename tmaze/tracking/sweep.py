@@ -130,14 +130,35 @@ def _parse_override(override: str) -> tuple[str, str] | None:
     return key.lstrip("+~"), value
 
 
+def _sweep_args(config: DictConfig) -> list[str]:
+    """The sweep's overrides as the basic sweeper reads them (``${...}`` left as text)."""
+    params = OmegaConf.select(config, "hydra.sweeper.params") or {}
+    task = OmegaConf.to_container(config.hydra.overrides.task, resolve=False)
+    return [f"{k}={v}" for k, v in params.items()] + [str(o) for o in task or []]
+
+
+def sweep_jobs(config: DictConfig) -> list[list[str]] | None:
+    """Every job's overrides, in the basic sweeper's order; None for another sweeper or a
+    sweep syntax it cannot expand without the config loader."""
+    if "BasicSweeper" not in str(OmegaConf.select(config, "hydra.sweeper._target_")):
+        return None
+    try:
+        from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+        from hydra.core.override_parser.overrides_parser import OverridesParser
+
+        overrides = OverridesParser.create().parse_overrides(_sweep_args(config))
+        return [job for batch in BasicSweeper.split_arguments(overrides, None) for job in batch]
+    except Exception:
+        return None
+
+
 def sweep_plan(config: DictConfig) -> tuple[int | None, dict[str, list[str]]]:
     """Number of jobs the basic sweeper will launch, and the swept keys with their values.
 
     Returns ``(None, {...})`` when the number cannot be known (another sweeper, a sweep
     syntax that needs the config loader, such as ``glob``).
     """
-    params = OmegaConf.select(config, "hydra.sweeper.params") or {}
-    args = [f"{k}={v}" for k, v in params.items()] + list(config.hydra.overrides.task)
+    args = _sweep_args(config)
     try:
         from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
         from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -155,6 +176,59 @@ def sweep_plan(config: DictConfig) -> tuple[int | None, dict[str, list[str]]]:
     except Exception:  # an exotic override the basic parser cannot expand without the loader
         return None, {}
     return count, swept
+
+
+def check_sweep_dir(config: DictConfig) -> None:
+    """Exit with one line (before the parent run exists) when ``hydra.sweep.dir`` cannot be
+    made and written: it is made and removed again here, as the sweeper makes it only after
+    the parent run has opened."""
+    from tmaze.app import _report_folder_error
+
+    path = Path(str(OmegaConf.select(config, "hydra.sweep.dir") or "")).absolute()
+    if not str(path) or path.is_dir():
+        return
+    made = [p for p in (path, *path.parents) if not p.exists()]
+    try:
+        path.mkdir(parents=True)
+        (path / ".tmaze-probe").write_text("")
+    except OSError as err:
+        code = _report_folder_error(err, multirun=True)
+        _remove_made(made)
+        sys.exit(code)
+    (path / ".tmaze-probe").unlink()
+    _remove_made(made)
+
+
+def _remove_made(made: Sequence[Path]) -> None:
+    for folder in made:  # deepest first
+        with contextlib.suppress(OSError):
+            folder.rmdir()
+
+
+def refuse_bad_sweep(config: DictConfig) -> None:
+    """Check every job of the multirun before any is launched; print one line per bad job and
+    exit 2 if any fails (no sweep folder, no parent run, no job started).
+
+    Runs in the launching process before the sweeper makes ``hydra.sweep.dir``.
+    """
+    from tmaze.app import check_sweep
+
+    check_sweep_dir(config)
+    jobs = sweep_jobs(config)
+    if not jobs:
+        return
+    problems = check_sweep(config, jobs)
+    if not problems:
+        return
+    for line in problems:
+        print(f"config error: {line}", file=sys.stderr)
+    print(
+        f"config error: multirun refused: {len(problems)} of {len(jobs)} jobs fail their checks "
+        "(listed above); allowed: a sweep whose every job passes them -- no job was launched",
+        file=sys.stderr,
+        flush=True,
+    )
+    sys.exit(2)
 
 
 class MLflowSweepCallback(Callback):
@@ -195,6 +269,7 @@ class MLflowSweepCallback(Callback):
     # -- launching process ------------------------------------------------------------------
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        refuse_bad_sweep(config)
         tracking_cfg = config.get("tracking")
         if tracking_cfg is None or not tracking_cfg.enabled:
             return

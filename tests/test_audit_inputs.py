@@ -1,0 +1,406 @@
+"""The inputs and faults issue 19's audit found reaching a traceback, silent nonsense, a
+leftover or a hang (items 5 and 6): each is one line before any work.
+
+Fast tests check the checks themselves; the ``slow`` ones run the stage as a user would."""
+
+from __future__ import annotations
+
+import errno
+import os
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf, open_dict
+
+from tests.conftest import CONF_DIR, compose_config
+from tmaze.app import check_hydra, check_stage, check_sweep, task_overrides
+from tmaze.config import TRACKING_SCHEMES, ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def rejected(stage: str, *overrides: str) -> ConfigError:
+    from hydra import compose, initialize_config_dir
+
+    from tmaze.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose(stage, overrides=list(overrides), return_hydra_config=True)
+        choices = dict(cfg.hydra.runtime.choices)
+        with open_dict(cfg):
+            del cfg["hydra"]
+        with pytest.raises(ConfigError) as err:
+            check_stage(cfg, stage, choices, list(overrides))
+    message = str(err.value)
+    assert "\n" not in message and "; allowed: " in message, message
+    return err.value
+
+
+# -- tracking URIs ---------------------------------------------------------------------------
+
+
+def test_the_allowed_schemes_are_what_this_mlflow_opens_without_the_file_store() -> None:
+    from mlflow.tracking._tracking_service.utils import _tracking_store_registry
+
+    assert set(TRACKING_SCHEMES) == set(_tracking_store_registry._registry) - {"", "file"}
+
+
+@pytest.mark.parametrize(
+    ("uri", "why"),
+    [
+        ("garbage://x", "scheme 'garbage' is not one MLflow opens"),
+        ("file:///tmp/mlruns", "MLflow 3 no longer opens a file store"),
+        ("file:mlruns", "MLflow 3 no longer opens a file store"),
+        ("mlruns", "MLflow 3 no longer opens a file store"),
+        ("sqlite://relative.db", "not sqlite:///<path>"),
+        ("s3://bucket/x", "scheme 's3' is not one MLflow opens"),
+    ],
+)
+def test_tracking_uri_schemes_are_checked(uri: str, why: str) -> None:
+    err = rejected("demonstrate", f"tracking.uri={uri}")
+    assert err.key == "tracking.uri" and why in err.problem
+    assert "sqlite:///<path>" in err.allowed
+
+
+@pytest.mark.parametrize(
+    "uri",
+    ["sqlite:///mlruns/mlflow.db", "http://127.0.0.1:5000", "postgresql+psycopg2://u@h/db"],
+)
+def test_supported_tracking_uris_pass(uri: str) -> None:
+    from tmaze.config import check_tracking_uri
+
+    check_tracking_uri(uri)
+
+
+# -- names, hues, the probe ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("key", ["study", "env.name", "tracking.experiment"])
+def test_names_have_a_length_limit(key: str) -> None:
+    err = rejected("demonstrate", f"{key}={'s' * 5000}")
+    assert err.key == key and "at most 100" in err.allowed
+    assert len(str(err)) < 400
+
+
+@pytest.mark.parametrize("group", ["experiment", "env"])
+def test_a_long_group_option_is_refused_before_hydra_looks_for_its_file(group: str) -> None:
+    from tmaze.app import check_group_overrides
+
+    with pytest.raises(ConfigError) as err:
+        check_group_overrides([f"{group}={'s' * 5000}"])
+    assert err.value.key == group and err.value.allowed.startswith("null or one of ")
+
+
+def test_a_name_of_the_limit_passes() -> None:
+    from tmaze.errors import NAME_MAX_LENGTH, is_safe_name
+
+    assert is_safe_name("s" * NAME_MAX_LENGTH) and not is_safe_name("s" * (NAME_MAX_LENGTH + 1))
+
+
+@pytest.mark.parametrize(
+    ("stage", "overrides"),
+    [
+        ("demonstrate", ["env.wall_hue=0.0"]),  # the sign's red: the cue is invisible
+        ("demonstrate", ["env.sign_hue=0.6"]),  # 0.067 from the walls, noise sigma 0.05
+        ("evaluate", ["evaluator.sensor_noise=0.2"]),  # the test's noise blurs 0.667 away
+        ("paper", ["protocol.noises=[0.01,0.2]"]),  # one cell of the paper's
+    ],
+)
+def test_a_cue_the_sensors_cannot_tell_from_the_walls_is_refused(stage, overrides) -> None:
+    err = rejected(stage, *overrides)
+    assert err.key == "env.sign_hue"
+    assert "a cue the sensors cannot tell from the walls" in err.problem
+
+
+def test_the_expert_probe_is_bounded_by_the_budget() -> None:
+    from tmaze.budget import check_probe
+
+    overrides = ["env.horizon=1000000", "demonstrator.n_demos=20", "limits.max_memory_gb=100"]
+    began = time.perf_counter()
+    err = rejected("demonstrate", *overrides)
+    assert time.perf_counter() - began < 20  # no probe driven for minutes
+    assert err.key == "limits.max_robot_steps" and "the expert probe" in err.problem
+    check_probe(compose_config("demonstrate", [*overrides, "limits.max_robot_steps=1e9"]))
+    check_probe(compose_config("serve", ["env=long"]))  # the shipped worlds are far inside
+
+
+# -- hydra.* and interpolations --------------------------------------------------------------
+
+
+def test_hydra_job_chdir_is_refused_and_the_directory_changed_back(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    job = tmp_path / "outputs" / "run"
+    job.mkdir(parents=True)
+    monkeypatch.chdir(job)  # where Hydra put a job with chdir=true
+    hydra_cfg = OmegaConf.create({"job": {"chdir": True}, "runtime": {"cwd": str(tmp_path)}})
+    with pytest.raises(ConfigError, match=r"^hydra\.job\.chdir: got true: .*; allowed: false"):
+        check_hydra(hydra_cfg)
+    assert Path.cwd() == tmp_path
+    check_hydra(OmegaConf.create({"job": {"chdir": False}, "runtime": {"cwd": "/"}}))
+
+
+def test_task_overrides_keep_an_interpolation_as_text() -> None:
+    """Reading the overrides must not resolve ``${nope}`` (it raised before any check)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+
+    from tmaze.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("demonstrate", ["env.horizon=${nope}"], return_hydra_config=True)
+        HydraConfig.instance().set_config(cfg)
+        try:
+            assert task_overrides() == ["env.horizon=${nope}"]
+        finally:
+            HydraConfig.instance().cfg = None
+    err = rejected("demonstrate", "env.horizon=${nope}")
+    assert err.key == "env.horizon" and "cannot be resolved" in err.problem
+
+
+def test_a_multirun_checks_every_job_before_any_is_launched() -> None:
+    from hydra import compose, initialize_config_dir
+
+    from tmaze.config import register_configs
+    from tmaze.tracking.sweep import sweep_jobs
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        config = compose("demonstrate", [], return_hydra_config=True)
+        with open_dict(config):
+            config.hydra.job.config_name = "demonstrate"
+            config.hydra.overrides.task = ["env.horizon=40,-1", "robot=sensors3,sensors7"]
+        jobs = sweep_jobs(config)
+        assert jobs == [
+            ["env.horizon=40", "robot=sensors3"],
+            ["env.horizon=40", "robot=sensors7"],
+            ["env.horizon=-1", "robot=sensors3"],
+            ["env.horizon=-1", "robot=sensors7"],
+        ]
+        problems = check_sweep(config, jobs)
+        assert check_sweep(config, jobs[:2]) == []
+    assert problems == [
+        f"job {n} (env.horizon=-1 robot={robot}): env.horizon: got -1; allowed: an int >= 1"
+        for n, robot in ((2, "sensors3"), (3, "sensors7"))
+    ]
+
+
+def test_a_refused_multirun_exits_before_the_parent_run(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    from tmaze.tracking import sweep
+
+    monkeypatch.setattr(sweep, "sweep_jobs", lambda config: [["a=1"], ["a=2"]])
+    monkeypatch.setattr("tmaze.app.check_sweep", lambda config, jobs: ["job 1 (a=2): a: bad"])
+    opened = []
+    monkeypatch.setattr(sweep, "configure", lambda cfg: opened.append(cfg))
+    callback = sweep.MLflowSweepCallback()
+    with pytest.raises(SystemExit) as exit_:
+        callback.on_multirun_start(config=OmegaConf.create({"tracking": {"enabled": True}}))
+    assert exit_.value.code == 2
+    assert opened == [] and callback.parent_run_id is None  # no store opened, no parent run
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [
+        "config error: job 1 (a=2): a: bad",
+        "config error: multirun refused: 1 of 2 jobs fail their checks (listed above); "
+        "allowed: a sweep whose every job passes them -- no job was launched",
+    ]
+
+
+# -- output folders and a full disk ----------------------------------------------------------
+
+
+def test_a_sweep_folder_that_cannot_be_made_exits_before_the_parent_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from tmaze.tracking.sweep import check_sweep_dir
+
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit) as exit_:
+        check_sweep_dir(OmegaConf.create({"hydra": {"sweep": {"dir": str(blocker / "sweep")}}}))
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err.startswith("config error: hydra.sweep.dir: cannot create ")
+    fine = tmp_path / "multirun" / "demonstrate" / "now"
+    check_sweep_dir(OmegaConf.create({"hydra": {"sweep": {"dir": str(fine)}}}))
+    assert not (tmp_path / "multirun").exists()  # made and removed again: nothing left
+
+
+def test_an_output_folder_that_cannot_be_made_is_one_line(
+    capsys: pytest.CaptureFixture,
+) -> None:
+    from tmaze.app import _report_folder_error
+
+    err = FileNotFoundError(errno.ENOENT, "No such file or directory", "/proc/nope")
+    assert _report_folder_error(err, multirun=False) == 2
+    assert capsys.readouterr().err == (
+        "config error: hydra.run.dir: cannot create or write /proc/nope (No such file or "
+        "directory); allowed: a folder this user can create and write\n"
+    )
+    assert _report_folder_error(err, multirun=True) == 2
+    assert capsys.readouterr().err.startswith("config error: hydra.sweep.dir: ")
+
+
+def test_a_full_disk_before_hydras_config_write_is_one_line_and_leaves_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from tmaze.app import _report_folder_error
+
+    run = tmp_path / "outputs" / "demonstrate" / "run"
+    (run / ".hydra").mkdir(parents=True)
+    (run / ".hydra" / "config.yaml").write_text("sta")  # cut short
+    err = OSError(errno.ENOSPC, "No space left on device", str(run / ".hydra" / "config.yaml"))
+    assert _report_folder_error(err, multirun=False) == 1
+    line = capsys.readouterr().err
+    assert line == (
+        f"error: disk full (ENOSPC) writing {run / '.hydra' / 'config.yaml'} before the stage "
+        "started; free space on that file system and run again -- nothing else is wrong\n"
+    )
+    assert not run.exists()
+
+
+def test_a_full_disk_is_not_called_a_corrupt_store(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tmaze.tracking import store
+
+    db = tmp_path / "mlflow.db"
+    with sqlite3.connect(db) as con:  # a healthy database
+        con.execute("CREATE TABLE experiments (x)")
+        con.execute("CREATE TABLE runs (x)")
+    store.check_sqlite(db, tmp_path / "artifacts")
+
+    def full(*args, **kwargs):
+        raise sqlite3.OperationalError("database or disk is full")
+
+    monkeypatch.setattr(store.sqlite3, "connect", full)
+    with pytest.raises(store.StoreError) as err:
+        store.check_sqlite(db, tmp_path / "artifacts")
+    message = str(err.value)
+    assert "the disk is full" in message and "intact" in message
+    assert "corrupt" not in message and "backup" not in message and "move it aside" not in message
+
+    def io_error(*args, **kwargs):
+        raise sqlite3.OperationalError("disk I/O error")
+
+    monkeypatch.setattr(store.sqlite3, "connect", io_error)
+    with pytest.raises(store.StoreError) as err:
+        store.check_sqlite(db, tmp_path / "artifacts")
+    assert "backup" not in str(err.value) and "cannot be read now" in str(err.value)
+
+
+def test_a_full_disk_while_the_store_opens_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from mlflow.exceptions import MlflowException
+
+    from tmaze.tracking import store
+
+    def full(*args):
+        try:
+            raise sqlite3.OperationalError("database or disk is full")
+        except sqlite3.OperationalError as cause:
+            raise MlflowException("(sqlite3.OperationalError) database or disk is full") from cause
+
+    monkeypatch.setattr(store, "_ensure_experiment", full)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    cfg = compose_config("demonstrate", [f"tracking.uri=sqlite:///{tmp_path}/mlflow.db"])
+    with pytest.raises(store.StoreError, match="the disk is full") as err:
+        store.configure(cfg.tracking)
+    assert "backup" not in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_full_disk_during_the_work_says_disk_full(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from tmaze.app import _report_fault
+
+    err = OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "demos.npz"))
+    _report_fault(err, tmp_path, None)
+    line = capsys.readouterr().err
+    assert line.startswith("error: disk full (ENOSPC): [Errno 28] No space left on device")
+    assert line.count("\n") == 1
+
+
+# -- as stage processes (slow) ---------------------------------------------------------------
+
+
+def stage(cwd: Path, *args: str, name: str = "demonstrate", code: str | None = None):
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    env["TQDM_DISABLE"] = "1"
+    env["PYTHONPATH"] = str(ROOT)
+    command = ["-m", f"pipelines.{name}"] if code is None else ["-c", code]
+    return subprocess.run(
+        [sys.executable, *command, *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=300,
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("override", "expect"),
+    [
+        ("tracking.uri=garbage://x", "config error: tracking.uri: got 'garbage://x': scheme"),
+        ("tracking.uri=file:///tmp/x", "config error: tracking.uri: got 'file:///tmp/x': MLflow 3"),
+        ("hydra.run.dir=/proc/nope", "config error: hydra.run.dir: cannot create or write"),
+        (f"study={'s' * 5000}", "config error: study: got 'sss"),
+        ("hydra.job.chdir=true", "config error: hydra.job.chdir: got true"),
+        ("env.wall_hue=0.0", "config error: env.sign_hue: got 0 with env.wall_hue 0"),
+        ("env.horizon=${nope}", "config error: env.horizon: cannot be resolved"),
+        ("env.horizon=1000000", "config error: limits.max_"),
+    ],
+)
+def test_the_audits_inputs_are_one_line_before_any_work(tmp_path: Path, override, expect):
+    proc = stage(tmp_path, override, "tracking=default")
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(expect), lines
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # no outputs/, no mlruns/
+
+
+@pytest.mark.slow
+def test_a_multirun_with_a_bad_job_is_refused_before_any_launch(tmp_path: Path):
+    proc = stage(tmp_path, "-m", "debug=quick", "env.horizon=38,-1", "tracking=default")
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert proc.stderr.strip().splitlines() == [
+        "config error: job 1 (env.horizon=-1): env.horizon: got -1; allowed: an int >= 1",
+        "config error: multirun refused: 1 of 2 jobs fail their checks (listed above); "
+        "allowed: a sweep whose every job passes them -- no job was launched",
+    ]
+    # no multirun/ folder, no store, so no FAILED parent run
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_a_full_disk_at_hydras_config_write_is_the_documented_line(tmp_path: Path):
+    code = (
+        "import errno, sys, hydra.core.utils as u\n"
+        "def full(cfg, filename, output_dir):\n"
+        "    output_dir.mkdir(parents=True, exist_ok=True)\n"
+        "    (output_dir / filename).write_text('sta')\n"
+        "    raise OSError(errno.ENOSPC, 'No space left on device', str(output_dir / filename))\n"
+        "u._save_config = full\n"
+        "from pipelines.demonstrate import main\n"
+        "sys.argv[0] = 'demonstrate'\n"
+        "main()\n"
+    )
+    proc = stage(tmp_path, "tracking=default", code=code)
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("error: disk full (ENOSPC) writing ")
+    assert lines[0].endswith(
+        "config.yaml before the stage started; free space on that file system and run again "
+        "-- nothing else is wrong"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # Hydra's partial folder removed
