@@ -43,10 +43,7 @@ import json  # noqa: E402
 import multiprocessing  # noqa: E402
 import resource  # noqa: E402
 import select  # noqa: E402
-import signal  # noqa: E402
 import socket  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Iterator  # noqa: E402
@@ -55,7 +52,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.closed_loop import machine_info  # noqa: E402
-from benchmarks.realtime import REPO, percentiles  # noqa: E402
+from benchmarks.realtime import percentiles, served  # noqa: E402
 
 TOKEN = "idle-clients-benchmark"
 CELL = ["env=A", "robot=sensors7", "tracking=off", "protocol.reservoirs=2"]
@@ -63,48 +60,6 @@ QUICK_CELL = [*CELL, "demonstrator.n_demos=8", "model.nodes.reservoir.units=100"
 TARGET_S = 1.0  # [s] issue 19: connect, open a session and step within this
 CHURN_HOLD = 200  # the churn attacker keeps its latest this many connections open
 CHURN_MAX_S = 30.0  # [s] the churn attacker stops by itself after this, whatever happens
-
-
-@contextlib.contextmanager
-def served(controllers_dir: Path, out: Path, *overrides: str) -> Iterator[tuple[str, dict]]:
-    """``python -m pipelines.serve`` on ``controllers_dir`` (port 0, tracking off, then
-    ``overrides``); yields its endpoint and, after SIGTERM on exit, a dict filled with its
-    final counters. Its log goes to ``out/serve.log``, not a pipe this process would have
-    to drain while it floods the server."""
-    stats: dict = {}
-    cmd = [
-        sys.executable,
-        "-m",
-        "pipelines.serve",
-        f"inputs.controllers={controllers_dir}",
-        "tracking=off",
-        "serve.port=0",
-        f"hydra.run.dir={out}",
-        *overrides,
-    ]
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "serve.log", "wb") as logfile:
-        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=logfile)
-        try:
-            endpoint_file = out / "endpoint"
-            deadline = time.monotonic() + 180
-            while not endpoint_file.exists():
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    log = (out / "serve.log").read_text()[-2000:]
-                    raise RuntimeError(f"the server did not start: {log}")
-                time.sleep(0.05)
-            yield endpoint_file.read_text().strip(), stats
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-    if proc.returncode != 0:
-        raise RuntimeError(f"server exited {proc.returncode}: {(out / 'serve.log').read_text()}")
-    stats.update(json.loads((out / "serve_stats.json").read_text()))
-    stats["log_lines"] = len((out / "serve.log").read_text().splitlines())
 
 
 def raise_fd_limit(needed: int) -> dict:
@@ -350,7 +305,7 @@ def main(argv: list[str] | None = None) -> dict:
         for name, overrides, run in sections:
             print(f"{name} ({' '.join(overrides) or 'default limits'})")
             out = Path(tmp) / f"serve-{name}"
-            with served(product, out, *token, *overrides) as (endpoint, stats):
+            with served(product, out, "batched", *token, *overrides) as (endpoint, stats):
                 got = run(endpoint) if run is not None else bench_deadline(endpoint, n_idle, 2.0)
             got["server_overrides"] = list(overrides)
             got["server"] = {

@@ -78,7 +78,8 @@ def served(
 ) -> Iterator[tuple[str, dict]]:
     """``python -m pipelines.serve`` on ``controllers_dir`` (port 0, tracking off, then
     ``overrides``); yields its endpoint and, after SIGTERM on exit, a dict filled with its
-    final counters."""
+    final counters (and ``log_lines``, the lines it logged). Its log goes to
+    ``out/serve.log``, not a pipe this process would have to drain while it loads the server."""
     stats: dict = {}
     cmd = [
         sys.executable,
@@ -91,21 +92,29 @@ def served(
         f"hydra.run.dir={out}",
         *overrides,
     ]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        endpoint_file = out / "endpoint"
-        deadline = time.monotonic() + 180
-        while not endpoint_file.exists():
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the server did not start: {proc.stderr.read().decode()}")
-            time.sleep(0.05)
-        yield endpoint_file.read_text().strip(), stats
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
-        if proc.returncode != 0:
-            raise RuntimeError(f"server exited {proc.returncode}: {err.decode()[-2000:]}")
-        stats.update(json.loads((out / "serve_stats.json").read_text()))
+    out.mkdir(parents=True, exist_ok=True)
+    log_path = out / "serve.log"
+    with open(log_path, "wb") as logfile:
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=logfile)
+        try:
+            endpoint_file = out / "endpoint"
+            deadline = time.monotonic() + 180
+            while not endpoint_file.exists():
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"the server did not start: {log_path.read_text()[-2000:]}")
+                time.sleep(0.05)
+            yield endpoint_file.read_text().strip(), stats
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    if proc.returncode != 0:
+        raise RuntimeError(f"server exited {proc.returncode}: {log_path.read_text()[-2000:]}")
+    stats.update(json.loads((out / "serve_stats.json").read_text()))
+    stats["log_lines"] = len(log_path.read_text().splitlines())
 
 
 def percentiles(seconds: list[float] | np.ndarray) -> dict:
