@@ -710,3 +710,52 @@ def test_compiled_ray_caster_refuses_wrong_buffers(geometry_a) -> None:
         sensors._rays.nearest_hits(*args[:4], o, o[:3], d, d, 10.0, d, d.astype(np.int64))
     with pytest.raises(ValueError, match="dx of R"):
         sensors._rays.nearest_hits(*args[:6], np.zeros(5), np.zeros(5), 10.0, o, o)
+
+
+def test_compiled_ray_caster_refuses_what_would_take_it_out_of_bounds(geometry_a) -> None:
+    """Defence in depth, as for the sparse kernel: whatever its caller checked, _rays.c never
+    reads or writes outside a buffer -- a bad argument is an exception, never a crash."""
+    from tmaze.sim import sensors
+
+    if sensors._rays is None:
+        pytest.skip("extension not built")
+    nearest_hits = sensors._rays.nearest_hits
+    c = geometry_a.columns
+    o, d = np.zeros(4), np.zeros((3, 4))
+    segs = [c.ax, c.ay, c.ex, c.ey]
+
+    def call(*inputs, distance=None, segment=None):
+        distance = np.empty((3, 4)) if distance is None else distance
+        segment = np.empty((3, 4), np.int64) if segment is None else segment
+        nearest_hits(*inputs[:8], 10.0, distance, segment)
+
+    with pytest.raises(ValueError, match="S >= 1 segments"):
+        call(*[np.zeros(0)] * 4, o, o, d, d)
+    with pytest.raises(ValueError, match="B >= 1 robots"):
+        call(*segs, np.zeros(0), np.zeros(0), d, d)
+    with pytest.raises(ValueError, match="contiguous"):  # a strided view is refused, not walked
+        call(*segs, np.zeros(8)[::2], o, d, d)
+    with pytest.raises(ValueError, match="contiguous"):
+        call(*segs, o, o, d, d, distance=np.empty((4, 3)).T)
+    with pytest.raises(ValueError, match="ey: must be"):  # every segment array has S values
+        call(*segs[:3], c.ey[:-1], o, o, d, d)
+    read_only = np.empty((3, 4))
+    read_only.flags.writeable = False
+    with pytest.raises(ValueError, match=r"writable|read-only"):
+        call(*segs, o, o, d, d, distance=read_only)
+    # the loop's pointers are restrict: an output sharing memory with any other argument is
+    # refused (here, and through views of the same bytes under another dtype)
+    dx, dy = np.zeros((3, 4)), np.zeros((3, 4))
+    with pytest.raises(ValueError, match="distance: must share no memory with dx"):
+        call(*segs, o, o, dx, dy, distance=dx)
+    with pytest.raises(ValueError, match="segment: must share no memory with dy"):
+        call(*segs, o, o, dx, dy, segment=dy.view(np.int64))
+    distance = np.empty((3, 4))
+    with pytest.raises(ValueError, match="distance: must share no memory with segment"):
+        call(*segs, o, o, dx, dy, distance=distance, segment=distance.view(np.int64))
+    origins = np.zeros(16)  # ox its first 4 values, segment 12 from its fourth on
+    with pytest.raises(ValueError, match="segment: must share no memory with ox"):
+        call(*segs, origins[:4], o, dx, dy, segment=origins[3:15].view(np.int64))
+    both = np.empty((2, 12))  # one buffer, the two outputs its two halves: no shared byte
+    call(*segs, o, o, dx, dy, distance=both[0], segment=both[1].view(np.int64))
+    assert np.all(both[0] == np.inf) and np.all(both[1].view(np.int64) == -1)

@@ -131,6 +131,16 @@ def test_extension_refuses_inconsistent_buffers():
     ro.flags.writeable = False
     with pytest.raises(ValueError, match=r"writable|read-only"):
         product(ro, None, [good])
+    # an out sharing memory with an input would be read after it was written: refused
+    y = np.ones((6, 8))  # a square matrix's product written over its own x
+    with pytest.raises(ValueError, match="out must share no memory"):
+        product(y, None, [_term(random_csr(rng, 6, 6, np.float64), y)])
+    buffer = np.ones(54)  # out its first 48 values, bias its last 6
+    with pytest.raises(ValueError, match="out must share no memory"):
+        product(buffer[:48].reshape(6, 8), buffer[42:48], [good])
+    product(buffer[:48].reshape(6, 8), buffer[48:], [good])  # adjacent, not overlapping
+    with pytest.raises(ValueError, match="out must share no memory"):
+        product(out, None, [(good[0], out.reshape(-1)[: a.nnz], x)])
 
 
 def _bad_index_arrays() -> list:

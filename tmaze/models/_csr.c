@@ -17,8 +17,9 @@
  *     for `out = A_0 @ x_0; out += A_1 @ x_1; out += bias` (a reservoir's W @ x + Win @ u +
  *     bias). terms: 1 to 4 tuples (matrix, data, x), matrix from prepare(); data, x, out (and
  *     bias, or None) all float64 or all float32, C-contiguous; data holds one value per
- *     entry, every x n_cols * n_vecs values, out n_rows * n_vecs. Every size is checked here
- *     on each call (a few comparisons); the index arrays were checked by prepare().
+ *     entry, every x n_cols * n_vecs values, out n_rows * n_vecs, and out shares no memory
+ *     with any input (the sums would read what they already wrote). Every size is checked
+ *     here on each call (a few comparisons); the index arrays were checked by prepare().
  * isa() -> str
  *     The instruction set the kernels use on this CPU: "avx512f", "avx2" or "generic"
  *     (TMAZE_CSR_ISA=avx2|generic in the environment at import asks for a narrower one).
@@ -209,6 +210,13 @@ static void csr_free(PyObject *capsule) {
     free(m);
 }
 
+/* Whether two buffers share a byte. */
+static int overlap(const Py_buffer *a, const Py_buffer *b) {
+    const uintptr_t a0 = (uintptr_t)a->buf, b0 = (uintptr_t)b->buf;
+    return a->len > 0 && b->len > 0 && a0 < b0 + (uintptr_t)b->len &&
+           b0 < a0 + (uintptr_t)a->len;
+}
+
 /* Get a C-contiguous buffer of `o` with its format (writable if asked); -1 with an error set. */
 static int view_of(PyObject *o, Py_buffer *view, int writable) {
     const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
@@ -370,6 +378,12 @@ static PyObject *product(PyObject *self, PyObject *args) {
     if (bias != NULL && bias->len / kind != n_rows) {
         PyErr_SetString(PyExc_ValueError, "bias must hold one value per row");
         goto done;
+    }
+    for (int i = 1; i < got; i++) {
+        if (overlap(out, &views[i])) {
+            PyErr_SetString(PyExc_ValueError, "out must share no memory with bias, data or x");
+            goto done;
+        }
     }
     Py_BEGIN_ALLOW_THREADS;
     if (kind == 8)

@@ -10,6 +10,9 @@
  *     dx, dy: float64 (R, B) ray directions (cos, sin of the angle)
  *     distance: float64 (R, B) out, nearest hit distance, inf where none within max_length
  *     segment: int64 (R, B) out, its segment index (the lowest on ties), -1 where none
+ * Every size, dtype and layout is checked here, whoever the caller (a ValueError naming the
+ * array), and neither output may share memory with any other argument (the loop's pointers
+ * are restrict-qualified): the loop never reads or writes out of bounds.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -84,6 +87,13 @@ static int get(PyObject *o, Py_buffer *view, int writable, int want_float, Py_ss
     return 0;
 }
 
+/* Whether two buffers share a byte. */
+static int overlap(const Py_buffer *a, const Py_buffer *b) {
+    const uintptr_t a0 = (uintptr_t)a->buf, b0 = (uintptr_t)b->buf;
+    return a->len > 0 && b->len > 0 && a0 < b0 + (uintptr_t)b->len &&
+           b0 < a0 + (uintptr_t)a->len;
+}
+
 static PyObject *nearest_hits(PyObject *self, PyObject *args) {
     PyObject *o[10];
     double max_length;
@@ -106,6 +116,10 @@ static PyObject *nearest_hits(PyObject *self, PyObject *args) {
         return NULL;
     }
     const Py_ssize_t R = RB / B;
+    if (S > PY_SSIZE_T_MAX / 3 / (Py_ssize_t)sizeof(double) / B) {
+        PyErr_SetString(PyExc_ValueError, "S * B too large for the scratch arrays");
+        return NULL;
+    }
     static const char *names[10] = {"ax", "ay", "ex", "ey", "ox", "oy", "dx", "dy", "distance",
                                     "segment"};
     Py_buffer v[10];
@@ -114,8 +128,18 @@ static PyObject *nearest_hits(PyObject *self, PyObject *args) {
         const Py_ssize_t n = got < 4 ? S : got < 6 ? B : RB;
         if (get(o[got], &v[got], got >= 8, got != 9, n, names[got]) != 0) break;
     }
+    int ok = got == 10;
+    for (int i = 8; ok && i < 10; i++) {
+        for (int j = 0; ok && j < 10; j++) {
+            if (j != i && overlap(&v[i], &v[j])) {
+                PyErr_Format(PyExc_ValueError, "%s: must share no memory with %s", names[i],
+                             names[j]);
+                ok = 0;
+            }
+        }
+    }
     PyObject *result = NULL;
-    if (got == 10) {
+    if (ok) {
         double *scratch = malloc(sizeof(double) * 3 * (size_t)S * (size_t)B);
         if (scratch == NULL) {
             PyErr_NoMemory();
