@@ -11,7 +11,7 @@ STAMP := $(VENV)/.installed
 RAY_VENV ?= .venv-ray
 RAY_STAMP := $(RAY_VENV)/.installed
 
-.PHONY: paper best test test-slow test-ray wheel-check lint benchmark clean
+.PHONY: paper best test test-slow test-sanitize test-ray wheel-check lint benchmark clean
 
 # the C kernels are built by the install (pip install -e . compiles them in place)
 KERNELS := tmaze/models/_csr.c tmaze/sim/_rays.c
@@ -40,6 +40,12 @@ test: $(STAMP)
 
 test-slow: $(STAMP)
 	OMP_NUM_THREADS=1 $(PY) -m pytest -m "slow and not wheel" $(ARGS)
+
+# Both C kernels built with AddressSanitizer and UndefinedBehaviorSanitizer (gcc) in a
+# temporary copy of the tracked files, and the tests that drive them run against that build
+# (tools/sanitize.sh; this checkout's own builds are left as they are).
+test-sanitize: $(STAMP)
+	PY=$(abspath $(PY)) bash tools/sanitize.sh $(ARGS)
 
 # The wheel as a user installs it: `pip install .` (not editable) into a fresh venv, then a
 # quick stage run from a temporary directory outside the checkout.
