@@ -152,7 +152,10 @@ def test_input_specs(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         shapes = {"inputs": (2, steps, readings), "targets": (2, steps, 2)}
         shapes |= {"poses": (2, steps, 3), "final_poses": (2, 3), "sign_side": (2,)}
         shapes |= {"steps_to_goal": (2,), "collisions": (2, steps), "sees_sign": (2, steps)}
-        demos = Demonstrations(**{k: np.zeros(v) for k, v in shapes.items()})
+        dtypes = {"sign_side": np.int64, "collisions": bool, "sees_sign": bool}
+        demos = Demonstrations(
+            **{k: np.zeros(v, dtype=dtypes.get(k, np.float64)) for k, v in shapes.items()}
+        )
         save_dataset(demos, cfg, tmp_path / folder)
         return tmp_path / folder
 

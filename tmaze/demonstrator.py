@@ -210,6 +210,7 @@ class Demonstrations:
         from tmaze.products import read_arrays
 
         data = read_arrays(path, list(cls.__dataclass_fields__))
+        check_demonstration_arrays(path, data)
         return cls(**{k: data[k] for k in cls.__dataclass_fields__})
 
     def difficulty(self, warmup: int, geometry: MazeGeometry) -> dict[str, float]:
@@ -263,6 +264,63 @@ class Demonstrations:
         }
         out.update({f"difficulty.{k}": v for k, v in self.difficulty(warmup, geometry).items()})
         return out
+
+
+#: Arrays a dataset file may hold besides the fields: the composed config it was recorded
+#: with (:func:`tmaze.stages.save_dataset` writes it; no consumer reads it).
+DATASET_EXTRA_ARRAYS = ("config",)
+
+
+def check_demonstration_arrays(path: Path, data: dict[str, np.ndarray]) -> None:
+    """Refuse a dataset file whose arrays are not exactly what :meth:`Demonstrations.save`
+    writes: the fields and ``config``, each of its dtype, of shapes that agree (N episodes
+    of T steps and I inputs), sign sides 0 or 1, finite inputs and poses, targets finite or
+    NaN (unlabelled steps after the goal), steps to goal NaN or >= 0.
+
+    Raises
+    ------
+    tmaze.products.ProductError
+        One line naming the file and the array.
+    """
+    from tmaze.products import ProductError
+
+    fields = list(Demonstrations.__dataclass_fields__)
+    extra = sorted(set(data) - set(fields) - set(DATASET_EXTRA_ARRAYS))
+    if extra:
+        raise ProductError(f"{path}: holds arrays {extra} that a dataset does not have")
+    inputs = data["inputs"]
+    if inputs.ndim != 3 or 0 in inputs.shape:
+        raise ProductError(f"{path}: inputs has shape {inputs.shape}; a dataset's is (N, T, I)")
+    n, t, _ = inputs.shape
+    expected = {
+        "inputs": (np.float64, inputs.shape),
+        "targets": (np.float64, (n, t, 2)),
+        "poses": (np.float64, (n, t, 3)),
+        "final_poses": (np.float64, (n, 3)),
+        "sign_side": (np.int64, (n,)),
+        "steps_to_goal": (np.float64, (n,)),
+        "collisions": (np.bool_, (n, t)),
+        "sees_sign": (np.bool_, (n, t)),
+    }
+    for name, (dtype, shape) in expected.items():
+        a = data[name]
+        if a.dtype != dtype or a.shape != shape:
+            raise ProductError(
+                f"{path}: {name} is {a.dtype} of shape {a.shape}; a dataset of {n} episodes "
+                f"of {t} steps has {np.dtype(dtype)} of shape {shape}"
+            )
+    for name in ("inputs", "poses", "final_poses"):
+        if not np.all(np.isfinite(data[name])):
+            raise ProductError(f"{path}: {name} holds non-finite values; they are finite")
+    if np.any(np.isinf(data["targets"])):
+        raise ProductError(f"{path}: targets holds inf; targets are finite or NaN (unlabelled)")
+    if not np.all(np.isin(data["sign_side"], (0, 1))):
+        raise ProductError(f"{path}: sign_side holds values other than 0 (left) and 1 (right)")
+    steps = data["steps_to_goal"]
+    if np.any(np.isinf(steps) | (steps < 0)):
+        raise ProductError(f"{path}: steps_to_goal holds inf or negative values; NaN or >= 0")
+    if "config" in data and (data["config"].dtype.kind != "U" or data["config"].ndim != 0):
+        raise ProductError(f"{path}: config is {data['config'].dtype}; a dataset's is a string")
 
 
 def balanced_sides(n: int) -> np.ndarray:

@@ -37,6 +37,11 @@ PRODUCT_FILES: dict[str, tuple[str, ...]] = {
 
 #: [bytes] the largest YAML file :func:`read_yaml` reads (a model file is well under 1 kB).
 MAX_YAML_BYTES = 1 << 20
+#: [bytes] the largest ``manifest.json`` :func:`read_manifest` reads (one is about 1 kB).
+MAX_MANIFEST_BYTES = 1 << 20
+#: [bytes] the most an ``.npz`` file's arrays may hold uncompressed (:func:`read_arrays`): a
+#: paper run's controllers are ~20 MB, 400 demonstrations ~10 MB.
+MAX_ARRAY_BYTES = 1 << 32
 
 _CHUNK = 1 << 20  # [bytes] read size while hashing
 _SHA256 = re.compile(r"[0-9a-f]{64}")
@@ -128,14 +133,93 @@ def read_arrays(path: Path | str, names: Sequence[str] | None = None) -> dict[st
     import numpy as np
 
     try:
+        _check_npz_members(Path(path))
         with np.load(path, allow_pickle=False) as data:
             arrays = {key: data[key] for key in data.files}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
-        raise ProductError(f"{path}: not readable as arrays ({err})") from None
+    except ProductError:
+        raise
+    except (*_ARCHIVE_ERRORS, zipfile.BadZipFile, zipfile.LargeZipFile) as err:
+        raise ProductError(f"{path}: not readable as arrays ({_one_line(err)})") from None
     missing = [name for name in names or () if name not in arrays]
     if missing:
         raise ProductError(f"{path}: lacks the arrays {', '.join(missing)}")
     return arrays
+
+
+#: What a damaged or hostile archive raises while it is read (an unsupported compression
+#: method is NotImplementedError, an encrypted member RuntimeError, a bad header struct.error).
+_ARCHIVE_ERRORS: tuple[type[BaseException], ...] = (
+    ValueError,
+    OSError,
+    EOFError,
+    KeyError,
+    NotImplementedError,
+    RuntimeError,
+    OverflowError,
+    MemoryError,
+    UnicodeDecodeError,
+)
+
+
+def _check_npz_members(path: Path) -> None:
+    """Before numpy allocates anything: every member of the archive is a ``.npy`` array,
+    named once, of a format version numpy reads without ``allow_pickle``, whose header's
+    dtype holds no objects and whose declared shape accounts for exactly its bytes, the
+    whole at most :data:`MAX_ARRAY_BYTES` -- so a header that declares a huge shape, or a
+    compressed member that inflates past the limit, is refused instead of allocated."""
+    import struct
+    import zipfile
+
+    import numpy as np
+
+    fmt = np.lib.format
+    readers = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}
+    if not path.is_file():
+        raise ProductError(f"{path}: not a regular file")
+    try:
+        archive = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, *_ARCHIVE_ERRORS, struct.error) as err:
+        raise ProductError(f"{path}: not readable as arrays ({_one_line(err)})") from None
+    with archive:
+        infos = archive.infolist()
+        names = [info.filename for info in infos]
+        if len(set(names)) != len(names):
+            raise ProductError(f"{path}: an archive member is named twice")
+        total = sum(info.file_size for info in infos)
+        if total > MAX_ARRAY_BYTES:
+            raise ProductError(
+                f"{path}: its arrays hold {total} bytes; a product file holds at most "
+                f"{MAX_ARRAY_BYTES}"
+            )
+        for info in infos:
+            name = info.filename
+            if not name.endswith(".npy") or info.is_dir():
+                raise ProductError(f"{path}: member {_clip(name)} is not a .npy array")
+            try:
+                with archive.open(info) as member:
+                    version = fmt.read_magic(member)
+                    if version not in readers:
+                        raise ProductError(
+                            f"{path}: {name} is .npy format {version}; this tmaze reads 1.0 and 2.0"
+                        )
+                    shape, _, dtype = readers[version](member)
+                    header = member.tell()
+            except ProductError:
+                raise
+            except (zipfile.BadZipFile, *_ARCHIVE_ERRORS, struct.error) as err:
+                raise ProductError(
+                    f"{path}: {name}: not a readable array ({_one_line(err)})"
+                ) from None
+            if dtype.hasobject:
+                raise ProductError(
+                    f"{path}: {name} holds Python objects; a product holds plain arrays"
+                )
+            size = dtype.itemsize * int(np.prod(shape, dtype=object))
+            if header + size != info.file_size:
+                raise ProductError(
+                    f"{path}: {name} declares {dtype} of shape {_clip(shape)} ({size} bytes) but "
+                    f"holds {info.file_size - header}"
+                )
 
 
 def read_manifest(
@@ -181,6 +265,10 @@ def read_manifest(
     if expected_sha256 is not None and sha256_file(path) != expected_sha256:
         raise ProductError(
             f"{path}: sha256 differs from the one recorded when it was written; refusing to use it"
+        )
+    if path.stat().st_size > MAX_MANIFEST_BYTES:
+        raise ProductError(
+            f"{path}: {path.stat().st_size} bytes; a manifest is at most {MAX_MANIFEST_BYTES}"
         )
     try:
         manifest = json.loads(path.read_text())

@@ -34,7 +34,7 @@ from tmaze.models.controller import Controller
 from tmaze.models.graph import user_allowlist
 from tmaze.models.store import load_controllers, save_controllers
 from tmaze.parallel import TaskPool, available_workers
-from tmaze.products import ProductError, read_manifest, write_manifest
+from tmaze.products import MANIFEST, ProductError, read_manifest, write_manifest
 from tmaze.protocol import (
     TrainedController,
     cell_summary,
@@ -109,8 +109,20 @@ def load_dataset(path: Path, expected_sha256: str | None = None) -> Demonstratio
     its checksums; :class:`~tmaze.products.ProductError` if anything does not match."""
     path = Path(path)
     directory = path if path.is_dir() else path.parent
-    read_manifest(directory, DATASET_KIND, (DATASET_FORMAT,), expected_sha256)
-    return Demonstrations.load(directory / DATASET_FILE)
+    manifest = read_manifest(directory, DATASET_KIND, (DATASET_FORMAT,), expected_sha256)
+    demos = Demonstrations.load(directory / DATASET_FILE)
+    got = {
+        "n_demos": demos.inputs.shape[0],
+        "steps": demos.inputs.shape[1],
+        "n_inputs": demos.inputs.shape[2],
+    }
+    for key, value in got.items():
+        if manifest["metadata"].get(key) != value:
+            raise ProductError(
+                f"{directory / MANIFEST}: metadata {key} is "
+                f"{manifest['metadata'].get(key)!r}; {DATASET_FILE} holds {value}"
+            )
+    return demos
 
 
 def check_dataset_fits(demos: Demonstrations, cfg: DictConfig, source: str) -> None:
