@@ -67,14 +67,40 @@ def test_tracking_uri_schemes_are_checked(uri: str, why: str) -> None:
     assert "sqlite:///<path>" in err.allowed
 
 
-@pytest.mark.parametrize(
-    "uri",
-    ["sqlite:///mlruns/mlflow.db", "http://127.0.0.1:5000", "postgresql+psycopg2://u@h/db"],
-)
+@pytest.mark.parametrize("uri", ["sqlite:///mlruns/mlflow.db", "http://127.0.0.1:5000"])
 def test_supported_tracking_uris_pass(uri: str) -> None:
     from tmaze.config import check_tracking_uri
 
     check_tracking_uri(uri)
+
+
+@pytest.mark.parametrize(
+    ("uri", "driver"),
+    [
+        ("postgresql://u@h/db", "psycopg"),
+        ("postgresql+psycopg2://u@h/db", "psycopg2"),
+        ("mysql+pymysql://u@h/db", "pymysql"),
+        ("mssql+pyodbc://u@h/db", "pyodbc"),
+    ],
+)
+def test_a_database_uri_passes_only_with_its_driver_installed(uri: str, driver: str) -> None:
+    """A missing driver was a traceback from inside MLflow's store after the folder was made."""
+    import importlib.util
+
+    from tmaze.config import check_tracking_uri
+
+    if importlib.util.find_spec(driver) is not None:
+        check_tracking_uri(uri)
+        return
+    err = rejected("demonstrate", f"tracking.uri={uri}")
+    assert err.key == "tracking.uri" and f"driver module {driver} is not installed" in err.problem
+    assert "pip install" in err.allowed
+
+
+@pytest.mark.parametrize("uri", ["sqlite:///:memory:", "sqlite:///", "sqlite:///:memory:?x=1"])
+def test_an_in_memory_store_is_refused(uri: str) -> None:
+    err = rejected("demonstrate", f"tracking.uri='{uri}'")
+    assert "in-memory database keeps no run" in err.problem
 
 
 # -- names, hues, the probe ------------------------------------------------------------------

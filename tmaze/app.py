@@ -169,6 +169,9 @@ def as_config_error(err: BaseException) -> ConfigError | None:
 
     if isinstance(err, ConfigError):
         return err
+    config_file = _config_file_error(err)
+    if config_file is not None:
+        return config_file
     if isinstance(err, MissingConfigException):
         missing = str(err.missing_cfg_file or "")
         group = missing.rpartition("/")[0]
@@ -185,6 +188,78 @@ def as_config_error(err: BaseException) -> ConfigError | None:
         return ConfigError(key, first(getattr(cause, "msg", None) or cause), _schema_allowed(cause))
     if isinstance(err, ConfigCompositionException):
         return ConfigError("config", first(err), "see the stage's --help")
+    return _override_shape_error(err)
+
+
+#: What a config file may hold: Hydra reads YAML with OmegaConf's loader.
+_CONFIG_FILE_ALLOWED = (
+    "YAML of plain data (spaces, not tabs, for indentation; each key once; no !! tags)"
+)
+
+
+def _config_file_error(err: BaseException) -> ConfigError | None:
+    """A config file that YAML cannot read (a user's file on ``hydra.searchpath`` with a
+    syntax error, a tab, a duplicate key, a ``!!python/...`` tag, bytes that are not UTF-8),
+    anywhere in ``err``'s chain, as one line naming the file and line; else None."""
+    import yaml
+
+    seen: set[int] = set()
+    cause: BaseException | None = err
+    while cause is not None and id(cause) not in seen:
+        seen.add(id(cause))
+        if isinstance(cause, yaml.MarkedYAMLError):
+            mark = cause.problem_mark or cause.context_mark
+            where = f"{mark.name} line {mark.line + 1}" if mark is not None else "config file"
+            problem = " ".join(str(cause.problem or cause.context or type(cause).__name__).split())
+            return ConfigError(where, problem, _CONFIG_FILE_ALLOWED)
+        if isinstance(cause, yaml.YAMLError):
+            return ConfigError("config file", " ".join(str(cause).split()), _CONFIG_FILE_ALLOWED)
+        if isinstance(cause, UnicodeDecodeError):
+            return ConfigError("config file", f"not UTF-8 ({cause.reason})", "UTF-8 text")
+        if isinstance(cause, RecursionError) and _raised_in(cause, "yaml."):
+            return ConfigError("config file", "nested too deeply to read", _CONFIG_FILE_ALLOWED)
+        cause = cause.__cause__ or cause.__context__
+    return None
+
+
+def _override_shape_error(err: BaseException) -> ConfigError | None:
+    """An override into a config of another shape (``model.nodes.x=1`` on a user's model
+    file that is a list): the bare TypeError Hydra lets out, as one line naming the
+    override; else None."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    frame = _frame_of(err, "_apply_overrides_to_config")
+    if frame is None or isinstance(err, OmegaConfBaseException):
+        return None
+    if not isinstance(err, (TypeError, ValueError, KeyError, IndexError)):
+        return None
+    line = getattr(frame.f_locals.get("override"), "input_line", None)
+    return ConfigError(
+        f"override {line!r}" if line else "override",
+        " ".join(str(err).split()),
+        "a key the composed config has",
+    )
+
+
+def _raised_in(err: BaseException, module: str) -> bool:
+    """Whether ``err`` passed through a frame of a module whose name starts with ``module``
+    (YAML's parser: a file nested thousands deep)."""
+    tb = err.__traceback__
+    while tb is not None:
+        if str(tb.tb_frame.f_globals.get("__name__", "")).startswith(module):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _frame_of(err: BaseException, function: str) -> Any:
+    """The frame of ``function`` that ``err`` passed through (Hydra applying the command
+    line's overrides), or None."""
+    tb = err.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_name == function:
+            return tb.tb_frame
+        tb = tb.tb_next
     return None
 
 
@@ -213,6 +288,57 @@ def check_group_overrides(args: Sequence[str]) -> None:
             raise ConfigError(
                 override.key_or_group, f"got {shown(value)}", f"null or one of {', '.join(options)}"
             )
+    for override in OverridesParser.create().parse_overrides(candidates):
+        key = override.key_or_group
+        if key in ("hydra.output_subdir", "hydra.searchpath") and not override.is_sweep_override():
+            check_hydra_setting(key, override.value())
+
+
+def check_hydra_setting(key: str, value: Any) -> None:
+    """``hydra.output_subdir`` is null or one plain folder name (Hydra writes the job's
+    config there, relative to its output folder: ``../../x`` wrote it outside); every
+    ``hydra.searchpath`` entry is ``file://<an existing folder>`` or ``pkg://<an importable
+    package>`` (Hydra skips one that is not there without a word).
+
+    Raises
+    ------
+    ConfigError
+    """
+    import importlib.util
+
+    from tmaze.errors import NAME_PATTERN
+
+    if key == "hydra.output_subdir":
+        plain = (
+            isinstance(value, str) and NAME_PATTERN.fullmatch(value) and value not in (".", "..")
+        )
+        if value is not None and not plain:
+            raise ConfigError(
+                key,
+                f"got {shown(value)}: Hydra writes the job's config there, inside the output folder",
+                "null (no config copy) or one folder name of letters, digits, '_', '.' and '-'",
+            )
+        return
+    entries = value if isinstance(value, (list, tuple)) else [value]
+    allowed = "a list of file://<existing folder> (or its bare path) or pkg://<importable package>"
+    for i, entry in enumerate(entries):
+        where = f"{key}[{i}]"
+        text = entry if isinstance(entry, str) else ""
+        if text.startswith("file://"):
+            if not Path(text[len("file://") :]).is_dir():
+                raise ConfigError(where, f"got {shown(entry)}: no such folder", allowed)
+        elif text.startswith("pkg://"):
+            name = text[len("pkg://") :].replace("/", ".")
+            try:
+                found = bool(name) and importlib.util.find_spec(name) is not None
+            except (ImportError, ValueError):
+                found = False
+            if not found:
+                raise ConfigError(where, f"got {shown(entry)}: no such package", allowed)
+        elif not text or "://" in text:
+            raise ConfigError(where, f"got {shown(entry)}", allowed)
+        elif not Path(text).is_dir():  # Hydra reads a bare path as file://
+            raise ConfigError(where, f"got {shown(entry)}: no such folder", allowed)
 
 
 def _discard_output_dir() -> None:
@@ -365,6 +491,8 @@ def check_hydra(hydra_cfg: Any, chdir_back: bool = True) -> None:
     empty store per run, no reuse, no warning). The directory is changed back first, so the
     folder Hydra made can be removed.
     """
+    check_hydra_setting("hydra.output_subdir", hydra_cfg.get("output_subdir"))
+    check_hydra_setting("hydra.searchpath", list(hydra_cfg.get("searchpath") or []))
     if hydra_cfg.job.get("chdir"):
         if chdir_back:
             with contextlib.suppress(OSError):

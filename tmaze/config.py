@@ -93,6 +93,8 @@ def check_tracking_uri(uri: Any, key: str = "tracking.uri") -> None:
     text = uri if isinstance(uri, str) else ""
     match = TRACKING_URI_PATTERN.fullmatch(text)
     scheme = match.group(0).split(":", 1)[0].lower() if match else ""
+    if text.lower() in _PROFILE_SCHEMES:  # "databricks" alone: the default profile
+        scheme, match = text.lower(), True
     if scheme == "file" or (text and match is None and "://" not in text):
         raise ConfigError(
             key,
@@ -105,6 +107,52 @@ def check_tracking_uri(uri: Any, key: str = "tracking.uri") -> None:
         raise ConfigError(key, f"got {shown(uri)}: {why}", TRACKING_URI_ALLOWED)
     if scheme == "sqlite" and not text.lower().startswith("sqlite:///"):
         raise ConfigError(key, f"got {shown(uri)}: not sqlite:///<path>", TRACKING_URI_ALLOWED)
+    if scheme == "sqlite" and text[len("sqlite:///") :].split("?", 1)[0] in ("", ":memory:"):
+        raise ConfigError(
+            key,
+            f"got {shown(uri)}: an in-memory database keeps no run after the process ends",
+            "sqlite:///<path> of a file",
+        )
+    if scheme.split("+", 1)[0] in _DATABASE_SCHEMES:
+        _check_database_driver(uri, key)
+
+
+#: Schemes that stand alone as a URI, naming a Databricks profile.
+_PROFILE_SCHEMES = ("databricks", "databricks-uc", "uc")
+
+
+#: Schemes MLflow opens through SQLAlchemy, each needing a database driver module.
+_DATABASE_SCHEMES = ("postgresql", "mysql", "mssql")
+#: The package that installs each driver module SQLAlchemy imports.
+_DRIVER_PACKAGES = {
+    "psycopg": "'psycopg[binary]'",
+    "psycopg2": "psycopg2-binary",
+    "MySQLdb": "mysqlclient",
+    "pymysql": "PyMySQL",
+    "pyodbc": "pyodbc",
+    "pymssql": "pymssql",
+}
+
+
+def _check_database_driver(uri: str, key: str) -> None:
+    """The SQLAlchemy dialect of a database URI and its driver module import here (a missing
+    driver is otherwise a traceback from deep inside MLflow's store)."""
+    import sqlalchemy.engine.url
+    from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+
+    try:
+        url = sqlalchemy.engine.url.make_url(uri)
+        dialect = url.get_dialect()
+        dialect.import_dbapi()
+    except (ArgumentError, NoSuchModuleError, ValueError) as err:
+        raise ConfigError(key, f"got {shown(uri)}: {err}", TRACKING_URI_ALLOWED) from None
+    except ImportError as err:
+        raise ConfigError(
+            key,
+            f"got {shown(uri)}: its driver module {err.name or ''} is not installed",
+            f"a URI whose driver is installed (pip install {_DRIVER_PACKAGES.get(err.name or '', err.name or 'the driver')}), "
+            "or tracking=sqlite",
+        ) from None
 
 
 #: A colour cue must differ from the walls by this many standard deviations of the largest

@@ -472,7 +472,10 @@ def configure(tracking_cfg: Any) -> Store | None:
             except OSError as err:
                 if is_disk_full(err):
                     raise disk_full_error(db.parent, err) from None
-                raise
+                raise StoreError(
+                    f"tracking.uri sqlite:///{db}: cannot create its folder {db.parent} "
+                    f"({err.strerror or err}); choose a folder this user can write"
+                ) from None
     else:
         if configured.startswith(("http://", "https://")):
             check_server(configured)
@@ -495,6 +498,13 @@ def configure(tracking_cfg: Any) -> Store | None:
     except Exception as err:
         if is_disk_full(err):
             raise disk_full_error(redact_credentials(configured), err) from None
+        from mlflow.exceptions import MlflowException
+
+        if isinstance(err, MlflowException):  # e.g. a Databricks URI without credentials
+            first = str(err.message).strip().split(". ")[0].splitlines()[0]
+            raise StoreError(
+                f"tracking.uri {redact_credentials(configured)}: MLflow cannot open it ({first})"
+            ) from None
         raise
     sign_key_env = tracking_cfg.get("sign_key_env") if hasattr(tracking_cfg, "get") else None
     return Store(
