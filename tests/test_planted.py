@@ -458,3 +458,22 @@ def test_a_custom_nodes_weights_must_be_those_of_a_fresh_copy(
     plant = Plant(gain_product, tmp_path / "planted")
     plant.edit_arrays(edit)
     refused(plant, match, allowed_modules=["tests.test_planted"])
+
+
+def test_the_pyfunc_loader_takes_custom_modules_from_the_users_environment(
+    gain_product: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """models-from-code: the logged model's own file cannot widen the allowlist; the user's
+    ``TMAZE_ALLOWED_MODULES`` can."""
+    from types import SimpleNamespace
+
+    from tmaze.tracking.pyfunc_controller import ALLOWED_MODULES_ENV, ControllerModel
+
+    context = SimpleNamespace(artifacts={"controller": str(gain_product)})
+    monkeypatch.delenv(ALLOWED_MODULES_ENV, raising=False)
+    with pytest.raises(ProductError, match=r"tests\.test_planted"):
+        ControllerModel().load_context(context)
+    monkeypatch.setenv(ALLOWED_MODULES_ENV, "numpy, tests.test_planted")
+    model = ControllerModel()
+    model.load_context(context)
+    assert model.predict(None, np.full((4, 6), 0.5)).shape == (4, 2)

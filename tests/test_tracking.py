@@ -1077,6 +1077,13 @@ def test_with_a_signing_key_only_signed_products_are_picked_up(
     # without a key, the same run is found as before
     plain = quick_cfg(stage="evaluate")
     assert tracking.resolve_inputs(plain, ["controllers"], experiment)["controllers"] is not None
+    # named explicitly, an unverified run is refused too; a verified one says so
+    named = quick_cfg(signed, f"inputs.controllers={run_id}", stage="evaluate")
+    with pytest.raises(ProductError, match=r"is not signed with the key of tracking.sign_key_env"):
+        tracking.resolve_inputs(named, ["controllers"], experiment)
+    monkeypatch.setenv("TMAZE_TEST_SIGN_KEY", "s3cret-key")
+    found = tracking.resolve_inputs(named, ["controllers"], experiment)["controllers"]
+    assert found.run_id == run_id and "signature verified" in found.origin
 
 
 def test_a_signing_key_variable_must_be_set(monkeypatch: pytest.MonkeyPatch) -> None:

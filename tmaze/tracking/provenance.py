@@ -486,7 +486,10 @@ def find_runs(
     return runs
 
 
-def _explicit(spec: str, product: Product, tracking_on: bool) -> Upstream:
+def _explicit(spec: str, product: Product, tracking_on: bool, key: bytes | None = None) -> Upstream:
+    """The upstream product ``inputs.<name>`` names: a logged model, a local folder, or a
+    run of the store; with a signing ``key`` (``tracking.sign_key_env``) a run's product is
+    taken only if its HMAC verifies -- a local folder is the user's own choice of trust."""
     if spec.startswith("models:/") and tracking_on:  # a logged controller (the serve stage)
         import tempfile
 
@@ -543,7 +546,15 @@ def _explicit(spec: str, product: Product, tracking_on: bool) -> Upstream:
             f"inputs.{product.name}: run {spec} records no sha256 of its {product.name}; "
             f"refusing to use it"
         )
+    if key is not None and not signature_verifies(key, tags, product.name):
+        raise ProductError(
+            f"inputs.{product.name}: run {spec}'s {product.name} is not signed with the key of "
+            f"tracking.sign_key_env; refusing to use it (name its downloaded folder to use it "
+            f"unsigned)"
+        )
     origin = run_origin(run, f"named by inputs.{product.name}")
+    if key is not None:
+        origin += ", signature verified"
     return Upstream(product.name, spec, spec, sha, None, explicit=True, origin=origin)
 
 
@@ -570,8 +581,9 @@ def resolve_inputs(
             return resolved[name]
         product = PRODUCTS[name]
         spec = OmegaConf.select(cfg, f"inputs.{name}", default=None)
+        key = signing_key(OmegaConf.select(cfg, "tracking.sign_key_env", default=None))
         if spec is not None:
-            found: Upstream | None = _explicit(str(spec), product, experiment_id is not None)
+            found: Upstream | None = _explicit(str(spec), product, experiment_id is not None, key)
         elif experiment_id is None:
             found = None
         else:
@@ -583,7 +595,6 @@ def resolve_inputs(
                 TAG_CODE_VERSION: code_version()[2],
             }
             # only the current user's runs: another writer's is used only when named
-            key = signing_key(OmegaConf.select(cfg, "tracking.sign_key_env", default=None))
             runs = find_runs([experiment_id], tags, 1 if key is None else 50, user=current_user())
             how = "the latest matching run of yours"
             if key is not None:  # and only products signed with the key

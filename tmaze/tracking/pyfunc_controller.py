@@ -8,15 +8,23 @@ by the graph builder -- nothing is unpickled. ``predict`` takes one sensor seque
 commands [turn deg, speed d.u.]; the reservoir is reset at the start of every call, so each
 call is one episode from x(0) = 0.
 
+Custom node classes load only from the modules the *user* lists in the environment variable
+``TMAZE_ALLOWED_MODULES`` (comma-separated, as ``model.allowed_modules``): the logged model
+cannot name its own.
+
 The project's own loaders never go through this file: they download the artifacts and call
 :func:`tmaze.models.store.load_controllers` (see :func:`tmaze.tracking.models.load_model_controller`).
 """
+
+import os
 
 import mlflow
 import numpy as np
 from mlflow.pyfunc import PythonModel
 
 ARTIFACT = "controller"
+#: The user's allowlist of custom node modules for this loader (comma-separated).
+ALLOWED_MODULES_ENV = "TMAZE_ALLOWED_MODULES"
 
 
 class ControllerModel(PythonModel):
@@ -29,7 +37,10 @@ class ControllerModel(PythonModel):
     def load_context(self, context):
         from tmaze.models.store import load_controllers
 
-        (self.controller,) = load_controllers(context.artifacts[ARTIFACT])
+        allowed = [m.strip() for m in os.environ.get(ALLOWED_MODULES_ENV, "").split(",")]
+        (self.controller,) = load_controllers(
+            context.artifacts[ARTIFACT], allowed_modules=[m for m in allowed if m]
+        )
 
     def predict(self, context, model_input, params=None):  # MLflow's signature
         if hasattr(model_input, "to_numpy"):
