@@ -171,6 +171,36 @@ def test_hydra_job_chdir_is_refused_and_the_directory_changed_back(
     check_hydra(OmegaConf.create({"job": {"chdir": False}, "runtime": {"cwd": "/"}}))
 
 
+@pytest.mark.parametrize(
+    ("override", "problem"),
+    [
+        ("env.horizon=${nope}", "Interpolation key 'nope' not found"),
+        ("env.horizon=${env.horizon}", "Recursive interpolation"),
+        ("model.name=${oc.env:TMAZE_SURELY_UNSET}", "TMAZE_SURELY_UNSET"),
+    ],
+)
+def test_an_unresolvable_interpolation_is_refused_before_hydra_starts(override, problem) -> None:
+    """Checked on the command line before Hydra runs (so before it makes any folder)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from tmaze.app import check_interpolations
+
+    assert not GlobalHydra.instance().is_initialized()
+    with pytest.raises(ConfigError, match=r"cannot be resolved") as err:
+        check_interpolations("demonstrate", [override, "debug=quick"])
+    assert problem in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "override",
+    ["env.horizon=${oc.env:TMAZE_SURELY_UNSET,40}", "study=${hydra:job.name}", "env.horizon=40"],
+)
+def test_a_resolvable_or_hydra_interpolation_passes_the_early_check(override) -> None:
+    from tmaze.app import check_interpolations
+
+    check_interpolations("demonstrate", [override])
+
+
 def test_task_overrides_keep_an_interpolation_as_text() -> None:
     """Reading the overrides must not resolve ``${nope}`` (it raised before any check)."""
     from hydra import compose, initialize_config_dir

@@ -294,6 +294,52 @@ def check_group_overrides(args: Sequence[str]) -> None:
             check_hydra_setting(key, override.value())
 
 
+def check_interpolations(stage: str, args: Sequence[str]) -> None:
+    """Resolve, before Hydra makes any folder, every key the command line sets to an
+    interpolation (``env.horizon=${nope}``): one that cannot be resolved is a
+    :class:`ConfigError`. Costs one composition, and only when such an override is given;
+    ``${hydra:...}`` values resolve only inside Hydra's run and are left to it, as is a
+    command line that does not compose (Hydra reports that itself).
+
+    Raises
+    ------
+    ConfigError
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    candidates = [a for a in args if "=" in a and not a.startswith("-")]
+    try:
+        parsed = OverridesParser.create().parse_overrides(candidates)
+    except Exception:
+        return  # Hydra reports a malformed override itself
+    keys = [
+        o.key_or_group
+        for o in parsed
+        if not o.is_sweep_override()
+        and not o.is_delete()
+        and "${" in str(o.input_line).partition("=")[2]
+        and "${hydra:" not in str(o.input_line)
+        and not o.key_or_group.startswith("hydra")
+    ]
+    if not keys:
+        return
+    overrides = [a for a in candidates if not a.lstrip("+~").startswith("hydra.")]
+    searchpath = [a for a in candidates if a.lstrip("+~").startswith("hydra.searchpath")]
+    try:
+        cfg = compose_config(stage, [*searchpath, *overrides])
+    except Exception:
+        return
+    from omegaconf.errors import OmegaConfBaseException
+
+    for key in keys:
+        try:
+            OmegaConf.select(cfg, key, throw_on_resolution_failure=True)
+        except OmegaConfBaseException as err:  # as tmaze.config.validate words it
+            first = " ".join(str(err).strip().splitlines()[0].split()) if str(err) else ""
+            raise ConfigError(key, f"cannot be resolved ({first})", "a value") from None
+
+
 def check_hydra_setting(key: str, value: Any) -> None:
     """``hydra.output_subdir`` is null or one plain folder name (Hydra writes the job's
     config there, relative to its output folder: ``../../x`` wrote it outside); every
@@ -765,6 +811,7 @@ def stage_main(
             _ENTERED[0] = False
             try:
                 check_group_overrides(sys.argv[1:])
+                check_interpolations(config_name, sys.argv[1:])
                 return app()
             except OSError as err:
                 from hydra.errors import HydraException

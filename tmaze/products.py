@@ -42,6 +42,8 @@ MAX_MANIFEST_BYTES = 1 << 20
 #: [bytes] the most an ``.npz`` file's arrays may hold uncompressed (:func:`read_arrays`): a
 #: paper run's controllers are ~20 MB, 400 demonstrations ~10 MB.
 MAX_ARRAY_BYTES = 1 << 32
+#: The most arrays an ``.npz`` file may hold (a paper run's controllers hold ~100).
+MAX_ARRAY_MEMBERS = 100_000
 
 _CHUNK = 1 << 20  # [bytes] read size while hashing
 _SHA256 = re.compile(r"[0-9a-f]{64}")
@@ -182,6 +184,10 @@ def _check_npz_members(path: Path) -> None:
         raise ProductError(f"{path}: not readable as arrays ({_one_line(err)})") from None
     with archive:
         infos = archive.infolist()
+        if len(infos) > MAX_ARRAY_MEMBERS:
+            raise ProductError(
+                f"{path}: {len(infos)} arrays; a product file holds at most {MAX_ARRAY_MEMBERS}"
+            )
         names = [info.filename for info in infos]
         if len(set(names)) != len(names):
             raise ProductError(f"{path}: an archive member is named twice")
