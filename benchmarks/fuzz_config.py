@@ -139,22 +139,257 @@ _INPUT_SPECS = (
 )
 
 
+#: Placeholder in a case's overrides for its user config folder's ``file://`` URL.
+USER_CONF = "@USER_CONF@"
+
+
+def _model_text() -> str:
+    """The packaged ``esn`` model file, the base every model-file case edits."""
+    from tmaze.app import CONF_DIR
+
+    return (CONF_DIR / "model" / "esn.yaml").read_text()
+
+
+#: A user's model file (``model=mine`` from ``hydra.searchpath``): how each case edits it.
+MODEL_FILE_EDITS: tuple[tuple[str, Any], ...] = (
+    ("a copy", lambda t: t),
+    ("30 units", lambda t: t.replace("units: 500", "units: 30")),
+    ("a tab", lambda t: t.replace("  ", "\t", 1)),
+    ("a duplicate key", lambda t: t + "name: other\n"),
+    ("a python tag", lambda t: t + "x: !!python/object/apply:os.system ['echo fuzz']\n"),
+    ("an unclosed bracket", lambda t: t + "x: [1, 2\n"),
+    ("not UTF-8", lambda t: t + "# \udcff\n"),
+    ("a list", lambda t: "- 1\n- 2\n"),
+    ("empty", lambda t: ""),
+    ("os.system as a node", lambda t: t.replace("reservoirpy.nodes.Reservoir", "os.system")),
+    ("builtins.eval as a node", lambda t: t.replace("reservoirpy.nodes.Ridge", "builtins.eval")),
+    ("a user module not allowed", lambda t: t.replace("reservoirpy.nodes.Ridge", "mymod.Node")),
+    ("a missing env variable", lambda t: t.replace("name: esn", "name: ${oc.env:TMAZE_NOPE}")),
+    ("an unknown defaults entry", lambda t: "defaults:\n  - nope\n" + t),
+    ("an edge to a missing node", lambda t: t + "  - [reservoir, nowhere]\n"),
+    ("a billion units", lambda t: t.replace("units: 500", "units: 1000000000")),
+    ("a negative spectral radius", lambda t: t.replace("sr: ", "sr: -", 1)),
+    ("nested 5000 deep", lambda t: "x: " + "[" * 5000 + "]" * 5000 + "\n"),
+)
+
+#: ``hydra.*`` settings and launcher / logging groups.
+HYDRA_OVERRIDES = (
+    "hydra.job.chdir=true",
+    "hydra.run.dir=/proc/nope",
+    "hydra.run.dir=/dev/null/x",
+    "hydra.run.dir=''",
+    "hydra.sweep.dir=/proc/nope",
+    "hydra.output_subdir=null",
+    "hydra.output_subdir=../../x",
+    "hydra.output_subdir=/tmp/tmaze_fuzz_subdir",
+    "hydra.job.name=../x",
+    "hydra/launcher=nope",
+    "hydra/sweeper=optuna",
+    "hydra/job_logging=disabled",
+    "hydra/hydra_logging=none",
+    "hydra.verbose=true",
+    "hydra.mode=MULTIRUN",
+    "hydra.job.env_set.OMP_NUM_THREADS=64",
+    "hydra.searchpath=[file:///nonexistent]",
+    "hydra.searchpath=[pkg://nope]",
+    "hydra.searchpath=[nowhere]",
+    "+hydra.foo=1",
+    "~hydra.run",
+    "hydra.runtime.cwd=/",
+    "hydra.job.config_name=train",
+)
+
+#: Additions, deletions and forced additions.
+PREFIX_OVERRIDES = (
+    "~env.horizon",
+    "~model",
+    "~model.nodes.reservoir",
+    "~model.edges",
+    "~seed",
+    "~protocol",
+    "~env",
+    "~tracking",
+    "~limits",
+    "~stage",
+    "~model.nodes.reservoir.units",
+    "~debug",
+    "++env.horizon=50",
+    "++env.horizn=1",
+    "++model.nodes.reservoir.units=30",
+    "+env=B",
+    "+seed=1",
+    "+debug=quick",
+    "+model.nodes.extra={_target_:reservoirpy.nodes.Ridge}",
+    "+limits.max_units=1",
+)
+
+#: Interpolations: unresolvable, cyclic, resolvers, and ones that resolve to valid values.
+INTERPOLATION_OVERRIDES = (
+    "env.horizon=${nope}",
+    "env.horizon=${env.horizon}",
+    "env.horizon=${oc.env:HOME}",
+    "env.horizon=${oc.env:TMAZE_NOPE}",
+    "env.horizon=${oc.env:TMAZE_NOPE,40}",
+    "env.horizon=${oc.decode:'[1,2]'}",
+    "env.horizon=${oc.create:{a:1}}",
+    "model.nodes.reservoir.units=${env.horizon}",
+    "study=${oc.env:HOME}",
+    "study=${now:%Y}",
+    "study=${hydra:runtime.cwd}",
+    "seed=${oc.select:nope,3}",
+    "env.horizon='${oc.env:HOME,1}'",
+    "env.horizon=${${nope}}",
+    "model.name=${model.nodes.reservoir.units}",
+    "robot.n_sensors=${oc.decode:'7'}",
+)
+
+#: Keys whose values become folder, run, experiment and model names.
+NAME_KEYS = ("study", "model.name", "tracking.experiment")
+NAME_VALUES = (
+    "x" * 100,
+    "x" * 101,
+    "x" * 255,
+    "x" * 256,
+    "x" * 5000,
+    "é" * 40,
+    "a/b",
+    "'a b'",
+    "-x",
+    ".hidden",
+    "CON",
+    "'a\nb'",
+)
+
+#: Tracking URIs, with the store opened (``tracking=default`` from a temporary folder).
+URI_VALUES = (
+    "garbage://x",
+    "file:///tmp/tmaze_fuzz_store",
+    "mlruns",
+    "''",
+    "sqlite://relative.db",
+    "'sqlite:///:memory:'",
+    "sqlite:///fuzz_store.db",
+    "sqlite:////proc/nope/x.db",
+    "http://127.0.0.1:9",
+    "https://example.invalid",
+    "postgresql://u@h/db",
+    "mysql://u@h/db",
+    "mssql://u@h/db",
+    "databricks",
+    "s3://bucket/x",
+    "models:/x",
+    "'sqlite:///x.db?mode=ro'",
+)
+
+#: Pairs that pass one at a time and fail together.
+COMBINED_OVERRIDES = (
+    ("env.sign_y_min=80", "env.sign_y_max=60"),
+    ("env.corridor_left_x=250", "env.corridor_right_x=150"),
+    ("robot.radius=20", "env.arm_width=30"),
+    ("env.horizon=5", "env.warmup_steps=100"),
+    ("env.start_y=500", "env.corridor_length=100"),
+    ("env.wall_hue=0.5", "env.sign_hue=0.5"),
+    ("evaluator.sensor_noise=0.5", "robot.n_sensors=3"),
+    ("model.nodes.reservoir.units=5000", "protocol.reservoirs=1000"),
+    ("env.horizon=2000", "protocol.reservoirs=50"),
+    ("demonstrator.n_demos=1", "protocol.reservoirs=1"),
+    ("seed=1", "seed=2"),
+    ("env=B", "env.corridor_scale=0.5"),
+    ("model=deep_esn", "model.nodes.reservoir.units=30"),
+    ("model=no_memory", "model.edges=[[input,reservoir],[reservoir,readout]]"),
+)
+#: Leaves the random pairs draw from, each scaled by 10**U(-0.5, 0.5) from its default.
+COMBINED_LEAF_PREFIXES = ("env.", "robot.", "evaluator.", "demonstrator.", "model.nodes.")
+
+
+def extended_cases(seed: int = 0, n_combined: int = 40) -> list[Case]:
+    """The kinds the leaf fuzz never tried (issue 19, item 7): user model files, ``hydra.*``
+    settings, ``+``/``++``/``~`` overrides, interpolations, long and odd names, tracking
+    URIs, and keys combined -- named pairs and ``n_combined`` random pairs of in-range values."""
+    from tmaze.app import compose_config
+    from tmaze.rng import generator
+
+    text = _model_text()
+    cases = [
+        Case(
+            "paper",
+            f"hydra.searchpath=[{USER_CONF}]",
+            family="model_file",
+            extra=("model=mine",),
+            files=(("model/mine.yaml", edit(text)),),
+            named=name == "a copy",
+        )
+        for name, edit in MODEL_FILE_EDITS
+    ]
+    cases += [Case("paper", o, family="hydra") for o in HYDRA_OVERRIDES]
+    cases += [Case("paper", o, family="prefix") for o in PREFIX_OVERRIDES]
+    cases += [Case("paper", o, family="interpolation") for o in INTERPOLATION_OVERRIDES]
+    cases += [Case("paper", f"{k}={v}", family="name") for k in NAME_KEYS for v in NAME_VALUES]
+    cases += [Case("paper", f"tracking.uri={v}", family="uri") for v in URI_VALUES]
+    cases += [Case("paper", a, family="combined", extra=(b,)) for a, b in COMBINED_OVERRIDES]
+    leaves = [
+        (k, v)
+        for k, v in schema_leaves(compose_config("paper"))
+        if k.startswith(COMBINED_LEAF_PREFIXES)
+        and isinstance(v, (int, float))
+        and not isinstance(v, bool)
+        and v != 0
+    ]
+    rng = generator(seed, "fuzz", "combined")
+    for _ in range(n_combined):
+        picked = rng.choice(len(leaves), size=2, replace=False)
+        overrides = []
+        for i in picked:
+            key, default = leaves[int(i)]
+            value = default * 10 ** rng.uniform(-0.5, 0.5)
+            text_value = str(max(1, round(value))) if isinstance(default, int) else _number(value)
+            overrides.append(f"{key}={text_value}")
+        cases.append(Case("paper", overrides[0], family="combined", extra=(overrides[1],)))
+    return cases
+
+
+#: Families whose effect only a stage process shows (folders, stores, Hydra's own run).
+SUBPROCESS_FAMILIES = ("hydra", "uri")
+
+
 @dataclass(frozen=True)
 class Case:
-    """One Hydra override on one stage's primary config."""
+    """Hydra overrides on one stage's primary config: ``override`` (its key names the case)
+    and ``extra`` ones with it; ``files`` are ``(path, text)`` config files written under a
+    user config folder first, whose ``file://`` URL replaces :data:`USER_CONF` in the
+    overrides (a user's own model file on ``hydra.searchpath``)."""
 
     stage: str
     override: str
     named: bool = False
+    family: str = "leaf"
+    extra: tuple[str, ...] = ()
+    files: tuple[tuple[str, str], ...] = ()
 
     @property
     def key(self) -> str:
         return self.override.partition("=")[0].lstrip("+~")
 
+    def overrides(self, user_conf: Path | None = None) -> list[str]:
+        """The overrides, :data:`USER_CONF` replaced by ``user_conf``'s ``file://`` URL."""
+        url = f"file://{user_conf}" if user_conf is not None else USER_CONF
+        return [o.replace(USER_CONF, url) for o in (self.override, *self.extra)]
+
+    def write_files(self, user_conf: Path) -> None:
+        for name, text in self.files:
+            path = user_conf / name
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(text.encode("utf-8", "surrogateescape"))
+
+    @property
+    def label(self) -> str:
+        return " ".join((self.override, *self.extra))
+
 
 @dataclass
 class Outcome:
-    """How a :class:`Case` ended: one of :data:`KINDS`, the message or reason, the time."""
+    """How a :class:`Case` ended: one of :data:`KINDS`, the message or reason, the time;
+    ``override`` is the case's :attr:`Case.label` (all its overrides)."""
 
     stage: str
     override: str
@@ -162,6 +397,7 @@ class Outcome:
     kind: str
     detail: str
     seconds: float
+    family: str = "leaf"
 
 
 def schema_leaves(cfg: DictConfig) -> list[tuple[str, Any]]:
@@ -240,7 +476,8 @@ def fuzz_values(key: str, default: Any, rng: np.random.Generator) -> list[str]:
 
 
 def fuzz_cases(seed: int = 0, quick: bool = False) -> list[Case]:
-    """The named cases, then every leaf of the ``paper`` config (``inputs.*`` of ``train``)."""
+    """The named cases, then every leaf of the ``paper`` config (``inputs.*`` of ``train``);
+    :func:`extended_cases` gives the kinds beyond one leaf."""
     from tmaze.app import compose_config
     from tmaze.rng import generator
 
@@ -372,13 +609,21 @@ def run_in_process(cases: Sequence[Case], timeout_s: float = 60.0) -> list[Outco
 
     register_configs()
     outcomes = []
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        for case in cases:
+    with (
+        initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"),
+        tempfile.TemporaryDirectory(prefix="tmaze-fuzz-conf-") as tmp,
+    ):
+        for num, case in enumerate(cases):
             start = time.perf_counter()
             kind, detail = "traceback", ""
+            user_conf = Path(tmp) / f"case{num}"
+            case.write_files(user_conf)
+            user_conf.mkdir(exist_ok=True)
             try:
                 with _time_limit(timeout_s):
-                    kind, detail = _classify(case, compose, check_stage, check_paper_cells)
+                    kind, detail = _classify(
+                        case, case.overrides(user_conf), compose, check_stage, check_paper_cells
+                    )
             except _Hang:
                 kind, detail = "hang", f"> {timeout_s:g} s"
             except ConfigError as err:
@@ -392,40 +637,47 @@ def run_in_process(cases: Sequence[Case], timeout_s: float = 60.0) -> list[Outco
             outcomes.append(
                 Outcome(
                     case.stage,
-                    case.override,
+                    case.label,
                     case.named,
                     kind,
                     detail,
                     time.perf_counter() - start,
+                    case.family,
                 )
             )
     return outcomes
 
 
-def _classify(case: Case, compose: Any, check_stage: Any, check_paper_cells: Any) -> tuple:
-    from tmaze.app import check_group_overrides
+def _classify(
+    case: Case, overrides: list[str], compose: Any, check_stage: Any, check_paper_cells: Any
+) -> tuple:
+    from tmaze.app import check_group_overrides, check_hydra
 
-    check_group_overrides([case.override])  # what a stage's main() checks before Hydra
-    cfg = compose(case.stage, overrides=[case.override], return_hydra_config=True)
+    check_group_overrides(overrides)  # what a stage's main() checks before Hydra
+    cfg = compose(case.stage, overrides=overrides, return_hydra_config=True)
+    check_hydra(cfg.hydra, chdir_back=False)
     choices = dict(cfg.hydra.runtime.choices)
     with open_dict(cfg):
         del cfg["hydra"]
-    precheck = check_paper_cells if case.key.startswith("protocol.") else None
-    check_stage(cfg, case.stage, choices, [case.override], precheck)
-    small = compose(case.stage, overrides=_apply_shrink([case.override], SHRINK, case.key))
+    keys = [o.partition("=")[0].lstrip("+~") for o in overrides]
+    precheck = check_paper_cells if any(k.startswith("protocol.") for k in keys) else None
+    check_stage(cfg, case.stage, choices, overrides, precheck)
+    shrink = {k: v for k, v in SHRINK.items() if k not in keys}
+    small = compose(case.stage, overrides=_apply_shrink(overrides, shrink, case.key))
     problem = oracle(small)
     return ("sensible", "") if problem is None else ("nonsense", problem)
 
 
 def _subprocess_stage(case: Case) -> tuple[str, list[str]]:
+    keys = [o.partition("=")[0].lstrip("+~") for o in (case.override, *case.extra)]
     if case.key.startswith("inputs."):
         return "train", []
-    if case.key.startswith("protocol.") or case.key == "env.name":
-        return "paper", [f"{k}={v}" for k, v in PAPER_SHRINK.items() if k != case.key]
+    if any(k.startswith("protocol.") for k in keys) or case.key == "env.name":
+        return "paper", [f"{k}={v}" for k, v in PAPER_SHRINK.items() if k not in keys]
     return "evaluate", []
 
 
-def _check_outputs(run_dir: Path, stage: str, override: str) -> str | None:
+def _check_outputs(run_dir: Path, stage: str, overrides: Sequence[str]) -> str | None:
     """The oracle on a finished stage's files: finite tables, episodes inside the maze."""
     from tmaze.app import compose_config
     from tmaze.config import EnvConfig, RobotConfig, to_object
@@ -438,7 +690,9 @@ def _check_outputs(run_dir: Path, stage: str, override: str) -> str | None:
                 value = cell[k]
                 if value is None or not (math.isfinite(value) and 0 <= value <= 1):
                     return f"tables.json {k}={value}"
-    cfg = compose_config(stage, [override])
+    # the geometry's keys: Hydra's own settings and the user's model file play no part
+    kept = [o for o in overrides if not o.lstrip("+~").startswith(("hydra", "model"))]
+    cfg = compose_config(stage, kept)
     env, robot = to_object(cfg.env, EnvConfig), to_object(cfg.robot, RobotConfig)
     geometry = MazeGeometry.from_config(env)
     problem = geometry_problem(env, robot, geometry)
@@ -459,16 +713,30 @@ def _check_outputs(run_dir: Path, stage: str, override: str) -> str | None:
     return None
 
 
+#: How a stage's one-line refusals begin (``tmaze.app.stage_main``), exit status 2.
+ERROR_PREFIXES = ("config error:", "tracking error:", "input error:")
+
+
 def run_subprocess(case: Case, run_dir: Path, timeout_s: float = 300.0) -> Outcome:
     """Run ``case`` as a real stage process with tracking off, its output folder ``run_dir``
     (which must not exist yet), from ``run_dir``'s parent; classify it."""
     stage, extra = _subprocess_stage(case)
     workdir = run_dir.parent
-    shrink = _apply_shrink([], SUBPROCESS_SHRINK, case.key)
-    args = [case.override, "tracking=off", "debug=quick", *shrink, *extra]
-    args.append(f"hydra.run.dir={run_dir}")
+    workdir.mkdir(parents=True, exist_ok=True)
+    user_conf = workdir / f"{run_dir.name}-conf"
+    case.write_files(user_conf)
+    overrides = case.overrides(user_conf)
+    keys = [o.partition("=")[0].lstrip("+~") for o in overrides]
+    shrink = [f"{k}={v}" for k, v in SUBPROCESS_SHRINK.items() if k not in keys]
+    # a tracking URI is only opened with tracking on: the default store, in workdir
+    tracking = "tracking=default" if case.family == "uri" else "tracking=off"
+    args = [*overrides, tracking, "debug=quick", *shrink, *extra]
+    if not any(k.startswith(("hydra.run", "hydra.mode")) for k in keys):
+        args.append(f"hydra.run.dir={run_dir}")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "TQDM_DISABLE": "1"}
     env.pop("HYDRA_FULL_ERROR", None)
+    env.pop("MLFLOW_TRACKING_URI", None)
+    before = {p.name for p in workdir.iterdir()}
     start = time.perf_counter()
     proc = subprocess.Popen(
         [sys.executable, "-m", f"pipelines.{stage}", *args],
@@ -486,18 +754,22 @@ def run_subprocess(case: Case, run_dir: Path, timeout_s: float = 300.0) -> Outco
         proc.communicate()
         kind, detail = "hang", f"> {timeout_s:g} s"
     else:
-        lines = [ln for ln in stderr.splitlines() if ln.startswith("config error:")]
+        # one documented line: a config error names the key and what is allowed; a store
+        # that cannot be opened, or an input product refused, says what and where
+        lines = [ln for ln in stderr.splitlines() if ln.startswith(ERROR_PREFIXES)]
         if "Traceback" in stderr or proc.returncode not in (0, 2):
             kind, detail = "traceback", stderr.strip()[-500:]
         elif proc.returncode == 2:
-            ok = len(lines) == 1 and _one_line(lines[0]) and not run_dir.exists()
+            made = sorted(p.name for p in workdir.iterdir() if p.name not in before)
+            documented = lines and (_one_line(lines[0]) or not lines[0].startswith("config"))
+            ok = len(lines) == 1 and documented and not made
             kind = "rejected" if ok else "traceback"
             detail = lines[0] if lines else stderr.strip()[-500:]
         else:
-            problem = _check_outputs(run_dir, stage, case.override)
+            problem = _check_outputs(run_dir, stage, overrides) if run_dir.exists() else None
             kind, detail = ("sensible", "") if problem is None else ("nonsense", problem)
     seconds = time.perf_counter() - start
-    return Outcome(stage, case.override, case.named, kind, detail, seconds)
+    return Outcome(stage, case.label, case.named, kind, detail, seconds, case.family)
 
 
 def counts(outcomes: Sequence[Outcome]) -> dict[str, int]:
@@ -511,12 +783,18 @@ def _report(title: str, outcomes: Sequence[Outcome]) -> dict[str, Any]:
     keeps every accepted case in full and, of the rejected ones, the override and message."""
     c = counts(outcomes)
     print(f"{title}: {len(outcomes)} cases: " + ", ".join(f"{k} {v}" for k, v in c.items()))
+    families = sorted({o.family for o in outcomes})
+    by_family = {f: counts([o for o in outcomes if o.family == f]) for f in families}
+    for family, found in by_family.items():
+        shown = ", ".join(f"{k} {v}" for k, v in found.items() if v)
+        print(f"  {family:13s} {sum(found.values()):4d}: {shown}")
     for o in outcomes:
         if o.kind not in ("rejected", "sensible"):
             print(f"  {o.kind:9s} {o.stage} {o.override}: {o.detail[:200]}")
     return {
         "cases": len(outcomes),
         "counts": c,
+        "by_family": by_family,
         "accepted": [asdict(o) for o in outcomes if o.kind != "rejected"],
         "rejected": {o.override: o.detail[:120] for o in outcomes if o.kind == "rejected"},
     }
@@ -528,13 +806,23 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--quick", action="store_true", help="only the issue's named cases")
     parser.add_argument("--timeout", type=float, default=60.0, help="[s] per in-process case")
     parser.add_argument("--subprocess", type=int, default=0, help="cases run as stage processes")
+    parser.add_argument(
+        "--extended-subprocess",
+        action="store_true",
+        help="also run every case of the extended families (extended_cases) as a stage process",
+    )
     parser.add_argument("--output", type=Path, default=REPO / "benchmarks" / "fuzz_results.json")
     args = parser.parse_args(argv)
 
     cases = fuzz_cases(args.seed, quick=args.quick)
+    extended = extended_cases(args.seed, n_combined=4 if args.quick else 40)
+    if args.quick:  # the first two of each family
+        seen: Counter[str] = Counter()
+        extended = [c for c in extended if (seen.update([c.family]) or seen[c.family]) <= 2]
+    in_process = [*cases, *(c for c in extended if c.family not in SUBPROCESS_FAMILIES)]
     command = "python -m benchmarks.fuzz_config " + " ".join(argv or sys.argv[1:])
     results: dict[str, Any] = {"command": command.strip(), "seed": args.seed}
-    results["in_process"] = _report("in process", run_in_process(cases, args.timeout))
+    results["in_process"] = _report("in process", run_in_process(in_process, args.timeout))
     if args.subprocess:
         picked = [c for c in cases if c.named]
         rest = [c for c in cases if not c.named]
@@ -544,6 +832,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             chosen = picked[: args.subprocess]
             runs = [run_subprocess(c, Path(tmp) / f"run{i}") for i, c in enumerate(chosen)]
         results["subprocess"] = _report("as stage processes", runs)
+    if args.extended_subprocess:
+        with tempfile.TemporaryDirectory(prefix="tmaze-fuzz-") as tmp:
+            runs = [
+                run_subprocess(c, Path(tmp) / f"case{i}" / "run") for i, c in enumerate(extended)
+            ]
+        results["extended_subprocess"] = _report("extended, as stage processes", runs)
     args.output.write_text(json.dumps(results, indent=1) + "\n")
     print(f"written {args.output}")
     return results

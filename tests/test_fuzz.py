@@ -100,3 +100,57 @@ def test_the_issues_named_inputs_as_stage_processes(tmp_path: Path) -> None:
     outcomes = [run_subprocess(c, tmp_path / f"run{i}", timeout_s=300) for i, c in enumerate(cases)]
     assert_clean(outcomes)
     assert counts(outcomes)["sensible"] >= 2
+
+
+# --- the kinds beyond one leaf (issue 19, item 7) -------------------------------------------
+
+IN_PROCESS_FAMILIES = ("model_file", "prefix", "interpolation", "name", "combined")
+
+
+def _family(name: str, n_combined: int = 0):
+    from benchmarks.fuzz_config import extended_cases
+
+    return [c for c in extended_cases(n_combined=n_combined) if c.family == name]
+
+
+@pytest.mark.parametrize("family", IN_PROCESS_FAMILIES)
+def test_each_extended_kind_is_rejected_or_sensible_in_process(family: str) -> None:
+    outcomes = run_in_process(_family(family), timeout_s=90)
+    assert len(outcomes) >= 10
+    assert_clean(outcomes)
+    kinds = {o.kind for o in outcomes}
+    assert "rejected" in kinds  # every family holds inputs that must be refused
+
+
+def test_a_users_bad_model_file_is_one_line_naming_its_file_and_line() -> None:
+    from benchmarks.fuzz_config import MODEL_FILE_EDITS
+
+    by_edit = dict(zip([n for n, _ in MODEL_FILE_EDITS], _family("model_file"), strict=True))
+    for edit in ("a tab", "a duplicate key", "a python tag", "an unclosed bracket"):
+        (outcome,) = run_in_process([by_edit[edit]], timeout_s=60)
+        assert outcome.kind == "rejected", (edit, outcome.detail)
+        assert "mine.yaml line " in outcome.detail, (edit, outcome.detail)
+    for edit in ("a copy", "30 units"):
+        (outcome,) = run_in_process([by_edit[edit]], timeout_s=90)
+        assert outcome.kind == "sensible", (edit, outcome.detail)
+
+
+@pytest.mark.slow
+def test_random_pairs_of_in_range_values_are_rejected_or_sensible() -> None:
+    outcomes = run_in_process(_family("combined", n_combined=40)[-40:], timeout_s=90)
+    assert len(outcomes) == 40
+    assert_clean(outcomes)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", ["hydra", "uri", "model_file"])
+def test_each_extended_kind_as_stage_processes(tmp_path: Path, family: str) -> None:
+    """Hydra's settings and the tracking store act only in a real stage process: each is
+    one line before any folder or store is made, or a run whose outputs pass the oracle."""
+    cases = _family(family)
+    outcomes = [
+        run_subprocess(c, tmp_path / f"case{i}" / "run", timeout_s=300) for i, c in enumerate(cases)
+    ]
+    assert_clean(outcomes)
+    assert {"rejected"} <= {o.kind for o in outcomes}
+    assert not Path("/tmp/tmaze_fuzz_subdir").exists()

@@ -136,6 +136,7 @@ tests=(
     tests/test_sparse.py   # the CSR kernel: every ISA path, bad buffers, bad index arrays
     tests/test_sim.py      # the ray kernel against the numpy caster, bad buffers
     tests/test_planted.py  # planted products: weights that reach the kernels
+    tests/test_fuzz_products.py  # the planted-product fuzz (its workers inherit the build)
     tests/test_batched.py  # the batched engine (both kernels) against reference reservoirpy
     # training and the closed loop with and without the kernels, bit for bit
     tests/test_evaluate.py::test_an_install_without_the_compiled_kernels_gives_the_same_bits
