@@ -100,7 +100,7 @@ class _Connection:
         self.closing = False  # close once the output is flushed (after a refused HELLO)
         self.sessions: dict[int, _Session] = {}
         self.last_seen = now
-        self.reading = True
+        self.reading = True  # False once the client shut its side (EOF): flush, then close
 
 
 class ListenError(OSError):
@@ -456,6 +456,10 @@ class ControllerServer:
             self._drop(conn, str(err))
             return
         if not data:
+            if conn.outbuf:  # half-closed (shutdown write): its replies still go out first
+                conn.reading = False
+                self._watch(conn)
+                return
             self._drop(conn, "closed by the client")
             return
         arrived = time.perf_counter()
@@ -503,15 +507,15 @@ class ControllerServer:
                 self._drop(conn, str(err))
                 return
             del conn.outbuf[:n]
-        if conn.closing and not conn.outbuf:
-            self._drop(conn, "refused")
+        if not conn.outbuf and (conn.closing or not conn.reading):
+            self._drop(conn, "refused" if conn.closing else "closed by the client")
             return
         self._watch(conn)
 
     def _watch(self, conn: _Connection) -> None:
         """Select writability while output is queued; stop reading from a client that does
         not read its replies (its queued output is then bounded by a few messages)."""
-        reading = len(conn.outbuf) < 4 * self.settings.max_message_bytes
+        reading = conn.reading and len(conn.outbuf) < 4 * self.settings.max_message_bytes
         events = (selectors.EVENT_READ if reading else 0) | (
             selectors.EVENT_WRITE if conn.outbuf else 0
         )
