@@ -201,6 +201,45 @@ def test_a_resolvable_or_hydra_interpolation_passes_the_early_check(override) ->
     check_interpolations("demonstrate", [override])
 
 
+@pytest.mark.parametrize(
+    ("override", "key", "problem"),
+    [
+        ("hydra.output_subdir=../../x", "hydra.output_subdir", "inside the output folder"),
+        ("hydra.output_subdir=/tmp/x", "hydra.output_subdir", "inside the output folder"),
+        ("hydra.job.name=../x", "hydra.job.name", "names its log after it"),
+        ("hydra.searchpath=[file:///nonexistent]", "hydra.searchpath[0]", "no such folder"),
+        ("hydra.searchpath=[pkg://surely_no_such_pkg]", "hydra.searchpath[0]", "no such package"),
+        ("hydra.searchpath=[nowhere/at/all]", "hydra.searchpath[0]", "no such folder"),
+        ("hydra.searchpath=[s3://bucket]", "hydra.searchpath[0]", "got 's3://bucket'"),
+    ],
+)
+def test_hydra_settings_that_become_paths_are_checked_before_hydra_runs(
+    override: str, key: str, problem: str
+) -> None:
+    """``hydra.output_subdir=../../x`` wrote the job's config outside its folder; a missing
+    search path entry was skipped without a word."""
+    from tmaze.app import check_group_overrides
+
+    with pytest.raises(ConfigError) as err:
+        check_group_overrides([override])
+    assert err.value.key == key and problem in err.value.problem, str(err.value)
+
+
+@pytest.mark.parametrize(
+    "override",
+    [
+        "hydra.output_subdir=null",
+        "hydra.output_subdir=.cfg",
+        "hydra.job.name=my_job",
+        "hydra.searchpath=[pkg://tmaze]",
+    ],
+)
+def test_plain_hydra_path_settings_pass(override: str, tmp_path: Path) -> None:
+    from tmaze.app import check_group_overrides
+
+    check_group_overrides([override, f"hydra.searchpath=[file://{tmp_path}]"])
+
+
 def test_task_overrides_keep_an_interpolation_as_text() -> None:
     """Reading the overrides must not resolve ``${nope}`` (it raised before any check)."""
     from hydra import compose, initialize_config_dir

@@ -290,7 +290,7 @@ def check_group_overrides(args: Sequence[str]) -> None:
             )
     for override in OverridesParser.create().parse_overrides(candidates):
         key = override.key_or_group
-        if key in ("hydra.output_subdir", "hydra.searchpath") and not override.is_sweep_override():
+        if key in HYDRA_PATH_SETTINGS and not override.is_sweep_override():
             check_hydra_setting(key, override.value())
 
 
@@ -340,9 +340,14 @@ def check_interpolations(stage: str, args: Sequence[str]) -> None:
             raise ConfigError(key, f"cannot be resolved ({first})", "a value") from None
 
 
+#: Hydra settings that become paths, checked before Hydra runs (:func:`check_hydra_setting`).
+HYDRA_PATH_SETTINGS = ("hydra.output_subdir", "hydra.searchpath", "hydra.job.name")
+
+
 def check_hydra_setting(key: str, value: Any) -> None:
     """``hydra.output_subdir`` is null or one plain folder name (Hydra writes the job's
-    config there, relative to its output folder: ``../../x`` wrote it outside); every
+    config there, relative to its output folder: ``../../x`` wrote it outside);
+    ``hydra.job.name`` a plain name (a file logger writes ``<job name>.log``); every
     ``hydra.searchpath`` entry is ``file://<an existing folder>`` or ``pkg://<an importable
     package>`` (Hydra skips one that is not there without a word).
 
@@ -354,6 +359,16 @@ def check_hydra_setting(key: str, value: Any) -> None:
 
     from tmaze.errors import NAME_PATTERN
 
+    if key == "hydra.job.name":
+        if value is not None and not (
+            isinstance(value, str) and NAME_PATTERN.fullmatch(value) and value not in (".", "..")
+        ):
+            raise ConfigError(
+                key,
+                f"got {shown(value)}: a file logger names its log after it",
+                "a name of letters, digits, '_', '.' and '-'",
+            )
+        return
     if key == "hydra.output_subdir":
         plain = (
             isinstance(value, str) and NAME_PATTERN.fullmatch(value) and value not in (".", "..")
@@ -538,6 +553,7 @@ def check_hydra(hydra_cfg: Any, chdir_back: bool = True) -> None:
     folder Hydra made can be removed.
     """
     check_hydra_setting("hydra.output_subdir", hydra_cfg.get("output_subdir"))
+    check_hydra_setting("hydra.job.name", hydra_cfg.job.get("name"))
     check_hydra_setting("hydra.searchpath", list(hydra_cfg.get("searchpath") or []))
     if hydra_cfg.job.get("chdir"):
         if chdir_back:
