@@ -766,7 +766,9 @@ def run_subprocess(case: Case, run_dir: Path, timeout_s: float = 300.0) -> Outco
             kind = "rejected" if ok else "traceback"
             detail = lines[0] if lines else stderr.strip()[-500:]
         else:
-            problem = _check_outputs(run_dir, stage, overrides) if run_dir.exists() else None
+            # the oracle composes what the stage composed (its later overrides win, as there)
+            given = [a for a in args if not a.startswith("hydra.")]
+            problem = _check_outputs(run_dir, stage, given) if run_dir.exists() else None
             kind, detail = ("sensible", "") if problem is None else ("nonsense", problem)
     seconds = time.perf_counter() - start
     return Outcome(stage, case.label, case.named, kind, detail, seconds, case.family)
