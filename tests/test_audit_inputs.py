@@ -499,3 +499,42 @@ def test_a_full_disk_at_hydras_config_write_is_the_documented_line(tmp_path: Pat
         "-- nothing else is wrong"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # Hydra's partial folder removed
+
+
+@pytest.mark.parametrize(
+    "args", [["--experimental-rerun=x/config.pickle"], ["--experimental-rerun", "x"]]
+)
+def test_hydras_pickle_rerun_is_refused(args) -> None:
+    """``--experimental-rerun`` unpickles the job's ``config.pickle``: a planted one runs code."""
+    from tmaze.app import check_hydra_flags
+
+    with pytest.raises(ConfigError, match=r"^--experimental-rerun: it unpickles") as err:
+        check_hydra_flags(args)
+    assert "--config-dir <job folder>/.hydra --config-name config" in err.value.allowed
+
+
+def test_a_missing_config_dir_is_one_line() -> None:
+    from hydra.errors import SearchPathException
+
+    from tmaze.app import as_config_error
+
+    err = as_config_error(SearchPathException("Additional config directory '/nope' not found"))
+    assert err is not None and err.key == "--config-dir" and "/nope" in err.problem
+
+
+@pytest.mark.slow
+def test_a_job_reruns_bit_for_bit_from_its_plain_yaml_config(tmp_path: Path) -> None:
+    """The documented replacement for the pickle rerun."""
+    first = stage(tmp_path, "tracking=off", "debug=quick", f"hydra.run.dir={tmp_path / 'a'}")
+    assert first.returncode == 0, first.stderr[-2000:]
+    again = stage(
+        tmp_path,
+        "--config-dir",
+        str(tmp_path / "a" / ".hydra"),
+        "--config-name",
+        "config",
+        f"hydra.run.dir={tmp_path / 'b'}",
+    )
+    assert again.returncode == 0, again.stderr[-2000:]
+    a, b = (tmp_path / d / "demos" / "demos.npz" for d in "ab")
+    assert a.read_bytes() == b.read_bytes()

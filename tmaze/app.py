@@ -160,6 +160,7 @@ def as_config_error(err: BaseException) -> ConfigError | None:
         ConfigCompositionException,
         MissingConfigException,
         OverrideParseException,
+        SearchPathException,
     )
     from omegaconf.errors import OmegaConfBaseException
 
@@ -172,6 +173,8 @@ def as_config_error(err: BaseException) -> ConfigError | None:
     config_file = _config_file_error(err)
     if config_file is not None:
         return config_file
+    if isinstance(err, SearchPathException):  # --config-dir of a folder that is not there
+        return ConfigError("--config-dir", first(err), "an existing folder of config files")
     if isinstance(err, MissingConfigException):
         missing = str(err.missing_cfg_file or "")
         group = missing.rpartition("/")[0]
@@ -292,6 +295,24 @@ def check_group_overrides(args: Sequence[str]) -> None:
         key = override.key_or_group
         if key in HYDRA_PATH_SETTINGS and not override.is_sweep_override():
             check_hydra_setting(key, override.value())
+
+
+def check_hydra_flags(args: Sequence[str]) -> None:
+    """Refuse Hydra's ``--experimental-rerun``: it unpickles the file it is given (a job's
+    ``.hydra/config.pickle``), and data never runs code here.
+
+    Raises
+    ------
+    ConfigError
+    """
+    for arg in args:
+        if arg == "--experimental-rerun" or arg.startswith("--experimental-rerun="):
+            raise ConfigError(
+                "--experimental-rerun",
+                "it unpickles the file it is given, so a planted file would run code",
+                "rerun a job from its plain-YAML config: --config-dir <job folder>/.hydra "
+                "--config-name config",
+            )
 
 
 def check_interpolations(stage: str, args: Sequence[str]) -> None:
@@ -826,6 +847,7 @@ def stage_main(
             os.environ["HYDRA_FULL_ERROR"] = "1"
             _ENTERED[0] = False
             try:
+                check_hydra_flags(sys.argv[1:])
                 check_group_overrides(sys.argv[1:])
                 check_interpolations(config_name, sys.argv[1:])
                 return app()
