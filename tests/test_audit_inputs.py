@@ -538,3 +538,19 @@ def test_a_job_reruns_bit_for_bit_from_its_plain_yaml_config(tmp_path: Path) -> 
     assert again.returncode == 0, again.stderr[-2000:]
     a, b = (tmp_path / d / "demos" / "demos.npz" for d in "ab")
     assert a.read_bytes() == b.read_bytes()
+
+
+def test_a_reused_run_without_its_objective_is_one_line(capsys) -> None:
+    """A planted 'finished run of your config' that records no objective is not used."""
+    from types import SimpleNamespace
+
+    from tmaze.app import _reused_objective
+
+    run = SimpleNamespace(run_id="0" * 32, metrics=lambda: {"other": 1.0})
+    with pytest.raises(SystemExit) as exit_:
+        _reused_objective(run, "success_overall_mean")
+    assert exit_.value.code == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"tracking error: reused run {'0' * 32} records no metric")
+    ok = SimpleNamespace(run_id="1" * 32, metrics=lambda: {"m": 0.5})
+    assert _reused_objective(ok, "m") == 0.5

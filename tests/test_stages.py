@@ -118,3 +118,24 @@ def test_run_protocol_gives_the_same_outputs_in_any_number_of_worker_processes(t
                 np.testing.assert_array_equal(a[key], b[key])
     figures = {"fig4_episode_A.png", "fig5_time_gap_B.png", "fig6_final_positions_A.png"}
     assert figures | {"fig7_final_positions_B.png"} <= {p.name for p in two.glob("*.png")}
+
+
+@pytest.mark.parametrize(
+    ("stage", "name", "content"),
+    [
+        ("demonstrate", "summary.json", "{}"),
+        ("demonstrate", "summary.json", "[" * 100_000),
+        ("train", "metrics.json", '{"controllers": 3, "mean": {}}'),
+        ("train", "metrics.json", "\xff"),
+        ("paper", "tables.md", "x" * (1 << 17)),
+    ],
+)
+def test_a_reused_runs_result_file_is_read_as_data_from_a_stranger(
+    tmp_path: Path, stage: str, name: str, content: str
+) -> None:
+    """A reused run's files come from the store: a planted one is named, never a traceback."""
+    from tmaze.stages import result_text
+
+    (tmp_path / name).write_bytes(content.encode("utf-8", "surrogateescape"))
+    text = result_text(stage, tmp_path)
+    assert text.startswith(f"{name}: not readable as a {stage} result (") and "\n" not in text

@@ -500,6 +500,24 @@ def _store_line(cfg: DictConfig) -> str:
     return f"MLflow store: {redact_credentials(uri)}{source}, experiment {cfg.tracking.experiment}"
 
 
+def _reused_objective(run: Any, objective: str) -> float:
+    """The objective a reused run recorded; a run that records none (or not a number) is
+    one line of tracking error, exit status 2 -- its results are not used."""
+    from tmaze.tracking.store import StoreError
+
+    value = run.metrics().get(objective)
+    if not isinstance(value, (int, float)):
+        message = (
+            f"tracking error: reused run {run.run_id} records no metric {objective!r}; its "
+            f"results are not used (force=true recomputes)"
+        )
+        print(message, file=sys.stderr)
+        if _in_multirun():
+            raise StoreError(message)
+        sys.exit(2)
+    return float(value)
+
+
 FAULTS = (OSError, WorkerError, MemoryError)
 """Errors of the machine rather than of the code (a full disk, a refused connection, a
 worker killed): a stage that meets one says so in one line, exit status 1, the traceback in
@@ -818,7 +836,7 @@ def stage_main(
                         if run.reused:
                             if started is not None:
                                 started.cancel()
-                            value = run.metrics()[objective]
+                            value = _reused_objective(run, objective)
                         elif prestart is not None:
                             value = task(cfg, run, out, started=started)
                         else:

@@ -845,24 +845,41 @@ def describe(stage: str, cfg: DictConfig, cells: list[DictConfig] | None = None)
     return f"{stage}: seed {cfg.seed}."
 
 
+#: [bytes] the most of a result file a stage prints (a paper run's tables.md is ~6 kB).
+MAX_RESULT_BYTES = 1 << 16
+
+
 def result_text(stage: str, out: Path) -> str:
-    """What a stage prints when it ends: its result, read from its output folder."""
-    if stage in ("paper", "evaluate"):
-        path = out / "tables.md"
-        return path.read_text().strip() if path.is_file() else ""
-    if stage == "demonstrate":
-        s = json.loads((out / "summary.json").read_text())
+    """What a stage prints when it ends: its result, read from its output folder.
+
+    The files may be a reused run's, copied from the store: read as data from a stranger,
+    at most :data:`MAX_RESULT_BYTES`, and one that does not read is named in one line."""
+    names = {"paper": "tables.md", "evaluate": "tables.md"}
+    name = names.get(stage, {"demonstrate": "summary.json", "train": "metrics.json"}.get(stage))
+    path = out / name if name else None
+    if path is None or not path.is_file():
+        return ""
+    try:
+        with open(path, "rb") as handle:
+            text = handle.read(MAX_RESULT_BYTES + 1).decode("utf-8")
+        if len(text.encode()) > MAX_RESULT_BYTES:
+            raise ValueError(f"larger than {MAX_RESULT_BYTES} bytes")
+        if name == "tables.md":
+            return text.strip()
+        data = json.loads(text)
+        if stage == "demonstrate":
+            return (
+                f"demonstrations: {data['n_demos']} episodes, success "
+                f"{data['success_rate']:.0%}, steps to goal {data['steps_mean']:.1f} ± "
+                f"{data['steps_sd']:.1f}, collided before the goal "
+                f"{data['difficulty.collision_before_goal_rate']:.0%}, sign in view during "
+                f"the warm-up {data['difficulty.cue_warmup_rate']:.0%}"
+            )
         return (
-            f"demonstrations: {s['n_demos']} episodes, success {s['success_rate']:.0%}, "
-            f"steps to goal {s['steps_mean']:.1f} ± {s['steps_sd']:.1f}, "
-            f"collided before the goal {s['difficulty.collision_before_goal_rate']:.0%}, "
-            f"sign in view during the warm-up {s['difficulty.cue_warmup_rate']:.0%}"
+            f"trained {len(data['controllers'])} controllers: training NRMSE turn "
+            f"{data['mean']['nrmse_turn']:.3f}, speed {data['mean']['nrmse_speed']:.3f} "
+            f"(mean over controllers)"
         )
-    if stage == "train":
-        m = json.loads((out / "metrics.json").read_text())
-        n = len(m["controllers"])
-        return (
-            f"trained {n} controllers: training NRMSE turn {m['mean']['nrmse_turn']:.3f}, "
-            f"speed {m['mean']['nrmse_speed']:.3f} (mean over controllers)"
-        )
-    return ""
+    except (OSError, ValueError, KeyError, TypeError, IndexError, RecursionError) as err:
+        problem = " ".join(str(err).split())[:120] or type(err).__name__
+        return f"{name}: not readable as a {stage} result ({type(err).__name__}: {problem})"
