@@ -6,6 +6,7 @@ Fast tests check the checks themselves; the ``slow`` ones run the stage as a use
 from __future__ import annotations
 
 import errno
+import json
 import os
 import sqlite3
 import subprocess
@@ -151,7 +152,7 @@ def test_the_expert_probe_is_bounded_by_the_budget() -> None:
     err = rejected("demonstrate", *overrides)
     assert time.perf_counter() - began < 20  # no probe driven for minutes
     assert err.key == "limits.max_robot_steps" and "the expert probe" in err.problem
-    check_probe(compose_config("demonstrate", [*overrides, "limits.max_robot_steps=1e9"]))
+    check_probe(compose_config("demonstrate", [*overrides, "limits.max_robot_steps=2e9"]))
     check_probe(compose_config("serve", ["env=long"]))  # the shipped worlds are far inside
 
 
@@ -554,3 +555,41 @@ def test_a_reused_run_without_its_objective_is_one_line(capsys) -> None:
     assert line.startswith(f"tracking error: reused run {'0' * 32} records no metric")
     ok = SimpleNamespace(run_id="1" * 32, metrics=lambda: {"m": 0.5})
     assert _reused_objective(ok, "m") == 0.5
+
+
+def test_the_probe_refuses_a_world_solved_on_one_side_only() -> None:
+    """Such a world passed the probe and failed the demonstrations after the run started."""
+    err = rejected("evaluate", "robot.sensor_range=148.3", "env.arm_width=40.4", "debug=quick")
+    assert "with the sign on the right in only 0 of 8 episodes" in err.problem
+
+
+@pytest.mark.slow
+def test_bad_input_found_only_by_the_work_is_one_line_and_a_failed_run(tmp_path: Path):
+    """With the probe switched off, the demonstrations find the world unsolvable after the
+    run opened: one line, exit 2, the run FAILED and its record the folder's only file."""
+    code = (
+        "import sys, tmaze.demonstrator as d\n"
+        "d.check_expert_solves = lambda *a, **k: None\n"
+        "from pipelines.demonstrate import main\n"
+        "sys.argv[0] = 'demonstrate'\n"
+        "main()\n"
+    )
+    proc = stage(
+        tmp_path,
+        "robot.sensor_range=148.3",
+        "env.arm_width=40.4",
+        "debug=quick",
+        "tracking=sqlite",
+        f"hydra.run.dir={tmp_path / 'run'}",
+        code=code,
+    )
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    lines = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower()]
+    assert len(lines) == 1 and lines[0].startswith("config error: env: a maze in which")
+    assert lines[0].endswith("ended FAILED)")
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".hydra", "mlflow_run.json"]
+    record = json.loads((tmp_path / "run" / "mlflow_run.json").read_text())
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
+    assert client.get_run(record["run_id"]).info.status == "FAILED"

@@ -846,6 +846,18 @@ def stage_main(
                         if _in_multirun():
                             raise
                         sys.exit(1)
+                    except (ConfigError, ProductError) as err:
+                        # bad input only the work could find (a world whose demonstrations
+                        # fail although the probe passed): one line, the run ends FAILED
+                        run_id = getattr(run, "run_id", None)
+                        ended = f" (MLflow run {run_id} ended FAILED)" if run_id else ""
+                        kind = "config" if isinstance(err, ConfigError) else "input"
+                        print(f"{kind} error: {err}{ended}", file=sys.stderr)
+                        err.printed = True
+                        _discard_output_dir()
+                        if _in_multirun():
+                            raise
+                        sys.exit(2)
             print(report(config_name, out, run, stages.result_text(config_name, out)), flush=True)
             return value
 

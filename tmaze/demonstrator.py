@@ -365,9 +365,9 @@ def collect_demonstrations(
 # give up when fewer than one in this many expert episodes is correct
 _MAX_ATTEMPTS_PER_DEMO = 4
 
-# episodes of validation's probe of the expert (half per sign side): ~20 ms
-_PROBE_EPISODES = 8
-_probed: dict[str, int] = {}
+# episodes of validation's probe of the expert (half per sign side): ~40 ms
+_PROBE_EPISODES = 16
+_probed: dict[str, tuple[int, int]] = {}
 
 
 def unsolvable_maze(correct: int, tried: int, what: str = "reached its goal") -> ConfigError:
@@ -385,10 +385,12 @@ def check_expert_solves(
     env: EnvConfig, robot: RobotConfig, cfg: DemonstratorConfig, seed: int
 ) -> None:
     """Up-front check that the expert can demonstrate this world: it drives
-    ``_PROBE_EPISODES`` episodes on their own stream key, and in at least one it must reach
-    its goal (with ``only_correct``, whose demonstrations need a quarter of the episodes to)
-    or at least end in the signalled arm (without: a horizon too short for the goal still
-    demonstrates the turn); else :func:`unsolvable_maze`. Remembered per configuration, as a
+    ``_PROBE_EPISODES`` episodes (half with the sign on each side) on their own stream key.
+    With ``only_correct``, whose demonstrations need as many correct episodes on each side,
+    it must reach its goal at least once *on each side* (a world solved on one side only
+    otherwise passed here and failed the demonstrations after the run had started); without,
+    at least one episode must end in the signalled arm (a horizon too short for the goal still
+    demonstrates the turn). Else :func:`unsolvable_maze`. Remembered per configuration, as a
     paper run validates each cell of a pair.
     """
     key = repr((env, robot, cfg, seed))
@@ -400,10 +402,17 @@ def check_expert_solves(
             solved = probe.correct(geometry)
         else:
             solved = geometry.classify(probe.final_poses[:, :2]) == probe.sign_side
-        _probed[key] = int(solved.sum())
-    if _probed[key] == 0:
-        what = "reached its goal" if cfg.only_correct else "ended in the signalled arm"
+        _probed[key] = (
+            int(solved[probe.sign_side == 0].sum()),
+            int(solved[probe.sign_side == 1].sum()),
+        )
+    left, right = _probed[key]
+    what = "reached its goal" if cfg.only_correct else "ended in the signalled arm"
+    if left + right == 0:
         raise unsolvable_maze(0, _PROBE_EPISODES, what)
+    if cfg.only_correct and min(left, right) == 0:
+        side = "left" if left == 0 else "right"
+        raise unsolvable_maze(0, _PROBE_EPISODES // 2, f"{what} with the sign on the {side}")
 
 
 def collect_demonstration_sets(
