@@ -598,9 +598,10 @@ def read_run_record(output_dir: Path | str) -> dict[str, Any]:
     """The ``mlflow_run.json`` of an output folder ({} when there is none)."""
     path = Path(output_dir) / RUN_RECORD
     try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
+        record = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):
         return {}
+    return record if isinstance(record, dict) else {}
 
 
 def _restore(run_id: str, names: Sequence[str], output_dir: Path | None) -> None:
