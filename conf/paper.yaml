@@ -14,6 +14,7 @@ defaults:
   - world: null            # world=standstill: the sign lit during the warm-up too (docs/calibration.md)
   - experiment: null
   - sweep: null
+  - search: null           # search=esn: an Optuna search (hydra/sweeper=optuna, docs/search.md)
   - debug: null
   - override hydra/job_logging: tmaze
   - override hydra/callbacks: mlflow

@@ -214,6 +214,15 @@ def refuse_bad_sweep(config: DictConfig) -> None:
     from tmaze.app import check_sweep
 
     check_sweep_dir(config)
+    if "tmaze_optuna_sweeper" in str(OmegaConf.select(config, "hydra.sweeper._target_")):
+        from tmaze.search import search_problems  # the Optuna search: its own checks
+
+        searched = search_problems(config)
+        for line in searched:
+            print(f"config error: {line}", file=sys.stderr, flush=True)
+        if searched:
+            sys.exit(2)
+        return
     jobs = sweep_jobs(config)
     if not jobs:
         return

@@ -1,0 +1,727 @@
+"""Hyperparameter search with Optuna >= 4 as a Hydra sweeper (``hydra/sweeper=optuna``).
+
+The sweeper plugin (``hydra_plugins/tmaze_optuna_sweeper``) is a thin shell around
+:func:`run_search`. Each trial is one job of the multirun, sent to the configured launcher in
+batches of ``n_jobs`` (so ``hydra/launcher=joblib`` runs them side by side); the job's stage
+run nests under the sweep's parent run (:class:`~tmaze.tracking.MLflowSweepCallback`), and
+its return value (the paper stage: ``success_mean``) is the trial's objective.
+
+The study lives in a database (default ``optuna.db`` beside the SQLite MLflow store), opened
+with ``load_if_exists``: running the same command again goes on where the last one stopped.
+``n_trials`` is the number of finished trials the study should hold; trials a killed search
+left RUNNING are marked FAIL (``tmaze.interrupted``) and asked again with the same values.
+
+Every input is checked before any trial, in the launching process, by
+:func:`search_problems` (called by the sweep callback before its parent run opens): one line
+``<key>: <problem>; allowed: <what>`` per problem, exit status 2, nothing left behind. A
+search whose trials would test on ``protocol.split=test`` is refused unless
+``hydra.sweeper.allow_test=true`` (then tagged on the parent run).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import importlib.util
+import logging
+import math
+import os
+import socket
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from tmaze.errors import NAME_ALLOWED, NAME_MAX_LENGTH, NAME_PATTERN, ConfigError, shown
+
+log = logging.getLogger(__name__)
+
+SAMPLERS = ("tpe", "random", "cmaes", "grid")
+PRUNERS = ("none", "median", "successive_halving")
+DIRECTIONS = ("maximize", "minimize")
+SUMMARY_CSV = "search_summary.csv"
+SUMMARY_MD = "search_summary.md"
+HISTORY_PNG = "optimization_history.png"
+TAG_TRIAL = "tmaze.trial"
+TAG_STATE = "tmaze.trial_state"
+TAG_OBJECTIVE = "tmaze.objective"
+TAG_STUDY = "tmaze.study_name"
+TAG_STORAGE = "tmaze.optuna_storage"
+TAG_ALLOW_TEST = "tmaze.search_allow_test"
+TAG_BEST_TRIAL = "tmaze.best_trial"
+TAG_BEST_VALUE = "tmaze.best_value"
+ATTR_INTERRUPTED = "tmaze.interrupted"
+ATTR_PID = "tmaze.pid"
+ATTR_HOST = "tmaze.host"
+
+
+def available_samplers() -> tuple[str, ...]:
+    """Sampler names usable here: ``cmaes`` only when its package is installed."""
+    has_cmaes = importlib.util.find_spec("cmaes") is not None
+    return tuple(s for s in SAMPLERS if s != "cmaes" or has_cmaes)
+
+
+# -- search space ----------------------------------------------------------------------------
+
+
+@dataclass
+class Dim:
+    """One searched key: ``kind`` is ``float``, ``int`` or ``categorical``."""
+
+    key: str
+    kind: str
+    low: float = 0.0
+    high: float = 0.0
+    log: bool = False
+    choices: tuple[Any, ...] = ()
+    add: bool = False  # a ``+key=`` override: the key need not exist yet
+
+    def distribution(self) -> Any:
+        from optuna.distributions import (
+            CategoricalDistribution,
+            FloatDistribution,
+            IntDistribution,
+        )
+
+        if self.kind == "categorical":
+            return CategoricalDistribution(list(self.choices))
+        if self.kind == "int":
+            return IntDistribution(int(self.low), int(self.high), log=self.log)
+        return FloatDistribution(float(self.low), float(self.high), log=self.log)
+
+    def middle(self) -> Any:
+        """A representative value (what the pre-flight check composes a trial with)."""
+        if self.kind == "categorical":
+            return self.choices[0]
+        mid = math.sqrt(self.low * self.high) if self.log else (self.low + self.high) / 2
+        return round(mid) if self.kind == "int" else mid
+
+    def override(self, value: Any) -> str:
+        return f"{'+' if self.add else ''}{self.key}={format_value(value)}"
+
+
+def format_value(value: Any) -> str:
+    """A sampled value as Hydra override text."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def _space_key(key: str) -> str:
+    return f"hydra.sweeper.params.{key}"
+
+
+def parse_space(
+    params: Mapping[str, Any] | None, arguments: Sequence[str]
+) -> tuple[dict[str, Dim], list[str]]:
+    """The search space (``hydra.sweeper.params`` and the command line's sweep overrides, the
+    command line winning) and the fixed overrides every trial gets.
+
+    Raises
+    ------
+    ConfigError
+        For an override that does not parse, an empty or inverted interval, a log interval
+        that does not stay above 0, an empty choice or range, or a choice of lists.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import ChoiceSweep, IntervalSweep, RangeSweep
+    from hydra.errors import OverrideParseException
+
+    parser = OverridesParser.create()
+    texts = [f"{k}={v}" for k, v in (params or {}).items()]
+    space: dict[str, Dim] = {}
+    fixed: list[str] = []
+    for source, text in [*(("config", t) for t in texts), *(("cli", a) for a in arguments)]:
+        try:
+            (override,) = parser.parse_overrides([text])
+        except OverrideParseException as err:
+            key = _space_key(text.partition("=")[0]) if source == "config" else repr(text)
+            raise ConfigError(
+                key, str(err.message).strip().splitlines()[0], "Hydra's sweep syntax"
+            ) from err
+        key = override.get_key_element().lstrip("+~")
+        where = _space_key(key) if source == "config" else key
+        if not override.is_sweep_override():
+            if source == "config":
+                raise ConfigError(
+                    where,
+                    f"got {shown(override.value())}, a single value",
+                    "interval(a,b), tag(log, interval(a,b)), int(interval(a,b)), choice(...), "
+                    "range(...) or a,b,c",
+                )
+            fixed = [f for f in fixed if f.partition("=")[0].lstrip("+~") != key] + [text]
+            continue
+        value = override.value()
+        add = override.is_add()
+        if isinstance(value, IntervalSweep):
+            low, high = value.start, value.end
+            if not low < high:
+                raise ConfigError(
+                    where,
+                    f"empty or inverted interval({low}, {high})",
+                    "interval(a, b) with a < b",
+                )
+            is_log = "log" in value.tags
+            if is_log and low <= 0:
+                raise ConfigError(
+                    where, f"log interval({low}, {high}) reaches 0 or below", "0 < a < b"
+                )
+            is_int = isinstance(low, int) and isinstance(high, int)
+            space[key] = Dim(key, "int" if is_int else "float", low, high, is_log, add=add)
+        elif isinstance(value, (ChoiceSweep, RangeSweep)):
+            choices = tuple(override.sweep_iterator())
+            if not choices:
+                raise ConfigError(where, "an empty choice or range", "at least one value")
+            bad = [c for c in choices if not isinstance(c, (str, int, float, bool, type(None)))]
+            if bad:
+                raise ConfigError(
+                    where, f"got {shown(bad[0])} among the choices", "numbers, strings, null"
+                )
+            space[key] = Dim(key, "categorical", choices=choices, add=add)
+        else:
+            raise ConfigError(
+                where, f"unsupported sweep {shown(text)}", "interval, choice, range"
+            )
+    return space, fixed
+
+
+# -- settings --------------------------------------------------------------------------------
+
+
+def _choice(config: DictConfig, group: str) -> str | None:
+    value = OmegaConf.select(config, f"hydra.runtime.choices.{group}", default=None)
+    return None if value in (None, "null") else str(value)
+
+
+def study_name(config: DictConfig) -> str:
+    """``hydra.sweeper.study_name``, else ``<study>-<search config>`` (``tmaze-esn``)."""
+    name = OmegaConf.select(config, "hydra.sweeper.study_name", default=None)
+    if name is not None:
+        return str(name)
+    return f"{config.get('study', 'tmaze')}-{_choice(config, 'search') or 'search'}"
+
+
+def storage_url(config: DictConfig) -> str:
+    """``hydra.sweeper.storage``, else ``optuna.db`` beside the SQLite MLflow store (or in
+    ``mlruns/`` when tracking is off or on a server)."""
+    storage = OmegaConf.select(config, "hydra.sweeper.storage", default=None)
+    if storage:
+        return str(storage)
+    uri = ""
+    if OmegaConf.select(config, "tracking.enabled", default=False):
+        uri = str(OmegaConf.select(config, "tracking.uri", default="") or "")
+    path = Path("mlruns/mlflow.db")
+    if uri.startswith("sqlite:///"):
+        path = Path(uri[len("sqlite:///") :])
+    return f"sqlite:///{path.absolute().parent / 'optuna.db'}"
+
+
+def _check_settings(sweeper: DictConfig, name: str, storage: str) -> None:
+    sampler = str(sweeper.get("sampler"))
+    if sampler not in available_samplers():
+        raise ConfigError(
+            "hydra.sweeper.sampler", f"got {shown(sampler)}", ", ".join(available_samplers())
+        )
+    pruner = str(sweeper.get("pruner"))
+    if pruner not in PRUNERS:
+        raise ConfigError("hydra.sweeper.pruner", f"got {shown(pruner)}", ", ".join(PRUNERS))
+    direction = str(sweeper.get("direction"))
+    if direction not in DIRECTIONS:
+        raise ConfigError(
+            "hydra.sweeper.direction", f"got {shown(direction)}", ", ".join(DIRECTIONS)
+        )
+    for key in ("n_trials", "n_jobs"):
+        value = sweeper.get(key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ConfigError(f"hydra.sweeper.{key}", f"got {shown(value)}", "an int >= 1")
+    if (
+        len(name) > NAME_MAX_LENGTH
+        or name in (".", "..")
+        or not NAME_PATTERN.fullmatch(name)
+    ):
+        raise ConfigError("hydra.sweeper.study_name", f"got {shown(name)}", NAME_ALLOWED)
+    if "://" not in storage:
+        raise ConfigError(
+            "hydra.sweeper.storage",
+            f"got {shown(storage)}",
+            "a database URL (sqlite:///path/optuna.db, postgresql://...) or null",
+        )
+
+
+def _groups(config: DictConfig) -> set[str]:
+    from hydra.core.global_hydra import GlobalHydra
+
+    from tmaze.app import CONF_DIR
+
+    groups = {p.name for p in CONF_DIR.iterdir() if p.is_dir()}
+    choices = OmegaConf.select(config, "hydra.runtime.choices", default=None) or {}
+    groups.update(str(k) for k in choices)
+    if GlobalHydra.instance().is_initialized():
+        with contextlib.suppress(Exception):
+            loader = GlobalHydra.instance().config_loader()
+            groups.update(loader.list_groups(""))
+    return groups
+
+
+_ABSENT = object()
+
+
+def _check_keys(config: DictConfig, space: Mapping[str, Dim]) -> None:
+    groups = _groups(config)
+    for key, dim in space.items():
+        if dim.add or key in groups or key.startswith("hydra."):
+            continue
+        if OmegaConf.select(config, key, default=_ABSENT) is _ABSENT:
+            parent, _, _ = key.rpartition(".")
+            node = OmegaConf.select(config, parent, default=None) if parent else config
+            known = list(node.keys())[:12] if isinstance(node, DictConfig) else []
+            allowed = (
+                f"a key of the composed config ({parent or 'top level'}: {', '.join(map(str, known))})"
+                if known
+                else "a key of the composed config"
+            )
+            raise ConfigError(_space_key(key), "no such key in the composed config", allowed)
+
+
+def trial_overrides(fixed: Sequence[str], space: Mapping[str, Dim], params: Mapping) -> list[str]:
+    return [*fixed, *(dim.override(params[key]) for key, dim in space.items())]
+
+
+def search_problems(config: DictConfig, arguments: Sequence[str] | None = None) -> list[str]:
+    """Every problem of a search, before any trial: one line each ([] when it may start).
+
+    Checks the sweeper's settings (sampler, pruner, direction, ``n_trials``, ``n_jobs``, the
+    study name, the storage URL), the search space (syntax, intervals, keys that exist in the
+    composed config), the validation rule (``protocol.split`` of the trials) and, on one
+    representative trial, every check the stage's jobs make (:func:`tmaze.app.check_sweep`).
+    """
+    from tmaze.app import check_sweep
+
+    if arguments is None:
+        arguments = OmegaConf.to_container(config.hydra.overrides.task, resolve=False) or []
+    sweeper = config.hydra.sweeper
+    try:
+        name, storage = study_name(config), storage_url(config)
+        _check_settings(sweeper, name, storage)
+        space, fixed = parse_space(sweeper.get("params"), list(arguments))
+        if not space:
+            raise ConfigError(
+                "hydra.sweeper.params",
+                "no searched key (neither in search=... nor on the command line)",
+                "e.g. search=esn, or key=interval(a,b) on the command line",
+            )
+        if str(sweeper.get("sampler")) == "grid":
+            cont = [k for k, d in space.items() if d.kind != "categorical"]
+            if cont:
+                raise ConfigError(
+                    _space_key(cont[0]),
+                    "an interval under sampler=grid",
+                    "choice(...), range(...) or a,b,c (grid searches discrete values)",
+                )
+        _check_keys(config, space)
+        example = trial_overrides(fixed, space, {k: d.middle() for k, d in space.items()})
+        _check_split(config, example)
+    except ConfigError as err:
+        return [str(err)]
+    return check_sweep(config, [example])
+
+
+def _compose_trial(config: DictConfig, overrides: Sequence[str]) -> DictConfig | None:
+    from hydra.core.global_hydra import GlobalHydra
+
+    if not GlobalHydra.instance().is_initialized():
+        return None
+    loader = GlobalHydra.instance().config_loader()
+    return loader.load_sweep_config(config, list(overrides))
+
+
+def _check_split(config: DictConfig, example: Sequence[str]) -> None:
+    try:
+        job = _compose_trial(config, example)
+    except Exception:
+        return  # check_sweep reports the composition error of the trial
+    if job is None:
+        job = config
+    split = OmegaConf.select(job, "protocol.split", default=None)
+    allow = bool(OmegaConf.select(config, "hydra.sweeper.allow_test", default=False))
+    if split is not None and str(split) != "validation" and not allow:
+        raise ConfigError(
+            "protocol.split",
+            f"got {shown(split)} in a search",
+            "'validation' (or hydra.sweeper.allow_test=true, logged)",
+        )
+
+
+def _split_of(config: DictConfig, example: Sequence[str]) -> str:
+    with contextlib.suppress(Exception):
+        job = _compose_trial(config, example)
+        if job is not None:
+            return str(OmegaConf.select(job, "protocol.split", default=""))
+    return str(OmegaConf.select(config, "protocol.split", default=""))
+
+
+# -- the study ---------------------------------------------------------------------------------
+
+
+def make_sampler(name: str, seed: int, space: Mapping[str, Dim]) -> Any:
+    import optuna
+
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    if name == "cmaes":
+        return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+    if name == "grid":
+        grid = {k: list(d.choices) for k, d in space.items()}
+        return optuna.samplers.GridSampler(grid, seed=seed)
+    return optuna.samplers.TPESampler(seed=seed)
+
+
+def make_pruner(name: str) -> Any:
+    import optuna
+
+    if name == "median":
+        return optuna.pruners.MedianPruner()
+    if name == "successive_halving":
+        return optuna.pruners.SuccessiveHalvingPruner()
+    return optuna.pruners.NopPruner()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def recover_interrupted(study: Any) -> int:
+    """Trials left RUNNING by a search that was killed: marked FAIL (``tmaze.interrupted``)
+    and enqueued again with the same values. A trial of a search still running (its process
+    alive on this host) is left alone. Returns how many were recovered."""
+    from optuna.trial import TrialState
+
+    host = socket.gethostname()
+    count = 0
+    for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        pid, where = trial.user_attrs.get(ATTR_PID), trial.user_attrs.get(ATTR_HOST)
+        if where == host and isinstance(pid, int) and pid != os.getpid() and _pid_alive(pid):
+            continue
+        _interrupt(study, trial._trial_id, trial.params)
+        count += 1
+    return count
+
+
+def _interrupt(study: Any, trial_id: int, params: Mapping[str, Any]) -> None:
+    from optuna.trial import TrialState
+
+    storage = study._storage
+    storage.set_trial_user_attr(trial_id, ATTR_INTERRUPTED, True)
+    storage.set_trial_state_values(trial_id, TrialState.FAIL)
+    if params:
+        study.enqueue_trial(dict(params), user_attrs={"tmaze.retry_of": trial_id})
+
+
+def finished_trials(study: Any) -> list[Any]:
+    """The trials that count towards ``n_trials``: COMPLETE, PRUNED, and FAIL of a job that
+    failed (not those a killed search left behind, which are asked again)."""
+    from optuna.trial import TrialState
+
+    done = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
+    return [
+        t
+        for t in study.get_trials(deepcopy=False, states=done)
+        if not t.user_attrs.get(ATTR_INTERRUPTED)
+    ]
+
+
+def _outcome(result: Any) -> tuple[Any, float | None, str]:
+    """(TrialState, value, error) of a job's :class:`hydra.core.utils.JobReturn`."""
+    from hydra.core.utils import JobStatus
+    from optuna.exceptions import TrialPruned
+    from optuna.trial import TrialState
+
+    value = result._return_value
+    if result.status == JobStatus.COMPLETED:
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+            return TrialState.COMPLETE, float(value), ""
+        return TrialState.FAIL, None, f"the job returned {shown(value)}, not a finite number"
+    if isinstance(value, TrialPruned):
+        return TrialState.PRUNED, None, ""
+    return TrialState.FAIL, None, f"{type(value).__name__}: {value}"
+
+
+def _job_dir(result: Any, sweep_dir: Path, num: int) -> Path:
+    hydra_cfg = getattr(result, "hydra_cfg", None)
+    for key in ("runtime.output_dir", "hydra.runtime.output_dir"):
+        with contextlib.suppress(Exception):
+            found = OmegaConf.select(hydra_cfg, key, default=None)
+            if found:
+                return Path(str(found))
+    return sweep_dir / str(num)
+
+
+def _client() -> Any:
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient()
+
+
+def _tag_job_run(run_id: str, trial: Any, state: str, value: float | None, params: Mapping) -> None:
+    from mlflow.entities import Metric, RunTag
+
+    from tmaze.tracking.provenance import MAX_TAG_VALUE, clip
+
+    tags = {TAG_TRIAL: str(trial.number), TAG_STATE: state}
+    if value is not None:
+        tags[TAG_OBJECTIVE] = repr(value)
+    tags.update({f"tmaze.trial.{k}": format_value(v) for k, v in params.items()})
+    metrics = [] if value is None else [Metric("objective", value, 0, 0)]
+    _client().log_batch(
+        run_id, metrics=metrics, tags=[RunTag(k, clip(v, MAX_TAG_VALUE)) for k, v in tags.items()]
+    )
+
+
+def _tag_parent(tags: Mapping[str, str]) -> None:
+    from mlflow.entities import RunTag
+
+    from tmaze.tracking.provenance import MAX_TAG_VALUE, clip
+    from tmaze.tracking.runs import PARENT_RUN_ENV
+
+    parent = os.environ.get(PARENT_RUN_ENV)
+    if not parent:
+        return
+    with contextlib.suppress(Exception):  # bookkeeping never stops the search
+        _client().log_batch(
+            parent, tags=[RunTag(k, clip(str(v), MAX_TAG_VALUE)) for k, v in tags.items()]
+        )
+
+
+def run_search(
+    config: DictConfig, launcher: Any, arguments: Sequence[str]
+) -> Any:
+    """Run (or resume) the study: ask ``n_jobs`` trials, launch them as one batch, tell their
+    outcomes, until the study holds ``n_trials`` finished trials; then summarise.
+
+    Returns the best :class:`optuna.trial.FrozenTrial` (None when no trial completed).
+    """
+    import optuna
+    from optuna.trial import TrialState
+
+    from tmaze.tracking.runs import read_run_record
+
+    problems = search_problems(config, arguments)
+    if problems:  # normally refused earlier, by the sweep callback
+        for line in problems:
+            print(f"config error: {line}", file=sys.stderr)
+        sys.exit(2)
+    sweeper = config.hydra.sweeper
+    space, fixed = parse_space(sweeper.get("params"), list(arguments))
+    name, storage = study_name(config), storage_url(config)
+    seed = sweeper.get("seed")
+    seed = int(config.get("seed", 0) if seed is None else seed)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    rdb = optuna.storages.RDBStorage(
+        storage,
+        engine_kwargs={"connect_args": {"timeout": 60}} if storage.startswith("sqlite") else {},
+    )
+    study = optuna.create_study(
+        study_name=name,
+        storage=rdb,
+        sampler=make_sampler(str(sweeper.sampler), seed, space),
+        pruner=make_pruner(str(sweeper.pruner)),
+        direction=str(sweeper.direction),
+        load_if_exists=True,
+    )
+    recovered = recover_interrupted(study)
+    before = len(finished_trials(study))
+    n_trials = int(sweeper.n_trials)
+    if str(sweeper.sampler) == "grid":
+        n_trials = min(n_trials, math.prod(len(d.choices) for d in space.values()))
+    sweep_dir = Path(str(config.hydra.sweep.dir))
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    OmegaConf.save(config, sweep_dir / "multirun.yaml")
+    example = trial_overrides(fixed, space, {k: d.middle() for k, d in space.items()})
+    split = _split_of(config, example)
+    allow_test = bool(sweeper.get("allow_test", False))
+    parent_tags = {
+        TAG_STUDY: name,
+        TAG_STORAGE: storage,
+        "tmaze.search_sampler": str(sweeper.sampler),
+        "tmaze.search_pruner": str(sweeper.pruner),
+        "tmaze.search_n_trials": str(n_trials),
+        "tmaze.search_space": "; ".join(
+            f"{k}: {d.kind}{' log' if d.log else ''} "
+            + (str(list(d.choices)) if d.kind == "categorical" else f"[{d.low}, {d.high}]")
+            for k, d in space.items()
+        ),
+        "tmaze.search_split": split,
+        "tmaze.search_resumed_from": str(before),
+    }
+    if allow_test:
+        parent_tags[TAG_ALLOW_TEST] = "true"
+    _tag_parent(parent_tags)
+    print(
+        f"search: study {name} in {storage}: {before} finished trials"
+        + (f", {recovered} interrupted trials asked again" if recovered else "")
+        + f"; running {max(0, n_trials - before)} more (n_trials={n_trials}, "
+        f"n_jobs={sweeper.n_jobs}, sampler {sweeper.sampler}, split {split or '-'})",
+        flush=True,
+    )
+    distributions = {k: d.distribution() for k, d in space.items()}
+    job_idx = 0
+    while (remaining := n_trials - len(finished_trials(study))) > 0:
+        trials = [study.ask(distributions) for _ in range(min(int(sweeper.n_jobs), remaining))]
+        told: set[int] = set()
+        try:
+            for trial in trials:
+                trial.set_user_attr(ATTR_PID, os.getpid())
+                trial.set_user_attr(ATTR_HOST, socket.gethostname())
+            batch = [trial_overrides(fixed, space, t.params) for t in trials]
+            results = launcher.launch(batch, initial_job_idx=job_idx)
+            for num, (trial, result) in enumerate(zip(trials, results, strict=False), job_idx):
+                state, value, error = _outcome(result)
+                record = read_run_record(_job_dir(result, sweep_dir, num))
+                run_id = str(record.get("run_id", ""))
+                trial.set_user_attr("tmaze.job", num)
+                if run_id:
+                    trial.set_user_attr("tmaze.run_id", run_id)
+                if error:
+                    trial.set_user_attr("tmaze.error", error[:1000])
+                    log.warning("trial %d failed: %s", trial.number, error)
+                study.tell(trial, value, state=None if value is not None else state)
+                told.add(trial.number)
+                if run_id and not record.get("reused"):
+                    with contextlib.suppress(Exception):
+                        _tag_job_run(run_id, trial, state.name, value, trial.params)
+        finally:
+            for trial in trials:  # Ctrl-C, SIGTERM, a launcher that failed
+                if trial.number not in told:
+                    with contextlib.suppress(Exception):
+                        _interrupt(study, trial._trial_id, trial.params)
+        job_idx += len(trials)
+    return summarise(study, space, sweep_dir, storage)
+
+
+# -- the summary -------------------------------------------------------------------------------
+
+
+def summary_rows(study: Any, space: Mapping[str, Dim]) -> list[dict[str, Any]]:
+    """One row per trial of the study (this search's and earlier ones')."""
+    keys = list(space)
+    for trial in study.get_trials(deepcopy=False):
+        keys += [k for k in trial.params if k not in keys]
+    rows = []
+    for trial in study.get_trials(deepcopy=False):
+        state = trial.state.name
+        if trial.user_attrs.get(ATTR_INTERRUPTED):
+            state = "FAIL (interrupted)"
+        row: dict[str, Any] = {"trial": trial.number, "state": state}
+        row.update({k: format_value(trial.params[k]) if k in trial.params else "" for k in keys})
+        row["objective"] = "" if trial.value is None else repr(float(trial.value))
+        row["run_id"] = trial.user_attrs.get("tmaze.run_id", "")
+        rows.append(row)
+    return rows
+
+
+def write_summary(rows: Sequence[Mapping[str, Any]], folder: Path) -> list[Path]:
+    if not rows:
+        return []
+    columns = list(rows[0])
+    csv_path, md_path = folder / SUMMARY_CSV, folder / SUMMARY_MD
+    with csv_path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(rows)
+    lines = [
+        "| " + " | ".join(columns) + " |",
+        "|" + "---|" * len(columns),
+        *("| " + " | ".join(str(r[c]) for c in columns) + " |" for r in rows),
+    ]
+    md_path.write_text("\n".join(lines) + "\n")
+    return [csv_path, md_path]
+
+
+def history_plot(study: Any, path: Path) -> bool:
+    """The objective of every completed trial and the best so far (Optuna's optimisation
+    history, drawn without pyplot); False when no trial completed."""
+    from optuna.trial import TrialState
+
+    done = [t for t in study.get_trials(deepcopy=False) if t.state == TrialState.COMPLETE]
+    if not done:
+        return False
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    pick = max if study.direction.name == "MAXIMIZE" else min
+    best, bests = None, []
+    for t in done:
+        best = t.value if best is None else pick(best, t.value)
+        bests.append(best)
+    fig = Figure(figsize=(6.5, 4.0))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.plot([t.number for t in done], [t.value for t in done], "o", label="objective")
+    ax.step([t.number for t in done], bests, where="post", color="tab:red", label="best value")
+    ax.set_xlabel("trial")
+    ax.set_ylabel("objective")
+    ax.set_title(f"optimization history: {study.study_name}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return True
+
+
+def summarise(study: Any, space: Mapping[str, Dim], sweep_dir: Path, storage: str) -> Any:
+    """Write ``search_summary.csv``/``.md`` beside ``multirun.yaml``, print the best trial,
+    tag it on the parent run and log the summary and the history figure there."""
+    from optuna.trial import TrialState
+
+    from tmaze.tracking.runs import PARENT_RUN_ENV
+
+    rows = summary_rows(study, space)
+    files = write_summary(rows, sweep_dir)
+    if history_plot(study, sweep_dir / HISTORY_PNG):
+        files.append(sweep_dir / HISTORY_PNG)
+    finished = finished_trials(study)
+    counts = {s: sum(t.state == s for t in finished) for s in TrialState}
+    complete = [t for t in finished if t.state == TrialState.COMPLETE]
+    header = (
+        f"study {study.study_name}: {len(finished)} finished trials "
+        f"({counts[TrialState.COMPLETE]} complete, {counts[TrialState.PRUNED]} pruned, "
+        f"{counts[TrialState.FAIL]} failed); storage {storage}"
+    )
+    parent = os.environ.get(PARENT_RUN_ENV)
+    if not complete:
+        print(f"{header}\nno trial completed: no best trial", flush=True)
+        return None
+    best = study.best_trial
+    width = max(len(k) for k in ["objective", *best.params])
+    table = [
+        f"best trial {best.number} (run {best.user_attrs.get('tmaze.run_id', '-')}):",
+        *(f"  {k:<{width}}  {format_value(v)}" for k, v in best.params.items()),
+        f"  {'objective':<{width}}  {best.value:.6g}",
+    ]
+    print("\n".join([header, *table, f"summary: {sweep_dir / SUMMARY_MD}"]), flush=True)
+    tags = {TAG_BEST_TRIAL: str(best.number), TAG_BEST_VALUE: repr(float(best.value))}
+    tags.update({f"tmaze.best.{k}": format_value(v) for k, v in best.params.items()})
+    if best.user_attrs.get("tmaze.run_id"):
+        tags["tmaze.best_run_id"] = str(best.user_attrs["tmaze.run_id"])
+    _tag_parent(tags)
+    if parent:
+        with contextlib.suppress(Exception):
+            from mlflow.entities import Metric
+
+            client = _client()
+            client.log_batch(parent, metrics=[Metric("best_value", float(best.value), 0, 0)])
+            for path in files:
+                client.log_artifact(parent, str(path), "search")
+    return best
