@@ -370,7 +370,16 @@ def _split_of(config: DictConfig, example: Sequence[str]) -> str:
 # -- the study ---------------------------------------------------------------------------------
 
 
-def make_sampler(name: str, seed: int, space: Mapping[str, Dim]) -> Any:
+def resumed_seed(seed: int, n_trials: int) -> int:
+    """The sampler's seed for a study that already holds ``n_trials`` trials: drawn from
+    ``(seed, n_trials)``, so a resumed search is reproducible and draws new values."""
+    import numpy as np
+
+    return int(np.random.SeedSequence([seed, n_trials]).generate_state(1)[0])
+
+
+def make_sampler(name: str, seed: int, space: Mapping[str, Dim], parallel: bool = False) -> Any:
+    """The named sampler, seeded; TPE with a constant liar when trials run side by side."""
     import optuna
 
     if name == "random":
@@ -380,7 +389,7 @@ def make_sampler(name: str, seed: int, space: Mapping[str, Dim]) -> Any:
     if name == "grid":
         grid = {k: list(d.choices) for k, d in space.items()}
         return optuna.samplers.GridSampler(grid, seed=seed)
-    return optuna.samplers.TPESampler(seed=seed)
+    return optuna.samplers.TPESampler(seed=seed, constant_liar=parallel)
 
 
 def make_pruner(name: str) -> Any:
@@ -528,6 +537,7 @@ def run_search(
     name, storage = study_name(config), storage_url(config)
     seed = sweeper.get("seed")
     seed = int(config.get("seed", 0) if seed is None else seed)
+    parallel = int(sweeper.n_jobs) > 1
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     rdb = optuna.storages.RDBStorage(
         storage,
@@ -536,11 +546,17 @@ def run_search(
     study = optuna.create_study(
         study_name=name,
         storage=rdb,
-        sampler=make_sampler(str(sweeper.sampler), seed, space),
+        sampler=make_sampler(str(sweeper.sampler), seed, space, parallel),
         pruner=make_pruner(str(sweeper.pruner)),
         direction=str(sweeper.direction),
         load_if_exists=True,
     )
+    if study.get_trials(deepcopy=False):
+        # A resumed study: a sampler seeded as before would replay the same random draws
+        # (TPE's start-up trials, random, grid order) and repeat finished trials.
+        study.sampler = make_sampler(
+            str(sweeper.sampler), resumed_seed(seed, len(study.trials)), space, parallel
+        )
     recovered = recover_interrupted(study)
     before = len(finished_trials(study))
     n_trials = int(sweeper.n_trials)

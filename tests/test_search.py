@@ -1,0 +1,336 @@
+"""The Optuna search (``hydra/sweeper=optuna``, tmaze.search): its checks before any trial
+(fast, in-process and one real refusal) and real searches of the paper stage (slow).
+
+The slow tests run ``python -m pipelines.paper -m search=esn hydra/sweeper=optuna ...`` in a
+fresh directory on one cell of ``debug=quick`` (a trial takes seconds), then read the MLflow
+store and the Optuna study there with their own clients.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tmaze.search import Dim, parse_space, search_problems, storage_url, study_name
+
+SEARCH = (
+    "search=esn",
+    "hydra/sweeper=optuna",
+    "debug=quick",
+    "protocol.envs=[A]",
+    "protocol.sensors=[7]",
+    "protocol.noises=[0.01]",
+)
+TEST_RULE = (
+    "protocol.split: got 'test' in a search; allowed: 'validation' "
+    "(or hydra.sweeper.allow_test=true, logged)"
+)
+
+
+# -- fast: the checks ------------------------------------------------------------------------
+
+
+def problems(*overrides: str) -> list[str]:
+    """``search_problems`` of a search composed as the launching process composes it."""
+    from hydra import compose, initialize_config_dir
+
+    from tmaze.app import CONF_DIR
+    from tmaze.config import register_configs
+
+    register_configs()
+    args = [*SEARCH, *overrides]
+    fixed = [a for a in args if not any(f in a for f in ("interval(", "choice(", "range("))]
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("paper", overrides=fixed, return_hydra_config=True)
+        return search_problems(cfg, args)
+
+
+def test_esn_search_passes_its_checks() -> None:
+    assert problems() == []
+    assert problems("model.nodes.reservoir.units=int(interval(50,100))") == []
+
+
+@pytest.mark.parametrize(
+    ("overrides", "line"),
+    [
+        (("protocol.split=test",), TEST_RULE),
+        (
+            ("model.nodes.reservoir.sr=interval(1.5,0.5)",),
+            "model.nodes.reservoir.sr: empty or inverted interval(1.5, 0.5); "
+            "allowed: interval(a, b) with a < b",
+        ),
+        (
+            ("model.nodes.reservoir.sr=interval(1,1)",),
+            "model.nodes.reservoir.sr: empty or inverted interval(1.0, 1.0); "
+            "allowed: interval(a, b) with a < b",
+        ),
+        (
+            ("model.nodes.readout.ridge=tag(log,interval(0,1))",),
+            "model.nodes.readout.ridge: log interval(0.0, 1.0) reaches 0 or below; "
+            "allowed: 0 < a < b",
+        ),
+        (("hydra.sweeper.sampler=foo",), "hydra.sweeper.sampler: got 'foo'; allowed: tpe, random"),
+        (
+            ("hydra.sweeper.pruner=bar",),
+            "hydra.sweeper.pruner: got 'bar'; allowed: none, median, successive_halving",
+        ),
+        (
+            ("model.nodes.reservoir.nope=interval(0,1)",),
+            "hydra.sweeper.params.model.nodes.reservoir.nope: no such key in the composed "
+            "config; allowed: a key of the composed config (model.nodes.reservoir: _target_,",
+        ),
+        (
+            ("hydra.sweeper.study_name=a/b",),
+            "hydra.sweeper.study_name: got 'a/b'; allowed: a name of at most 100 letters",
+        ),
+        (
+            (f"hydra.sweeper.study_name={'s' * 101}",),
+            "hydra.sweeper.study_name: got 'sss",
+        ),
+        (("hydra.sweeper.n_trials=0",), "hydra.sweeper.n_trials: got 0; allowed: an int >= 1"),
+        (("hydra.sweeper.n_jobs=0",), "hydra.sweeper.n_jobs: got 0; allowed: an int >= 1"),
+        (
+            ("hydra.sweeper.sampler=grid",),
+            "hydra.sweeper.params.model.nodes.reservoir.sr: an interval under sampler=grid",
+        ),
+    ],
+)
+def test_bad_search_input_is_one_line(overrides: tuple[str, ...], line: str) -> None:
+    found = problems(*overrides)
+    assert len(found) == 1, found
+    assert found[0].startswith(line), found[0]
+    assert "\n" not in found[0] and "; allowed: " in found[0]
+
+
+def test_allow_test_lets_a_search_use_test_episodes() -> None:
+    assert problems("protocol.split=test", "hydra.sweeper.allow_test=true") == []
+
+
+def test_parse_space_kinds_and_command_line_wins() -> None:
+    space, fixed = parse_space(
+        {"a": "interval(0.5, 1.5)", "b": "tag(log, interval(1e-6, 1e-2))"},
+        ["b=choice(1,2)", "c=int(interval(10,20))", "d=range(1,4)", "seed=3", "+e=1,2"],
+    )
+    assert space["a"] == Dim("a", "float", 0.5, 1.5)
+    assert space["b"].choices == (1, 2)  # the command line replaced the config's
+    assert (space["c"].kind, space["c"].low, space["c"].high) == ("int", 10, 20)
+    assert space["d"].choices == (1, 2, 3)
+    assert space["e"].add and space["e"].override(2) == "+e=2"
+    assert fixed == ["seed=3"]
+
+
+def test_study_and_storage_defaults(tmp_path: Path) -> None:
+    from omegaconf import OmegaConf
+
+    db = tmp_path / "store" / "mlflow.db"
+    cfg = OmegaConf.create(
+        {
+            "study": "tmaze",
+            "tracking": {"enabled": True, "uri": f"sqlite:///{db}"},
+            "hydra": {"sweeper": {"storage": None}, "runtime": {"choices": {"search": "esn"}}},
+        }
+    )
+    assert study_name(cfg) == "tmaze-esn"
+    assert storage_url(cfg) == f"sqlite:///{tmp_path / 'store' / 'optuna.db'}"
+    cfg.hydra.sweeper.storage = "postgresql://host/db"
+    assert storage_url(cfg) == "postgresql://host/db"
+
+
+# -- real searches ---------------------------------------------------------------------------
+
+
+def stage_env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    env["TQDM_DISABLE"] = "1"
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+def command(*overrides: str) -> list[str]:
+    return [sys.executable, "-m", "pipelines.paper", "-m", *SEARCH, *overrides]
+
+
+def search(cwd: Path, *overrides: str, check: bool = True) -> subprocess.CompletedProcess:
+    proc = subprocess.run(
+        command(*overrides), cwd=cwd, env=stage_env(), capture_output=True, text=True, timeout=900
+    )
+    if check and proc.returncode != 0:
+        pytest.fail(f"search failed ({proc.returncode}):\n{proc.stderr[-4000:]}")
+    return proc
+
+
+def load_study(cwd: Path, name: str = "tmaze-esn"):
+    import optuna
+
+    return optuna.load_study(study_name=name, storage=f"sqlite:///{cwd / 'mlruns' / 'optuna.db'}")
+
+
+def parents_and_children(cwd: Path) -> tuple[list, dict[str, list]]:
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}")
+    experiment = client.get_experiment_by_name("tmaze")
+    runs = client.search_runs([experiment.experiment_id], max_results=1000)
+    parents = sorted(
+        (r for r in runs if r.data.tags.get("tmaze.kind") == "sweep"),
+        key=lambda r: r.info.start_time,
+    )
+    children = {
+        p.info.run_id: [r for r in runs if r.data.tags.get("mlflow.parentRunId") == p.info.run_id]
+        for p in parents
+    }
+    return parents, children
+
+
+def finished(study) -> list:
+    from optuna.trial import TrialState
+
+    return [
+        t
+        for t in study.trials
+        if t.state != TrialState.RUNNING and not t.user_attrs.get("tmaze.interrupted")
+    ]
+
+
+@pytest.mark.slow
+def test_search_nests_trials_summarises_and_resumes(tmp_path: Path) -> None:
+    first = search(tmp_path, "hydra.sweeper.n_trials=3")
+    assert "running 3 more" in first.stdout and "best trial" in first.stdout
+    # the second tops the same study up to 6, two trials at a time through joblib
+    second = search(
+        tmp_path,
+        "hydra.sweeper.n_trials=6",
+        "hydra/launcher=joblib",
+        "hydra.launcher.n_jobs=2",
+        "hydra.sweeper.n_jobs=2",
+    )
+    assert "study tmaze-esn in" in second.stdout and "3 finished trials" in second.stdout
+    assert "running 3 more" in second.stdout
+
+    study = load_study(tmp_path)
+    trials = finished(study)
+    assert sorted(t.number for t in trials) == list(range(6))
+    assert all(t.state.name == "COMPLETE" for t in trials)
+    assert len({tuple(sorted(t.params.items())) for t in trials}) == 6  # none repeated
+
+    parents, children = parents_and_children(tmp_path)
+    assert len(parents) == 2
+    for parent, numbers in zip(parents, ([0, 1, 2], [3, 4, 5]), strict=True):
+        kids = children[parent.info.run_id]
+        assert sorted(int(k.data.tags["tmaze.trial"]) for k in kids) == numbers
+        for kid in kids:
+            trial = study.trials[int(kid.data.tags["tmaze.trial"])]
+            assert kid.data.tags["tmaze.trial_state"] == "COMPLETE"
+            assert float(kid.data.tags["tmaze.objective"]) == trial.value
+            assert kid.data.params["protocol.split"] == "validation"
+            assert trial.user_attrs["tmaze.run_id"] == kid.info.run_id
+        tags = parent.data.tags
+        assert tags["tmaze.study_name"] == "tmaze-esn" and tags["tmaze.search_split"] == "validation"
+    last = parents[-1].data.tags
+    assert last["tmaze.best_trial"] == str(study.best_trial.number)
+    assert float(last["tmaze.best_value"]) == study.best_value
+    assert last["tmaze.best.model.nodes.readout.ridge"] == repr(
+        study.best_params["model.nodes.readout.ridge"]
+    )
+
+    sweep_dir = Path(last["tmaze.sweep_dir"])
+    sweep_dir = sweep_dir if sweep_dir.is_absolute() else tmp_path / sweep_dir
+    assert (sweep_dir / "multirun.yaml").is_file()
+    with (sweep_dir / "search_summary.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["trial"]) for r in rows] == list(range(6))
+    assert {r["state"] for r in rows} == {"COMPLETE"}
+    assert {"model.nodes.reservoir.sr", "objective", "run_id"} <= set(rows[0])
+    assert (sweep_dir / "search_summary.md").read_text().count("| COMPLETE |") == 6
+    assert (sweep_dir / "optimization_history.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_search_killed_by_sigkill_resumes_without_loss_or_repeat(tmp_path: Path) -> None:
+    import optuna
+    from optuna.trial import TrialState
+
+    proc = subprocess.Popen(
+        command("hydra.sweeper.n_trials=4"),
+        cwd=tmp_path,
+        env=stage_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    db = tmp_path / "mlruns" / "optuna.db"
+    deadline = time.monotonic() + 300
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:  # one done, one running
+            time.sleep(0.5)
+            if not db.exists():
+                continue
+            try:
+                states = [t.state for t in load_study(tmp_path).trials]
+            except (KeyError, optuna.exceptions.StorageInternalError):
+                continue
+            if TrialState.COMPLETE in states and TrialState.RUNNING in states:
+                time.sleep(1.0)  # the running trial's job is under way
+                break
+        assert proc.poll() is None, "the search ended before it could be killed"
+    finally:
+        with __import__("contextlib").suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    killed = load_study(tmp_path)
+    done_before = {t.number for t in finished(killed)}
+    running = [t for t in killed.trials if t.state == TrialState.RUNNING]
+    assert done_before and len(running) == 1
+
+    again = search(tmp_path, "hydra.sweeper.n_trials=4")
+    assert "1 interrupted trials asked again" in again.stdout
+    study = load_study(tmp_path)
+    interrupted = study.trials[running[0].number]
+    assert interrupted.state == TrialState.FAIL and interrupted.user_attrs["tmaze.interrupted"]
+    trials = finished(study)
+    assert len(trials) == 4 and done_before <= {t.number for t in trials}
+    assert all(t.state == TrialState.COMPLETE for t in trials)
+    assert len({tuple(sorted(t.params.items())) for t in trials}) == 4  # none repeated
+    retried = [t for t in trials if t.user_attrs.get("tmaze.retry_of") == interrupted._trial_id]
+    assert len(retried) == 1 and retried[0].params == interrupted.params  # asked again
+
+
+@pytest.mark.slow
+def test_search_on_test_episodes_refused_before_any_trial(tmp_path: Path) -> None:
+    proc = search(tmp_path, "protocol.split=test", check=False)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == f"config error: {TEST_RULE}"
+    assert list(tmp_path.iterdir()) == []  # no store, no study, no sweep folder
+
+    bad = search(tmp_path, "model.nodes.reservoir.sr=interval(1.5,0.5)", check=False)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow
+def test_allowed_test_search_is_tagged_and_failed_trials_do_not_stop_it(tmp_path: Path) -> None:
+    # units=0 breaks the reservoir: every trial with it fails, the search goes on
+    search(
+        tmp_path,
+        "protocol.split=test",
+        "hydra.sweeper.allow_test=true",
+        "hydra.sweeper.n_trials=3",
+        "hydra.sweeper.sampler=random",
+        "model.nodes.reservoir.units=choice(20,0)",
+        check=False,
+    )
+    study = load_study(tmp_path)
+    states = sorted(t.state.name for t in finished(study))
+    assert len(states) == 3
+    parents, children = parents_and_children(tmp_path)
+    assert parents[0].data.tags["tmaze.search_allow_test"] == "true"
+    assert parents[0].data.tags["tmaze.search_split"] == "test"
+    failed = [t for t in finished(study) if t.state.name == "FAIL"]
+    assert all(t.params["model.nodes.reservoir.units"] == 0 for t in failed)
