@@ -109,6 +109,22 @@ def test_bad_search_input_is_one_line(overrides: tuple[str, ...], line: str) -> 
     assert "\n" not in found[0] and "; allowed: " in found[0]
 
 
+def test_command_line_space_without_a_search_config() -> None:
+    from hydra import compose, initialize_config_dir
+
+    from tmaze.app import CONF_DIR
+    from tmaze.config import register_configs
+
+    register_configs()
+    fixed = ["hydra/sweeper=optuna", "debug=quick", "protocol.split=validation"]
+    args = [*fixed, "model.nodes.reservoir.sr=interval(0.5,1.5)", "seed=choice(1,2)"]
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("paper", overrides=fixed, return_hydra_config=True)
+        assert search_problems(cfg, args) == []
+        assert study_name(cfg) == "tmaze-search"
+        assert search_problems(cfg, fixed)[0].startswith("hydra.sweeper.params: no searched key")
+
+
 def test_allow_test_lets_a_search_use_test_episodes() -> None:
     assert problems("protocol.split=test", "hydra.sweeper.allow_test=true") == []
 
@@ -232,7 +248,9 @@ def test_search_nests_trials_summarises_and_resumes(tmp_path: Path) -> None:
             assert kid.data.params["protocol.split"] == "validation"
             assert trial.user_attrs["tmaze.run_id"] == kid.info.run_id
         tags = parent.data.tags
-        assert tags["tmaze.study_name"] == "tmaze-esn" and tags["tmaze.search_split"] == "validation"
+        assert (
+            tags["tmaze.study_name"] == "tmaze-esn" and tags["tmaze.search_split"] == "validation"
+        )
     last = parents[-1].data.tags
     assert last["tmaze.best_trial"] == str(study.best_trial.number)
     assert float(last["tmaze.best_value"]) == study.best_value
@@ -323,13 +341,13 @@ def test_allowed_test_search_is_tagged_and_failed_trials_do_not_stop_it(tmp_path
         "hydra.sweeper.allow_test=true",
         "hydra.sweeper.n_trials=3",
         "hydra.sweeper.sampler=random",
+        "hydra.sweeper.seed=5",  # draws units 0, 0, 20
         "model.nodes.reservoir.units=choice(20,0)",
-        check=False,
     )
     study = load_study(tmp_path)
-    states = sorted(t.state.name for t in finished(study))
-    assert len(states) == 3
-    parents, children = parents_and_children(tmp_path)
+    states = [t.state.name for t in finished(study)]
+    assert states == ["FAIL", "FAIL", "COMPLETE"]
+    parents, _ = parents_and_children(tmp_path)
     assert parents[0].data.tags["tmaze.search_allow_test"] == "true"
     assert parents[0].data.tags["tmaze.search_split"] == "test"
     failed = [t for t in finished(study) if t.state.name == "FAIL"]

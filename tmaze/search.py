@@ -186,9 +186,7 @@ def parse_space(
                 )
             space[key] = Dim(key, "categorical", choices=choices, add=add)
         else:
-            raise ConfigError(
-                where, f"unsupported sweep {shown(text)}", "interval, choice, range"
-            )
+            raise ConfigError(where, f"unsupported sweep {shown(text)}", "interval, choice, range")
     return space, fixed
 
 
@@ -241,11 +239,7 @@ def _check_settings(sweeper: DictConfig, name: str, storage: str) -> None:
         value = sweeper.get(key)
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ConfigError(f"hydra.sweeper.{key}", f"got {shown(value)}", "an int >= 1")
-    if (
-        len(name) > NAME_MAX_LENGTH
-        or name in (".", "..")
-        or not NAME_PATTERN.fullmatch(name)
-    ):
+    if len(name) > NAME_MAX_LENGTH or name in (".", "..") or not NAME_PATTERN.fullmatch(name):
         raise ConfigError("hydra.sweeper.study_name", f"got {shown(name)}", NAME_ALLOWED)
     if "://" not in storage:
         raise ConfigError(
@@ -514,16 +508,13 @@ def _tag_parent(tags: Mapping[str, str]) -> None:
         )
 
 
-def run_search(
-    config: DictConfig, launcher: Any, arguments: Sequence[str]
-) -> Any:
+def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> Any:
     """Run (or resume) the study: ask ``n_jobs`` trials, launch them as one batch, tell their
     outcomes, until the study holds ``n_trials`` finished trials; then summarise.
 
     Returns the best :class:`optuna.trial.FrozenTrial` (None when no trial completed).
     """
     import optuna
-    from optuna.trial import TrialState
 
     from tmaze.tracking.runs import read_run_record
 
