@@ -11,6 +11,7 @@ from omegaconf import DictConfig
 
 from tmaze.app import progress_enabled, stage_main
 from tmaze.protocol import cell_metrics
+from tmaze.search import trial_reporter
 from tmaze.stages import (
     ProtocolRun,
     cell_configs,
@@ -41,6 +42,8 @@ FIGURES = (
 def main(cfg: DictConfig, run: StageRun, out: Path, started: ProtocolRun) -> float:
     models: dict[tuple, list] = {}
     nrmse = []
+    pruning = trial_reporter()  # in an Optuna search with a pruner (docs/search.md)
+    so_far: list[float] = []
 
     def log_cell(cell: dict, trained: list, fresh: bool) -> None:
         cell_cfg, pair = cell_of(run.cells, cell), (cell["env"], cell["sensors"])
@@ -55,6 +58,9 @@ def main(cfg: DictConfig, run: StageRun, out: Path, started: ProtocolRun) -> flo
             )
             child.log_table([cell], "tables/success.json")
             child.log_artifacts(out / cell_folder(cell))
+        if pruning is not None:  # the mean success of the cells so far, cells in a fixed order
+            so_far.append(float(cell["overall"]))
+            pruning.report(sum(so_far) / len(so_far), len(so_far), len(so_far) == len(run.cells))
 
     cells = started.collect(log_cell, progress_enabled())
     for name in ("tables.json", "tables.md", *FIGURES):

@@ -352,3 +352,26 @@ def test_allowed_test_search_is_tagged_and_failed_trials_do_not_stop_it(tmp_path
     assert parents[0].data.tags["tmaze.search_split"] == "test"
     failed = [t for t in finished(study) if t.state.name == "FAIL"]
     assert all(t.params["model.nodes.reservoir.units"] == 0 for t in failed)
+
+
+@pytest.mark.slow
+def test_median_pruner_stops_trials_after_their_first_cells(tmp_path: Path) -> None:
+    proc = search(
+        tmp_path,
+        "protocol.sensors=[3,7]",  # two (env, sensors) pairs: the trial reports after each
+        "hydra.sweeper.n_trials=5",
+        "hydra.sweeper.sampler=random",
+        "hydra.sweeper.pruner=median",
+        "hydra.sweeper.pruner_startup_trials=1",
+    )
+    study = load_study(tmp_path)
+    pruned = [t for t in finished(study) if t.state.name == "PRUNED"]
+    assert pruned and all(t.last_step == 1 for t in pruned)
+    assert len(finished(study)) == 5
+    parents, children = parents_and_children(tmp_path)
+    assert parents[0].info.status == "FINISHED" and "0 failed" in proc.stdout
+    states = {
+        k.data.tags["tmaze.trial"]: k.data.tags["tmaze.trial_state"]
+        for k in children[parents[0].info.run_id]
+    }
+    assert {states[str(t.number)] for t in pruned} == {"PRUNED"}

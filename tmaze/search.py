@@ -45,6 +45,7 @@ DIRECTIONS = ("maximize", "minimize")
 SUMMARY_CSV = "search_summary.csv"
 SUMMARY_MD = "search_summary.md"
 HISTORY_PNG = "optimization_history.png"
+TRIALS_FILE = "optuna_trials.json"
 TAG_TRIAL = "tmaze.trial"
 TAG_STATE = "tmaze.trial_state"
 TAG_OBJECTIVE = "tmaze.objective"
@@ -235,10 +236,10 @@ def _check_settings(sweeper: DictConfig, name: str, storage: str) -> None:
         raise ConfigError(
             "hydra.sweeper.direction", f"got {shown(direction)}", ", ".join(DIRECTIONS)
         )
-    for key in ("n_trials", "n_jobs"):
-        value = sweeper.get(key)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ConfigError(f"hydra.sweeper.{key}", f"got {shown(value)}", "an int >= 1")
+    for key, least in (("n_trials", 1), ("n_jobs", 1), ("pruner_startup_trials", 0)):
+        value = sweeper.get(key, least)
+        if not isinstance(value, int) or isinstance(value, bool) or value < least:
+            raise ConfigError(f"hydra.sweeper.{key}", f"got {shown(value)}", f"an int >= {least}")
     if len(name) > NAME_MAX_LENGTH or name in (".", "..") or not NAME_PATTERN.fullmatch(name):
         raise ConfigError("hydra.sweeper.study_name", f"got {shown(name)}", NAME_ALLOWED)
     if "://" not in storage:
@@ -386,14 +387,84 @@ def make_sampler(name: str, seed: int, space: Mapping[str, Dim], parallel: bool 
     return optuna.samplers.TPESampler(seed=seed, constant_liar=parallel)
 
 
-def make_pruner(name: str) -> Any:
+def make_pruner(name: str, startup_trials: int = 5) -> Any:
+    """The named pruner. It acts on the values a trial's job reports as it goes
+    (:func:`trial_reporter`; the paper stage: the mean success of the cells so far)."""
     import optuna
 
     if name == "median":
-        return optuna.pruners.MedianPruner()
+        return optuna.pruners.MedianPruner(n_startup_trials=startup_trials)
     if name == "successive_halving":
         return optuna.pruners.SuccessiveHalvingPruner()
     return optuna.pruners.NopPruner()
+
+
+class TrialReporter:
+    """A running trial's intermediate values, from inside its job (another process)."""
+
+    def __init__(self, trial: Any) -> None:
+        self.trial = trial
+
+    def report(self, value: float, step: int, last: bool = False) -> None:
+        """Record ``value`` at ``step``; raise :class:`optuna.TrialPruned` when the pruner
+        says the trial cannot catch up (its job then ends, the trial is PRUNED). The ``last``
+        step is never pruned: no work is left to save."""
+        import optuna
+
+        self.trial.report(float(value), step)
+        if not last and self.trial.should_prune():
+            raise optuna.TrialPruned(
+                f"trial {self.trial.number} pruned at step {step} (value {value:.4g})"
+            )
+
+
+def trial_reporter() -> TrialReporter | None:
+    """The reporter of the trial this job runs, or None (no search, or ``pruner=none``).
+
+    The sweeper writes, before it launches a batch, which trial each job number runs
+    (``optuna_trials.json`` in the sweep folder); the job finds its own by ``hydra.job.num``.
+    """
+    import json
+
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    hydra_cfg = HydraConfig.get()
+    sweeper = hydra_cfg.sweeper
+    if "tmaze_optuna_sweeper" not in str(sweeper.get("_target_", "")):
+        return None
+    if str(sweeper.get("pruner", "none")) == "none":
+        return None
+    try:
+        entries = json.loads((Path(str(hydra_cfg.sweep.dir)) / TRIALS_FILE).read_text())
+        entry = entries[str(hydra_cfg.job.num)]
+    except (OSError, ValueError, KeyError):
+        return None
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.load_study(
+        study_name=entry["study"],
+        storage=entry["storage"],
+        pruner=make_pruner(str(sweeper.pruner), int(sweeper.get("pruner_startup_trials", 5))),
+    )
+    return TrialReporter(optuna.trial.Trial(study, int(entry["trial_id"])))
+
+
+def _write_trial_map(
+    sweep_dir: Path, storage: str, name: str, trials: Sequence[Any], first_job: int
+) -> None:
+    import json
+
+    path = sweep_dir / TRIALS_FILE
+    entries = {
+        str(num): {"storage": storage, "study": name, "trial_id": t._trial_id, "number": t.number}
+        for num, t in enumerate(trials, first_job)
+    }
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(entries))
+    tmp.replace(path)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -538,7 +609,7 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
         study_name=name,
         storage=rdb,
         sampler=make_sampler(str(sweeper.sampler), seed, space, parallel),
-        pruner=make_pruner(str(sweeper.pruner)),
+        pruner=make_pruner(str(sweeper.pruner), int(sweeper.get("pruner_startup_trials", 5))),
         direction=str(sweeper.direction),
         load_if_exists=True,
     )
@@ -593,6 +664,7 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
                 trial.set_user_attr(ATTR_PID, os.getpid())
                 trial.set_user_attr(ATTR_HOST, socket.gethostname())
             batch = [trial_overrides(fixed, space, t.params) for t in trials]
+            _write_trial_map(sweep_dir, storage, name, trials, job_idx)
             results = launcher.launch(batch, initial_job_idx=job_idx)
             for num, (trial, result) in enumerate(zip(trials, results, strict=False), job_idx):
                 state, value, error = _outcome(result)

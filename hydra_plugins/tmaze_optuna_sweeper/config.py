@@ -21,7 +21,8 @@ class TmazeOptunaSweeperConf:
     _target_: str = "hydra_plugins.tmaze_optuna_sweeper.optuna_sweeper.TmazeOptunaSweeper"
     params: Any = None
     sampler: str = "tpe"  # tpe | random | cmaes (with the cmaes package) | grid
-    pruner: str = "none"  # none | median | successive_halving
+    pruner: str = "none"  # none | median | successive_halving (on the paper stage's cells)
+    pruner_startup_trials: Any = 5  # median: trials completed before any is pruned
     seed: Any = None
     n_trials: Any = 20
     n_jobs: Any = 1

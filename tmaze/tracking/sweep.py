@@ -71,6 +71,9 @@ log = logging.getLogger(__name__)
 
 TAG_FAILED_JOBS = "tmaze.failed_jobs"
 TAG_EXPECTED_JOBS = "tmaze.sweep_jobs_expected"
+PRUNED = "PRUNED"
+"""A job's status when an Optuna search pruned its trial: it ended early, by design."""
+SUCCEEDED = ("COMPLETED", PRUNED)
 BLAS_ENV_VARS = (
     "OMP_NUM_THREADS",
     "OPENBLAS_NUM_THREADS",
@@ -408,7 +411,10 @@ class MLflowSweepCallback(Callback):
             "reused": str(bool(record.get("reused", False))).lower(),
         }
         value = job_return._return_value
-        if job_return.status == JobStatus.FAILED:
+        if job_return.status == JobStatus.FAILED and type(value).__name__ == "TrialPruned":
+            tags["status"] = PRUNED  # an Optuna search stopped the trial early (tmaze.search)
+            tags["error"] = str(value)
+        elif job_return.status == JobStatus.FAILED:
             tags["error"] = f"{type(value).__name__}: {value}"
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
             tags["return_value"] = repr(float(value))
@@ -497,7 +503,7 @@ class MLflowSweepCallback(Callback):
         store = self._store
         lines = [
             f"sweep: {len(jobs)} jobs reported, "
-            f"{sum(j.get('status') != 'COMPLETED' for j in jobs)} failed, "
+            f"{sum(j.get('status') not in SUCCEEDED for j in jobs)} failed, "
             f"{sum(j.get('reused') == 'true' for j in jobs)} reused; parent run "
             f"{self.parent_run_id} ended {status}",
             *(f"  {r}" for r in reasons),
@@ -538,7 +544,7 @@ def failure_reasons(jobs: Sequence[Mapping[str, str]], expected: int | None) -> 
                 f"{job['num']}: {job.get('started', '')} -> killed: its process ended without "
                 f"reporting"
             )
-        elif job["status"] != "COMPLETED":
+        elif job["status"] not in SUCCEEDED:
             reasons.append(f"{job['num']}: {job.get('overrides', '')} -> {job.get('error', '')}")
     if expected is not None and len(jobs) < expected:
         reasons.append(
@@ -617,7 +623,7 @@ def _count_metrics(jobs: Sequence[Mapping[str, str]]) -> list[Any]:
     now = int(time.time() * 1000)
     counts = {
         "sweep_jobs": len(jobs),
-        "sweep_jobs_failed": sum(j.get("status") != "COMPLETED" for j in jobs),
+        "sweep_jobs_failed": sum(j.get("status") not in SUCCEEDED for j in jobs),
         "sweep_jobs_reused": sum(j.get("reused") == "true" for j in jobs),
     }
     return [Metric(k, float(v), now, 0) for k, v in counts.items()]
