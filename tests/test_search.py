@@ -236,8 +236,14 @@ def test_search_nests_trials_summarises_and_resumes(tmp_path: Path) -> None:
     assert all(t.state.name == "COMPLETE" for t in trials)
     assert len({tuple(sorted(t.params.items())) for t in trials}) == 6  # none repeated
 
+    third = search(tmp_path, "hydra.sweeper.n_trials=6")  # nothing left to run: not a failure
+    assert "the study already holds 6 finished trials" in third.stdout
+
     parents, children = parents_and_children(tmp_path)
-    assert len(parents) == 2
+    assert [p.info.status for p in parents] == ["FINISHED"] * 3
+    assert [p.data.tags["tmaze.sweep_jobs_expected"] for p in parents] == ["3", "3", "0"]
+    assert children[parents[2].info.run_id] == []
+    parents = parents[:2]
     for parent, numbers in zip(parents, ([0, 1, 2], [3, 4, 5]), strict=True):
         kids = children[parent.info.run_id]
         assert sorted(int(k.data.tags["tmaze.trial"]) for k in kids) == numbers

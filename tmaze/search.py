@@ -643,6 +643,8 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
         ),
         "tmaze.search_split": split,
         "tmaze.search_resumed_from": str(before),
+        # the jobs this search will launch: the callback checks every one reported
+        "tmaze.sweep_jobs_expected": str(max(0, n_trials - before)),
     }
     if allow_test:
         parent_tags[TAG_ALLOW_TEST] = "true"
@@ -654,6 +656,12 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
         f"n_jobs={sweeper.n_jobs}, sampler {sweeper.sampler}, split {split or '-'})",
         flush=True,
     )
+    if n_trials <= before:
+        print(
+            f"search: the study already holds {before} finished trials (n_trials={n_trials}); "
+            "raise hydra.sweeper.n_trials to run more",
+            flush=True,
+        )
     distributions = {k: d.distribution() for k, d in space.items()}
     job_idx = 0
     while (remaining := n_trials - len(finished_trials(study))) > 0:

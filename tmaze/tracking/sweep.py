@@ -450,7 +450,11 @@ class MLflowSweepCallback(Callback):
                 # a worker that died mid-job (its watchdog could not end the run)
                 client.set_tag(child.info.run_id, TAG_KILLED_REASON, "its sweep ended first")
                 client.set_terminated(child.info.run_id, "KILLED")
-            reasons = failure_reasons(jobs, self.expected_jobs)
+            expected = self.expected_jobs
+            tagged = run.data.tags.get(TAG_EXPECTED_JOBS, "")
+            if expected is None and tagged.isdigit():  # a sweeper that knows its count tags it
+                expected = int(tagged)
+            reasons = failure_reasons(jobs, expected)
             if reasons:
                 client.set_tag(parent, TAG_FAILED_JOBS, clip("\n".join(reasons), MAX_TAG_VALUE))
                 if status == "FINISHED":
