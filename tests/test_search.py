@@ -339,25 +339,90 @@ def test_search_on_test_episodes_refused_before_any_trial(tmp_path: Path) -> Non
 
 
 @pytest.mark.slow
-def test_allowed_test_search_is_tagged_and_failed_trials_do_not_stop_it(tmp_path: Path) -> None:
-    # units=0 breaks the reservoir: every trial with it fails, the search goes on
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("model.nodes.reservoir.sr=interval(1,1)", "model.nodes.reservoir.sr"),
+        ("hydra.sweeper.sampler=foo", "hydra.sweeper.sampler"),
+        ("hydra.sweeper.pruner=bar", "hydra.sweeper.pruner"),
+        ("model.nodes.reservoir.nope=interval(0,1)", "hydra.sweeper.params.model.nodes.reservoir"),
+        ("hydra.sweeper.study_name=../x", "hydra.sweeper.study_name"),
+        ("hydra.sweeper.n_trials=0", "hydra.sweeper.n_trials"),
+        ("model.nodes.reservoir.units=choice(0,20)", "model.nodes.reservoir.units"),
+    ],
+    ids=lambda v: v.split("=")[0],
+)
+def test_bad_search_refused_by_the_real_command(tmp_path: Path, override: str, key: str) -> None:
+    proc = search(tmp_path, override, check=False)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("config error: "), lines
+    assert key in lines[0] and "; allowed: " in lines[0]
+    assert list(tmp_path.iterdir()) == []  # no store, no study, no multirun/ folder
+
+
+@pytest.mark.slow
+def test_allowed_test_search_is_tagged_on_the_parent(tmp_path: Path) -> None:
     search(
-        tmp_path,
-        "protocol.split=test",
-        "hydra.sweeper.allow_test=true",
-        "hydra.sweeper.n_trials=3",
-        "hydra.sweeper.sampler=random",
-        "hydra.sweeper.seed=5",  # draws units 0, 0, 20
-        "model.nodes.reservoir.units=choice(20,0)",
+        tmp_path, "protocol.split=test", "hydra.sweeper.allow_test=true", "hydra.sweeper.n_trials=1"
     )
-    study = load_study(tmp_path)
-    states = [t.state.name for t in finished(study)]
-    assert states == ["FAIL", "FAIL", "COMPLETE"]
-    parents, _ = parents_and_children(tmp_path)
+    parents, children = parents_and_children(tmp_path)
     assert parents[0].data.tags["tmaze.search_allow_test"] == "true"
     assert parents[0].data.tags["tmaze.search_split"] == "test"
-    failed = [t for t in finished(study) if t.state.name == "FAIL"]
-    assert all(t.params["model.nodes.reservoir.units"] == 0 for t in failed)
+    (kid,) = children[parents[0].info.run_id]
+    assert kid.data.params["protocol.split"] == "test"
+
+
+def test_failed_trials_are_fail_and_the_search_goes_on(tmp_path: Path) -> None:
+    """run_search's loop with a launcher whose jobs fail when sr > 1: those trials are FAIL
+    (with their error), the others COMPLETE, and the study reaches n_trials."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.utils import JobReturn, JobStatus
+
+    from tmaze.app import CONF_DIR
+    from tmaze.config import register_configs
+    from tmaze.search import run_search
+
+    class Launcher:
+        batches: list[int] = []  # noqa: RUF012
+
+        def launch(self, batch, initial_job_idx):
+            self.batches.append(len(batch))
+            results = []
+            for overrides in batch:
+                sr = float(dict(o.split("=", 1) for o in overrides)["model.nodes.reservoir.sr"])
+                result = JobReturn(overrides=list(overrides))
+                result.status = JobStatus.FAILED if sr > 1.0 else JobStatus.COMPLETED
+                result._return_value = RuntimeError("diverged") if sr > 1.0 else 1.0 - sr
+                results.append(result)
+            return results
+
+    register_configs()
+    args = [
+        *SEARCH,
+        f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+        "hydra.sweeper.n_trials=6",
+        "hydra.sweeper.n_jobs=4",
+        "hydra.sweeper.sampler=random",
+    ]
+    launcher = Launcher()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = compose("paper", overrides=args, return_hydra_config=True)
+        best = run_search(cfg, launcher, args)
+    assert launcher.batches == [4, 2]
+    import optuna
+
+    study = optuna.load_study(study_name="tmaze-esn", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    states = {t.number: t.state.name for t in study.trials}
+    failed = [t for t in study.trials if t.params["model.nodes.reservoir.sr"] > 1.0]
+    assert failed and {states[t.number] for t in failed} == {"FAIL"}
+    assert all(t.user_attrs["tmaze.error"] == "RuntimeError: diverged" for t in failed)
+    assert len(study.trials) == 6 and best.value == max(
+        1.0 - t.params["model.nodes.reservoir.sr"] for t in study.trials if t not in failed
+    )
+    rows = list(csv.DictReader((tmp_path / "sweep" / "search_summary.csv").open()))
+    assert sorted(r["state"] for r in rows) == sorted(states.values())
 
 
 @pytest.mark.slow

@@ -295,10 +295,8 @@ def search_problems(config: DictConfig, arguments: Sequence[str] | None = None) 
     Checks the sweeper's settings (sampler, pruner, direction, ``n_trials``, ``n_jobs``, the
     study name, the storage URL), the search space (syntax, intervals, keys that exist in the
     composed config), the validation rule (``protocol.split`` of the trials) and, on one
-    representative trial, every check the stage's jobs make (:func:`tmaze.app.check_sweep`).
+    representative trial, every check the stage's jobs make (:func:`trial_problems`).
     """
-    from tmaze.app import check_sweep
-
     if arguments is None:
         arguments = OmegaConf.to_container(config.hydra.overrides.task, resolve=False) or []
     sweeper = config.hydra.sweeper
@@ -321,29 +319,89 @@ def search_problems(config: DictConfig, arguments: Sequence[str] | None = None) 
                     "choice(...), range(...) or a,b,c (grid searches discrete values)",
                 )
         _check_keys(config, space)
-        example = trial_overrides(fixed, space, {k: d.middle() for k, d in space.items()})
-        _check_split(config, example)
     except ConfigError as err:
         return [str(err)]
-    return check_sweep(config, [example])
+    return trial_problems(config, fixed, space)
 
 
-def _compose_trial(config: DictConfig, overrides: Sequence[str]) -> DictConfig | None:
+def _compose_job(config: DictConfig, overrides: Sequence[str]) -> tuple[DictConfig, dict] | None:
+    """A trial's job config as its launcher will compose it (without ``hydra``) and its group
+    choices; None outside a running Hydra."""
     from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import open_dict
+
+    from tmaze.app import check_hydra
 
     if not GlobalHydra.instance().is_initialized():
         return None
-    loader = GlobalHydra.instance().config_loader()
-    return loader.load_sweep_config(config, list(overrides))
+    job = GlobalHydra.instance().config_loader().load_sweep_config(config, list(overrides))
+    check_hydra(job.hydra, chdir_back=False)
+    choices = dict(job.hydra.runtime.choices)
+    with open_dict(job):
+        del job["hydra"]
+    return job, choices
 
 
-def _check_split(config: DictConfig, example: Sequence[str]) -> None:
+def trial_problems(config: DictConfig, fixed: Sequence[str], space: Mapping[str, Dim]) -> list[str]:
+    """The trials' own checks, as their jobs will make them: the middle trial (every key at
+    its middle) composed once — the validation rule, then every check of the stage
+    (:func:`tmaze.app.check_stage`, the paper stage's cells too) — and then each searched key
+    in turn at each end of its interval (each of its choices), the others at their middle,
+    validated on a copy of it (a config group's option is composed): a value the stage
+    refuses anywhere in the space is found before any trial runs. One line per problem."""
+    import copy
+
+    from omegaconf import open_dict
+
+    from tmaze.app import as_config_error, check_paper_cells, check_stage
+    from tmaze.products import ProductError
+
+    stage = str(config.hydra.job.config_name)
+    hydra_args = OmegaConf.to_container(config.hydra.overrides.hydra, resolve=False) or []
+    searchpath = [o for o in hydra_args if o.split("=")[0].lstrip("+~") == "hydra.searchpath"]
+    middle = {k: d.middle() for k, d in space.items()}
+    example = trial_overrides(fixed, space, middle)
+    groups = _groups(config)
+
+    def problem(err: Exception, suffix: str = "") -> str:
+        if isinstance(err, ProductError):
+            return f"input: {err}{suffix}"
+        bad = as_config_error(err)
+        if bad is None:
+            raise err
+        return f"{bad}{suffix}"
+
     try:
-        job = _compose_trial(config, example)
-    except Exception:
-        return  # check_sweep reports the composition error of the trial
-    if job is None:
-        job = config
+        composed = _compose_job(config, example)
+        if composed is None:
+            return []
+        base, base_choices = composed
+        _check_split(config, base)
+        precheck = check_paper_cells if stage == "paper" else None
+        check_stage(base, stage, base_choices, [*searchpath, *example], precheck)
+    except Exception as err:
+        return [problem(err)]
+    problems: list[str] = []
+    for key, dim in space.items():
+        values = dim.choices if dim.kind == "categorical" else (dim.low, dim.high)
+        for value in dict.fromkeys(v for v in values if v != middle[key]):
+            overrides = trial_overrides(fixed, space, {**middle, key: value})
+            try:
+                if key in groups:
+                    job, choices = _compose_job(config, overrides) or (base, base_choices)
+                else:
+                    job, choices = copy.deepcopy(base), base_choices
+                    with open_dict(job):
+                        OmegaConf.update(job, key, value, merge=False)
+                check_stage(job, stage, choices, [*searchpath, *overrides])
+            except Exception as err:
+                problems.append(
+                    problem(err, f" (a value of the search space: {dim.override(value)})")
+                )
+    return problems
+
+
+def _check_split(config: DictConfig, job: DictConfig) -> None:
     split = OmegaConf.select(job, "protocol.split", default=None)
     allow = bool(OmegaConf.select(config, "hydra.sweeper.allow_test", default=False))
     if split is not None and str(split) != "validation" and not allow:
@@ -356,9 +414,9 @@ def _check_split(config: DictConfig, example: Sequence[str]) -> None:
 
 def _split_of(config: DictConfig, example: Sequence[str]) -> str:
     with contextlib.suppress(Exception):
-        job = _compose_trial(config, example)
-        if job is not None:
-            return str(OmegaConf.select(job, "protocol.split", default=""))
+        composed = _compose_job(config, example)
+        if composed is not None:
+            return str(OmegaConf.select(composed[0], "protocol.split", default=""))
     return str(OmegaConf.select(config, "protocol.split", default=""))
 
 
@@ -579,6 +637,13 @@ def _tag_parent(tags: Mapping[str, str]) -> None:
         )
 
 
+def redact(url: str) -> str:
+    """A storage URL without its password."""
+    from tmaze.tracking.store import redact_credentials
+
+    return redact_credentials(url)
+
+
 def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> Any:
     """Run (or resume) the study: ask ``n_jobs`` trials, launch them as one batch, tell their
     outcomes, until the study holds ``n_trials`` finished trials; then summarise.
@@ -601,10 +666,23 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
     seed = int(config.get("seed", 0) if seed is None else seed)
     parallel = int(sweeper.n_jobs) > 1
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    rdb = optuna.storages.RDBStorage(
-        storage,
-        engine_kwargs={"connect_args": {"timeout": 60}} if storage.startswith("sqlite") else {},
-    )
+    if storage.startswith("sqlite:///"):  # tracking=off: mlruns/ may not exist yet
+        with contextlib.suppress(OSError):
+            Path(storage[len("sqlite:///") :]).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        rdb = optuna.storages.RDBStorage(
+            storage,
+            engine_kwargs={"connect_args": {"timeout": 60}} if storage.startswith("sqlite") else {},
+        )
+    except Exception as err:  # an unreachable server, an unwritable file, a bad driver
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        print(
+            f"search error: cannot open the study's storage {redact(storage)}: {first}; "
+            "no trial was run",
+            file=sys.stderr,
+            flush=True,
+        )
+        sys.exit(1)
     study = optuna.create_study(
         study_name=name,
         storage=rdb,
@@ -632,7 +710,7 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
     allow_test = bool(sweeper.get("allow_test", False))
     parent_tags = {
         TAG_STUDY: name,
-        TAG_STORAGE: storage,
+        TAG_STORAGE: redact(storage),
         "tmaze.search_sampler": str(sweeper.sampler),
         "tmaze.search_pruner": str(sweeper.pruner),
         "tmaze.search_n_trials": str(n_trials),
@@ -650,7 +728,7 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
         parent_tags[TAG_ALLOW_TEST] = "true"
     _tag_parent(parent_tags)
     print(
-        f"search: study {name} in {storage}: {before} finished trials"
+        f"search: study {name} in {redact(storage)}: {before} finished trials"
         + (f", {recovered} interrupted trials asked again" if recovered else "")
         + f"; running {max(0, n_trials - before)} more (n_trials={n_trials}, "
         f"n_jobs={sweeper.n_jobs}, sampler {sweeper.sampler}, split {split or '-'})",
@@ -695,7 +773,7 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
                     with contextlib.suppress(Exception):
                         _interrupt(study, trial._trial_id, trial.params)
         job_idx += len(trials)
-    return summarise(study, space, sweep_dir, storage)
+    return summarise(study, space, sweep_dir, redact(storage))
 
 
 # -- the summary -------------------------------------------------------------------------------
