@@ -359,6 +359,12 @@ def test_a_wheel_install_runs_a_stage_from_a_temporary_directory(tmp_path):
         assert run.data.tags["tmaze.code_version"].startswith("nogit-"), run.data.tags
         (model, *_) = c.search_logged_models(experiment_ids=[run.info.experiment_id])
         print(model.model_id)
+        from hydra.core.config_store import ConfigStore
+        from hydra.core.plugins import Plugins
+        from hydra.plugins.sweeper import Sweeper
+        sweepers = [p.__name__ for p in Plugins.instance().discover(Sweeper)]
+        assert "TmazeOptunaSweeper" in sweepers, sweepers  # hydra/sweeper=optuna, installed
+        assert "optuna.yaml" in ConfigStore.instance().list("hydra/sweeper")
         """
     )
     model = subprocess.run(

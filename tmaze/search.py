@@ -504,7 +504,7 @@ def trial_reporter() -> TrialReporter | None:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.load_study(
         study_name=entry["study"],
-        storage=entry["storage"],
+        storage=open_storage(entry["storage"]),
         pruner=make_pruner(str(sweeper.pruner), int(sweeper.get("pruner_startup_trials", 5))),
     )
     return TrialReporter(optuna.trial.Trial(study, int(entry["trial_id"])))
@@ -637,6 +637,15 @@ def _tag_parent(tags: Mapping[str, str]) -> None:
         )
 
 
+def open_storage(url: str) -> Any:
+    """The study's database; SQLite waits up to 60 s for a lock (trials of parallel jobs
+    report to it while the sweeper asks and tells)."""
+    import optuna
+
+    kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
+    return optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
+
+
 def redact(url: str) -> str:
     """A storage URL without its password."""
     from tmaze.tracking.store import redact_credentials
@@ -670,10 +679,7 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
         with contextlib.suppress(OSError):
             Path(storage[len("sqlite:///") :]).parent.mkdir(parents=True, exist_ok=True)
     try:
-        rdb = optuna.storages.RDBStorage(
-            storage,
-            engine_kwargs={"connect_args": {"timeout": 60}} if storage.startswith("sqlite") else {},
-        )
+        rdb = open_storage(storage)
     except Exception as err:  # an unreachable server, an unwritable file, a bad driver
         first = (str(err).strip().splitlines() or [type(err).__name__])[0]
         print(
