@@ -446,3 +446,31 @@ def test_median_pruner_stops_trials_after_their_first_cells(tmp_path: Path) -> N
         for k in children[parents[0].info.run_id]
     }
     assert {states[str(t.number)] for t in pruned} == {"PRUNED"}
+
+
+def test_recover_interrupted_fails_and_requeues_only_dead_trials(tmp_path: Path) -> None:
+    import socket
+
+    import optuna
+    from optuna.distributions import FloatDistribution
+    from optuna.trial import TrialState
+
+    from tmaze.search import recover_interrupted
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    study = optuna.create_study(storage=f"sqlite:///{tmp_path / 'o.db'}", study_name="s")
+    space = {"x": FloatDistribution(0, 1)}
+    owners = [(dead.pid, socket.gethostname()), (os.getppid(), socket.gethostname()), (1, "other")]
+    trials = []
+    for pid, host in owners:
+        trial = study.ask(space)
+        trial.set_user_attr("tmaze.pid", pid)
+        trial.set_user_attr("tmaze.host", host)
+        trials.append(trial)
+    assert recover_interrupted(study) == 1
+    states = [study.trials[t.number].state for t in trials]
+    assert states == [TrialState.FAIL, TrialState.RUNNING, TrialState.RUNNING]
+    assert study.trials[trials[0].number].user_attrs["tmaze.interrupted"] is True
+    again = study.ask(space)  # the enqueued retry comes first, with the same value
+    assert again.params == trials[0].params

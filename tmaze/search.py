@@ -538,14 +538,17 @@ def _pid_alive(pid: int) -> bool:
 def recover_interrupted(study: Any) -> int:
     """Trials left RUNNING by a search that was killed: marked FAIL (``tmaze.interrupted``)
     and enqueued again with the same values. A trial of a search still running (its process
-    alive on this host) is left alone. Returns how many were recovered."""
+    alive on this host) is left alone, and so is one asked on another host (a shared
+    storage): that host's next search recovers it. Returns how many were recovered."""
     from optuna.trial import TrialState
 
     host = socket.gethostname()
     count = 0
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         pid, where = trial.user_attrs.get(ATTR_PID), trial.user_attrs.get(ATTR_HOST)
-        if where == host and isinstance(pid, int) and pid != os.getpid() and _pid_alive(pid):
+        if where is not None and where != host:
+            continue
+        if isinstance(pid, int) and pid != os.getpid() and _pid_alive(pid):
             continue
         _interrupt(study, trial._trial_id, trial.params)
         count += 1
