@@ -172,6 +172,13 @@ def sweep_plan(config: DictConfig) -> tuple[int | None, dict[str, list[str]]]:
             for o in overrides
             if o.is_sweep_override() and o.is_discrete_sweep()
         }
+        if "tmaze_optuna_sweeper" in str(OmegaConf.select(config, "hydra.sweeper._target_")):
+            # a search's space as written: interval(0.5, 1.5), tag(log, ...), choice(...)
+            swept = {
+                o.get_key_element(): [str(o.input_line).partition("=")[2]]
+                for o in overrides
+                if o.is_sweep_override()
+            }
         basic = "BasicSweeper" in str(OmegaConf.select(config, "hydra.sweeper._target_"))
         count = (
             sum(len(b) for b in BasicSweeper.split_arguments(overrides, None)) if basic else None
@@ -311,6 +318,12 @@ class MLflowSweepCallback(Callback):
         self.expected_jobs, swept = sweep_plan(config)
         axes = ", ".join(f"{k} = {', '.join(v)}" for k, v in swept.items()) or "no swept keys"
         jobs = "an unknown number of" if self.expected_jobs is None else str(self.expected_jobs)
+        note = f"sweep of the {stage} stage: {jobs} jobs over {axes}."
+        if "tmaze_optuna_sweeper" in str(OmegaConf.select(config, "hydra.sweeper._target_")):
+            n_trials = OmegaConf.select(config, "hydra.sweeper.n_trials")
+            note = (
+                f"Optuna search of the {stage} stage ({n_trials} trials in its study) over {axes}."
+            )
         self.parent_run_id = _create_run(
             store.experiment_id,
             " ".join(["sweep", stage, *overrides]),
@@ -321,7 +334,7 @@ class MLflowSweepCallback(Callback):
                 TAG_OVERRIDES: clip(" ".join(overrides), MAX_TAG_VALUE),
                 TAG_EXPECTED_JOBS: "" if self.expected_jobs is None else str(self.expected_jobs),
                 "tmaze.launcher": str(config.hydra.launcher.get("_target_", "")),
-                NOTE_TAG: f"sweep of the {stage} stage: {jobs} jobs over {axes}.",
+                NOTE_TAG: note,
                 **base_tags(),
             },
             parent=None,
