@@ -666,8 +666,10 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
 
     from tmaze.tracking.runs import read_run_record
 
-    problems = search_problems(config, arguments)
-    if problems:  # normally refused earlier, by the sweep callback
+    callbacks = str(OmegaConf.select(config, "hydra.callbacks", default=None) or "")
+    checked = "MLflowSweepCallback" in callbacks  # it ran search_problems before its parent
+    problems = [] if checked else search_problems(config, arguments)
+    if problems:
         for line in problems:
             print(f"config error: {line}", file=sys.stderr)
         sys.exit(2)
@@ -700,6 +702,15 @@ def run_search(config: DictConfig, launcher: Any, arguments: Sequence[str]) -> A
         direction=str(sweeper.direction),
         load_if_exists=True,
     )
+    if study.direction.name.lower() != str(sweeper.direction):
+        print(
+            f"config error: hydra.sweeper.direction: got {shown(str(sweeper.direction))}, but "
+            f"study {name} {study.direction.name.lower()}s; allowed: "
+            f"{study.direction.name.lower()!r}, or another hydra.sweeper.study_name",
+            file=sys.stderr,
+            flush=True,
+        )
+        sys.exit(2)
     if study.get_trials(deepcopy=False):
         # A resumed study: a sampler seeded as before would replay the same random draws
         # (TPE's start-up trials, random, grid order) and repeat finished trials.
