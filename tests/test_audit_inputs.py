@@ -6,6 +6,7 @@ Fast tests check the checks themselves; the ``slow`` ones run the stage as a use
 from __future__ import annotations
 
 import errno
+import json
 import os
 import sqlite3
 import subprocess
@@ -67,14 +68,40 @@ def test_tracking_uri_schemes_are_checked(uri: str, why: str) -> None:
     assert "sqlite:///<path>" in err.allowed
 
 
-@pytest.mark.parametrize(
-    "uri",
-    ["sqlite:///mlruns/mlflow.db", "http://127.0.0.1:5000", "postgresql+psycopg2://u@h/db"],
-)
+@pytest.mark.parametrize("uri", ["sqlite:///mlruns/mlflow.db", "http://127.0.0.1:5000"])
 def test_supported_tracking_uris_pass(uri: str) -> None:
     from tmaze.config import check_tracking_uri
 
     check_tracking_uri(uri)
+
+
+@pytest.mark.parametrize(
+    ("uri", "driver"),
+    [
+        ("postgresql://u@h/db", "psycopg"),
+        ("postgresql+psycopg2://u@h/db", "psycopg2"),
+        ("mysql+pymysql://u@h/db", "pymysql"),
+        ("mssql+pyodbc://u@h/db", "pyodbc"),
+    ],
+)
+def test_a_database_uri_passes_only_with_its_driver_installed(uri: str, driver: str) -> None:
+    """A missing driver was a traceback from inside MLflow's store after the folder was made."""
+    import importlib.util
+
+    from tmaze.config import check_tracking_uri
+
+    if importlib.util.find_spec(driver) is not None:
+        check_tracking_uri(uri)
+        return
+    err = rejected("demonstrate", f"tracking.uri={uri}")
+    assert err.key == "tracking.uri" and f"driver module {driver} is not installed" in err.problem
+    assert "pip install" in err.allowed
+
+
+@pytest.mark.parametrize("uri", ["sqlite:///:memory:", "sqlite:///", "sqlite:///:memory:?x=1"])
+def test_an_in_memory_store_is_refused(uri: str) -> None:
+    err = rejected("demonstrate", f"tracking.uri='{uri}'")
+    assert "in-memory database keeps no run" in err.problem
 
 
 # -- names, hues, the probe ------------------------------------------------------------------
@@ -125,7 +152,7 @@ def test_the_expert_probe_is_bounded_by_the_budget() -> None:
     err = rejected("demonstrate", *overrides)
     assert time.perf_counter() - began < 20  # no probe driven for minutes
     assert err.key == "limits.max_robot_steps" and "the expert probe" in err.problem
-    check_probe(compose_config("demonstrate", [*overrides, "limits.max_robot_steps=1e9"]))
+    check_probe(compose_config("demonstrate", [*overrides, "limits.max_robot_steps=2e9"]))
     check_probe(compose_config("serve", ["env=long"]))  # the shipped worlds are far inside
 
 
@@ -143,6 +170,75 @@ def test_hydra_job_chdir_is_refused_and_the_directory_changed_back(
         check_hydra(hydra_cfg)
     assert Path.cwd() == tmp_path
     check_hydra(OmegaConf.create({"job": {"chdir": False}, "runtime": {"cwd": "/"}}))
+
+
+@pytest.mark.parametrize(
+    ("override", "problem"),
+    [
+        ("env.horizon=${nope}", "Interpolation key 'nope' not found"),
+        ("env.horizon=${env.horizon}", "Recursive interpolation"),
+        ("model.name=${oc.env:TMAZE_SURELY_UNSET}", "TMAZE_SURELY_UNSET"),
+    ],
+)
+def test_an_unresolvable_interpolation_is_refused_before_hydra_starts(override, problem) -> None:
+    """Checked on the command line before Hydra runs (so before it makes any folder)."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from tmaze.app import check_interpolations
+
+    assert not GlobalHydra.instance().is_initialized()
+    with pytest.raises(ConfigError, match=r"cannot be resolved") as err:
+        check_interpolations("demonstrate", [override, "debug=quick"])
+    assert problem in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(
+    "override",
+    ["env.horizon=${oc.env:TMAZE_SURELY_UNSET,40}", "study=${hydra:job.name}", "env.horizon=40"],
+)
+def test_a_resolvable_or_hydra_interpolation_passes_the_early_check(override) -> None:
+    from tmaze.app import check_interpolations
+
+    check_interpolations("demonstrate", [override])
+
+
+@pytest.mark.parametrize(
+    ("override", "key", "problem"),
+    [
+        ("hydra.output_subdir=../../x", "hydra.output_subdir", "inside the output folder"),
+        ("hydra.output_subdir=/tmp/x", "hydra.output_subdir", "inside the output folder"),
+        ("hydra.job.name=../x", "hydra.job.name", "names its log after it"),
+        ("hydra.searchpath=[file:///nonexistent]", "hydra.searchpath[0]", "no such folder"),
+        ("hydra.searchpath=[pkg://surely_no_such_pkg]", "hydra.searchpath[0]", "no such package"),
+        ("hydra.searchpath=[nowhere/at/all]", "hydra.searchpath[0]", "no such folder"),
+        ("hydra.searchpath=[s3://bucket]", "hydra.searchpath[0]", "got 's3://bucket'"),
+    ],
+)
+def test_hydra_settings_that_become_paths_are_checked_before_hydra_runs(
+    override: str, key: str, problem: str
+) -> None:
+    """``hydra.output_subdir=../../x`` wrote the job's config outside its folder; a missing
+    search path entry was skipped without a word."""
+    from tmaze.app import check_group_overrides
+
+    with pytest.raises(ConfigError) as err:
+        check_group_overrides([override])
+    assert err.value.key == key and problem in err.value.problem, str(err.value)
+
+
+@pytest.mark.parametrize(
+    "override",
+    [
+        "hydra.output_subdir=null",
+        "hydra.output_subdir=.cfg",
+        "hydra.job.name=my_job",
+        "hydra.searchpath=[pkg://tmaze]",
+    ],
+)
+def test_plain_hydra_path_settings_pass(override: str, tmp_path: Path) -> None:
+    from tmaze.app import check_group_overrides
+
+    check_group_overrides([override, f"hydra.searchpath=[file://{tmp_path}]"])
 
 
 def test_task_overrides_keep_an_interpolation_as_text() -> None:
@@ -404,3 +500,96 @@ def test_a_full_disk_at_hydras_config_write_is_the_documented_line(tmp_path: Pat
         "-- nothing else is wrong"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # Hydra's partial folder removed
+
+
+@pytest.mark.parametrize(
+    "args", [["--experimental-rerun=x/config.pickle"], ["--experimental-rerun", "x"]]
+)
+def test_hydras_pickle_rerun_is_refused(args) -> None:
+    """``--experimental-rerun`` unpickles the job's ``config.pickle``: a planted one runs code."""
+    from tmaze.app import check_hydra_flags
+
+    with pytest.raises(ConfigError, match=r"^--experimental-rerun: it unpickles") as err:
+        check_hydra_flags(args)
+    assert "--config-dir <job folder>/.hydra --config-name config" in err.value.allowed
+
+
+def test_a_missing_config_dir_is_one_line() -> None:
+    from hydra.errors import SearchPathException
+
+    from tmaze.app import as_config_error
+
+    err = as_config_error(SearchPathException("Additional config directory '/nope' not found"))
+    assert err is not None and err.key == "--config-dir" and "/nope" in err.problem
+
+
+@pytest.mark.slow
+def test_a_job_reruns_bit_for_bit_from_its_plain_yaml_config(tmp_path: Path) -> None:
+    """The documented replacement for the pickle rerun."""
+    first = stage(tmp_path, "tracking=off", "debug=quick", f"hydra.run.dir={tmp_path / 'a'}")
+    assert first.returncode == 0, first.stderr[-2000:]
+    again = stage(
+        tmp_path,
+        "--config-dir",
+        str(tmp_path / "a" / ".hydra"),
+        "--config-name",
+        "config",
+        f"hydra.run.dir={tmp_path / 'b'}",
+    )
+    assert again.returncode == 0, again.stderr[-2000:]
+    a, b = (tmp_path / d / "demos" / "demos.npz" for d in "ab")
+    assert a.read_bytes() == b.read_bytes()
+
+
+def test_a_reused_run_without_its_objective_is_one_line(capsys) -> None:
+    """A planted 'finished run of your config' that records no objective is not used."""
+    from types import SimpleNamespace
+
+    from tmaze.app import _reused_objective
+
+    run = SimpleNamespace(run_id="0" * 32, metrics=lambda: {"other": 1.0})
+    with pytest.raises(SystemExit) as exit_:
+        _reused_objective(run, "success_overall_mean")
+    assert exit_.value.code == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"tracking error: reused run {'0' * 32} records no metric")
+    ok = SimpleNamespace(run_id="1" * 32, metrics=lambda: {"m": 0.5})
+    assert _reused_objective(ok, "m") == 0.5
+
+
+def test_the_probe_refuses_a_world_solved_on_one_side_only() -> None:
+    """Such a world passed the probe and failed the demonstrations after the run started."""
+    err = rejected("evaluate", "robot.sensor_range=148.3", "env.arm_width=40.4", "debug=quick")
+    assert "with the sign on the right in only 0 of 8 episodes" in err.problem
+
+
+@pytest.mark.slow
+def test_bad_input_found_only_by_the_work_is_one_line_and_a_failed_run(tmp_path: Path):
+    """With the probe switched off, the demonstrations find the world unsolvable after the
+    run opened: one line, exit 2, the run FAILED and its record the folder's only file."""
+    code = (
+        "import sys, tmaze.demonstrator as d\n"
+        "d.check_expert_solves = lambda *a, **k: None\n"
+        "from pipelines.demonstrate import main\n"
+        "sys.argv[0] = 'demonstrate'\n"
+        "main()\n"
+    )
+    proc = stage(
+        tmp_path,
+        "robot.sensor_range=148.3",
+        "env.arm_width=40.4",
+        "debug=quick",
+        "tracking=sqlite",
+        f"hydra.run.dir={tmp_path / 'run'}",
+        code=code,
+    )
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    lines = [ln for ln in proc.stderr.splitlines() if "error" in ln.lower()]
+    assert len(lines) == 1 and lines[0].startswith("config error: env: a maze in which")
+    assert lines[0].endswith("ended FAILED)")
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == [".hydra", "mlflow_run.json"]
+    record = json.loads((tmp_path / "run" / "mlflow_run.json").read_text())
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
+    assert client.get_run(record["run_id"]).info.status == "FAILED"

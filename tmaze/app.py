@@ -160,6 +160,7 @@ def as_config_error(err: BaseException) -> ConfigError | None:
         ConfigCompositionException,
         MissingConfigException,
         OverrideParseException,
+        SearchPathException,
     )
     from omegaconf.errors import OmegaConfBaseException
 
@@ -169,6 +170,11 @@ def as_config_error(err: BaseException) -> ConfigError | None:
 
     if isinstance(err, ConfigError):
         return err
+    config_file = _config_file_error(err)
+    if config_file is not None:
+        return config_file
+    if isinstance(err, SearchPathException):  # --config-dir of a folder that is not there
+        return ConfigError("--config-dir", first(err), "an existing folder of config files")
     if isinstance(err, MissingConfigException):
         missing = str(err.missing_cfg_file or "")
         group = missing.rpartition("/")[0]
@@ -185,6 +191,78 @@ def as_config_error(err: BaseException) -> ConfigError | None:
         return ConfigError(key, first(getattr(cause, "msg", None) or cause), _schema_allowed(cause))
     if isinstance(err, ConfigCompositionException):
         return ConfigError("config", first(err), "see the stage's --help")
+    return _override_shape_error(err)
+
+
+#: What a config file may hold: Hydra reads YAML with OmegaConf's loader.
+_CONFIG_FILE_ALLOWED = (
+    "YAML of plain data (spaces, not tabs, for indentation; each key once; no !! tags)"
+)
+
+
+def _config_file_error(err: BaseException) -> ConfigError | None:
+    """A config file that YAML cannot read (a user's file on ``hydra.searchpath`` with a
+    syntax error, a tab, a duplicate key, a ``!!python/...`` tag, bytes that are not UTF-8),
+    anywhere in ``err``'s chain, as one line naming the file and line; else None."""
+    import yaml
+
+    seen: set[int] = set()
+    cause: BaseException | None = err
+    while cause is not None and id(cause) not in seen:
+        seen.add(id(cause))
+        if isinstance(cause, yaml.MarkedYAMLError):
+            mark = cause.problem_mark or cause.context_mark
+            where = f"{mark.name} line {mark.line + 1}" if mark is not None else "config file"
+            problem = " ".join(str(cause.problem or cause.context or type(cause).__name__).split())
+            return ConfigError(where, problem, _CONFIG_FILE_ALLOWED)
+        if isinstance(cause, yaml.YAMLError):
+            return ConfigError("config file", " ".join(str(cause).split()), _CONFIG_FILE_ALLOWED)
+        if isinstance(cause, UnicodeDecodeError):
+            return ConfigError("config file", f"not UTF-8 ({cause.reason})", "UTF-8 text")
+        if isinstance(cause, RecursionError) and _raised_in(cause, "yaml."):
+            return ConfigError("config file", "nested too deeply to read", _CONFIG_FILE_ALLOWED)
+        cause = cause.__cause__ or cause.__context__
+    return None
+
+
+def _override_shape_error(err: BaseException) -> ConfigError | None:
+    """An override into a config of another shape (``model.nodes.x=1`` on a user's model
+    file that is a list): the bare TypeError Hydra lets out, as one line naming the
+    override; else None."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    frame = _frame_of(err, "_apply_overrides_to_config")
+    if frame is None or isinstance(err, OmegaConfBaseException):
+        return None
+    if not isinstance(err, (TypeError, ValueError, KeyError, IndexError)):
+        return None
+    line = getattr(frame.f_locals.get("override"), "input_line", None)
+    return ConfigError(
+        f"override {line!r}" if line else "override",
+        " ".join(str(err).split()),
+        "a key the composed config has",
+    )
+
+
+def _raised_in(err: BaseException, module: str) -> bool:
+    """Whether ``err`` passed through a frame of a module whose name starts with ``module``
+    (YAML's parser: a file nested thousands deep)."""
+    tb = err.__traceback__
+    while tb is not None:
+        if str(tb.tb_frame.f_globals.get("__name__", "")).startswith(module):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def _frame_of(err: BaseException, function: str) -> Any:
+    """The frame of ``function`` that ``err`` passed through (Hydra applying the command
+    line's overrides), or None."""
+    tb = err.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_name == function:
+            return tb.tb_frame
+        tb = tb.tb_next
     return None
 
 
@@ -213,6 +291,136 @@ def check_group_overrides(args: Sequence[str]) -> None:
             raise ConfigError(
                 override.key_or_group, f"got {shown(value)}", f"null or one of {', '.join(options)}"
             )
+    for override in OverridesParser.create().parse_overrides(candidates):
+        key = override.key_or_group
+        if key in HYDRA_PATH_SETTINGS and not override.is_sweep_override():
+            check_hydra_setting(key, override.value())
+
+
+def check_hydra_flags(args: Sequence[str]) -> None:
+    """Refuse Hydra's ``--experimental-rerun``: it unpickles the file it is given (a job's
+    ``.hydra/config.pickle``), and data never runs code here.
+
+    Raises
+    ------
+    ConfigError
+    """
+    for arg in args:
+        if arg == "--experimental-rerun" or arg.startswith("--experimental-rerun="):
+            raise ConfigError(
+                "--experimental-rerun",
+                "it unpickles the file it is given, so a planted file would run code",
+                "rerun a job from its plain-YAML config: --config-dir <job folder>/.hydra "
+                "--config-name config",
+            )
+
+
+def check_interpolations(stage: str, args: Sequence[str]) -> None:
+    """Resolve, before Hydra makes any folder, every key the command line sets to an
+    interpolation (``env.horizon=${nope}``): one that cannot be resolved is a
+    :class:`ConfigError`. Costs one composition, and only when such an override is given;
+    ``${hydra:...}`` values resolve only inside Hydra's run and are left to it, as is a
+    command line that does not compose (Hydra reports that itself).
+
+    Raises
+    ------
+    ConfigError
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    candidates = [a for a in args if "=" in a and not a.startswith("-")]
+    try:
+        parsed = OverridesParser.create().parse_overrides(candidates)
+    except Exception:
+        return  # Hydra reports a malformed override itself
+    keys = [
+        o.key_or_group
+        for o in parsed
+        if not o.is_sweep_override()
+        and not o.is_delete()
+        and "${" in str(o.input_line).partition("=")[2]
+        and "${hydra:" not in str(o.input_line)
+        and not o.key_or_group.startswith("hydra")
+    ]
+    if not keys:
+        return
+    overrides = [a for a in candidates if not a.lstrip("+~").startswith("hydra.")]
+    searchpath = [a for a in candidates if a.lstrip("+~").startswith("hydra.searchpath")]
+    try:
+        cfg = compose_config(stage, [*searchpath, *overrides])
+    except Exception:
+        return
+    from omegaconf.errors import OmegaConfBaseException
+
+    for key in keys:
+        try:
+            OmegaConf.select(cfg, key, throw_on_resolution_failure=True)
+        except OmegaConfBaseException as err:  # as tmaze.config.validate words it
+            first = " ".join(str(err).strip().splitlines()[0].split()) if str(err) else ""
+            raise ConfigError(key, f"cannot be resolved ({first})", "a value") from None
+
+
+#: Hydra settings that become paths, checked before Hydra runs (:func:`check_hydra_setting`).
+HYDRA_PATH_SETTINGS = ("hydra.output_subdir", "hydra.searchpath", "hydra.job.name")
+
+
+def check_hydra_setting(key: str, value: Any) -> None:
+    """``hydra.output_subdir`` is null or one plain folder name (Hydra writes the job's
+    config there, relative to its output folder: ``../../x`` wrote it outside);
+    ``hydra.job.name`` a plain name (a file logger writes ``<job name>.log``); every
+    ``hydra.searchpath`` entry is ``file://<an existing folder>`` or ``pkg://<an importable
+    package>`` (Hydra skips one that is not there without a word).
+
+    Raises
+    ------
+    ConfigError
+    """
+    import importlib.util
+
+    from tmaze.errors import NAME_PATTERN
+
+    if key == "hydra.job.name":
+        if value is not None and not (
+            isinstance(value, str) and NAME_PATTERN.fullmatch(value) and value not in (".", "..")
+        ):
+            raise ConfigError(
+                key,
+                f"got {shown(value)}: a file logger names its log after it",
+                "a name of letters, digits, '_', '.' and '-'",
+            )
+        return
+    if key == "hydra.output_subdir":
+        plain = (
+            isinstance(value, str) and NAME_PATTERN.fullmatch(value) and value not in (".", "..")
+        )
+        if value is not None and not plain:
+            raise ConfigError(
+                key,
+                f"got {shown(value)}: Hydra writes the job's config there, inside the output folder",
+                "null (no config copy) or one folder name of letters, digits, '_', '.' and '-'",
+            )
+        return
+    entries = value if isinstance(value, (list, tuple)) else [value]
+    allowed = "a list of file://<existing folder> (or its bare path) or pkg://<importable package>"
+    for i, entry in enumerate(entries):
+        where = f"{key}[{i}]"
+        text = entry if isinstance(entry, str) else ""
+        if text.startswith("file://"):
+            if not Path(text[len("file://") :]).is_dir():
+                raise ConfigError(where, f"got {shown(entry)}: no such folder", allowed)
+        elif text.startswith("pkg://"):
+            name = text[len("pkg://") :].replace("/", ".")
+            try:
+                found = bool(name) and importlib.util.find_spec(name) is not None
+            except (ImportError, ValueError):
+                found = False
+            if not found:
+                raise ConfigError(where, f"got {shown(entry)}: no such package", allowed)
+        elif not text or "://" in text:
+            raise ConfigError(where, f"got {shown(entry)}", allowed)
+        elif not Path(text).is_dir():  # Hydra reads a bare path as file://
+            raise ConfigError(where, f"got {shown(entry)}: no such folder", allowed)
 
 
 def _discard_output_dir() -> None:
@@ -292,6 +500,24 @@ def _store_line(cfg: DictConfig) -> str:
     return f"MLflow store: {redact_credentials(uri)}{source}, experiment {cfg.tracking.experiment}"
 
 
+def _reused_objective(run: Any, objective: str) -> float:
+    """The objective a reused run recorded; a run that records none (or not a number) is
+    one line of tracking error, exit status 2 -- its results are not used."""
+    from tmaze.tracking.store import StoreError
+
+    value = run.metrics().get(objective)
+    if not isinstance(value, (int, float)):
+        message = (
+            f"tracking error: reused run {run.run_id} records no metric {objective!r}; its "
+            f"results are not used (force=true recomputes)"
+        )
+        print(message, file=sys.stderr)
+        if _in_multirun():
+            raise StoreError(message)
+        sys.exit(2)
+    return float(value)
+
+
 FAULTS = (OSError, WorkerError, MemoryError)
 """Errors of the machine rather than of the code (a full disk, a refused connection, a
 worker killed): a stage that meets one says so in one line, exit status 1, the traceback in
@@ -365,6 +591,9 @@ def check_hydra(hydra_cfg: Any, chdir_back: bool = True) -> None:
     empty store per run, no reuse, no warning). The directory is changed back first, so the
     folder Hydra made can be removed.
     """
+    check_hydra_setting("hydra.output_subdir", hydra_cfg.get("output_subdir"))
+    check_hydra_setting("hydra.job.name", hydra_cfg.job.get("name"))
+    check_hydra_setting("hydra.searchpath", list(hydra_cfg.get("searchpath") or []))
     if hydra_cfg.job.get("chdir"):
         if chdir_back:
             with contextlib.suppress(OSError):
@@ -607,7 +836,7 @@ def stage_main(
                         if run.reused:
                             if started is not None:
                                 started.cancel()
-                            value = run.metrics()[objective]
+                            value = _reused_objective(run, objective)
                         elif prestart is not None:
                             value = task(cfg, run, out, started=started)
                         else:
@@ -617,6 +846,18 @@ def stage_main(
                         if _in_multirun():
                             raise
                         sys.exit(1)
+                    except (ConfigError, ProductError) as err:
+                        # bad input only the work could find (a world whose demonstrations
+                        # fail although the probe passed): one line, the run ends FAILED
+                        run_id = getattr(run, "run_id", None)
+                        ended = f" (MLflow run {run_id} ended FAILED)" if run_id else ""
+                        kind = "config" if isinstance(err, ConfigError) else "input"
+                        print(f"{kind} error: {err}{ended}", file=sys.stderr)
+                        err.printed = True
+                        _discard_output_dir()
+                        if _in_multirun():
+                            raise
+                        sys.exit(2)
             print(report(config_name, out, run, stages.result_text(config_name, out)), flush=True)
             return value
 
@@ -636,7 +877,9 @@ def stage_main(
             os.environ["HYDRA_FULL_ERROR"] = "1"
             _ENTERED[0] = False
             try:
+                check_hydra_flags(sys.argv[1:])
                 check_group_overrides(sys.argv[1:])
+                check_interpolations(config_name, sys.argv[1:])
                 return app()
             except OSError as err:
                 from hydra.errors import HydraException
