@@ -71,6 +71,9 @@ log = logging.getLogger(__name__)
 
 TAG_FAILED_JOBS = "tmaze.failed_jobs"
 TAG_EXPECTED_JOBS = "tmaze.sweep_jobs_expected"
+PRUNED = "PRUNED"
+"""A job's status when an Optuna search pruned its trial: it ended early, by design."""
+SUCCEEDED = ("COMPLETED", PRUNED)
 BLAS_ENV_VARS = (
     "OMP_NUM_THREADS",
     "OPENBLAS_NUM_THREADS",
@@ -169,6 +172,13 @@ def sweep_plan(config: DictConfig) -> tuple[int | None, dict[str, list[str]]]:
             for o in overrides
             if o.is_sweep_override() and o.is_discrete_sweep()
         }
+        if "tmaze_optuna_sweeper" in str(OmegaConf.select(config, "hydra.sweeper._target_")):
+            # a search's space as written: interval(0.5, 1.5), tag(log, ...), choice(...)
+            swept = {
+                o.get_key_element(): [str(o.input_line).partition("=")[2]]
+                for o in overrides
+                if o.is_sweep_override()
+            }
         basic = "BasicSweeper" in str(OmegaConf.select(config, "hydra.sweeper._target_"))
         count = (
             sum(len(b) for b in BasicSweeper.split_arguments(overrides, None)) if basic else None
@@ -214,6 +224,15 @@ def refuse_bad_sweep(config: DictConfig) -> None:
     from tmaze.app import check_sweep
 
     check_sweep_dir(config)
+    if "tmaze_optuna_sweeper" in str(OmegaConf.select(config, "hydra.sweeper._target_")):
+        from tmaze.search import search_problems  # the Optuna search: its own checks
+
+        searched = search_problems(config)
+        for line in searched:
+            print(f"config error: {line}", file=sys.stderr, flush=True)
+        if searched:
+            sys.exit(2)
+        return
     jobs = sweep_jobs(config)
     if not jobs:
         return
@@ -299,6 +318,12 @@ class MLflowSweepCallback(Callback):
         self.expected_jobs, swept = sweep_plan(config)
         axes = ", ".join(f"{k} = {', '.join(v)}" for k, v in swept.items()) or "no swept keys"
         jobs = "an unknown number of" if self.expected_jobs is None else str(self.expected_jobs)
+        note = f"sweep of the {stage} stage: {jobs} jobs over {axes}."
+        if "tmaze_optuna_sweeper" in str(OmegaConf.select(config, "hydra.sweeper._target_")):
+            n_trials = OmegaConf.select(config, "hydra.sweeper.n_trials")
+            note = (
+                f"Optuna search of the {stage} stage ({n_trials} trials in its study) over {axes}."
+            )
         self.parent_run_id = _create_run(
             store.experiment_id,
             " ".join(["sweep", stage, *overrides]),
@@ -309,7 +334,7 @@ class MLflowSweepCallback(Callback):
                 TAG_OVERRIDES: clip(" ".join(overrides), MAX_TAG_VALUE),
                 TAG_EXPECTED_JOBS: "" if self.expected_jobs is None else str(self.expected_jobs),
                 "tmaze.launcher": str(config.hydra.launcher.get("_target_", "")),
-                NOTE_TAG: f"sweep of the {stage} stage: {jobs} jobs over {axes}.",
+                NOTE_TAG: note,
                 **base_tags(),
             },
             parent=None,
@@ -399,7 +424,10 @@ class MLflowSweepCallback(Callback):
             "reused": str(bool(record.get("reused", False))).lower(),
         }
         value = job_return._return_value
-        if job_return.status == JobStatus.FAILED:
+        if job_return.status == JobStatus.FAILED and type(value).__name__ == "TrialPruned":
+            tags["status"] = PRUNED  # an Optuna search stopped the trial early (tmaze.search)
+            tags["error"] = str(value)
+        elif job_return.status == JobStatus.FAILED:
             tags["error"] = f"{type(value).__name__}: {value}"
         elif isinstance(value, (int, float)) and not isinstance(value, bool):
             tags["return_value"] = repr(float(value))
@@ -435,7 +463,11 @@ class MLflowSweepCallback(Callback):
                 # a worker that died mid-job (its watchdog could not end the run)
                 client.set_tag(child.info.run_id, TAG_KILLED_REASON, "its sweep ended first")
                 client.set_terminated(child.info.run_id, "KILLED")
-            reasons = failure_reasons(jobs, self.expected_jobs)
+            expected = self.expected_jobs
+            tagged = run.data.tags.get(TAG_EXPECTED_JOBS, "")
+            if expected is None and tagged.isdigit():  # a sweeper that knows its count tags it
+                expected = int(tagged)
+            reasons = failure_reasons(jobs, expected)
             if reasons:
                 client.set_tag(parent, TAG_FAILED_JOBS, clip("\n".join(reasons), MAX_TAG_VALUE))
                 if status == "FINISHED":
@@ -488,7 +520,7 @@ class MLflowSweepCallback(Callback):
         store = self._store
         lines = [
             f"sweep: {len(jobs)} jobs reported, "
-            f"{sum(j.get('status') != 'COMPLETED' for j in jobs)} failed, "
+            f"{sum(j.get('status') not in SUCCEEDED for j in jobs)} failed, "
             f"{sum(j.get('reused') == 'true' for j in jobs)} reused; parent run "
             f"{self.parent_run_id} ended {status}",
             *(f"  {r}" for r in reasons),
@@ -529,7 +561,7 @@ def failure_reasons(jobs: Sequence[Mapping[str, str]], expected: int | None) -> 
                 f"{job['num']}: {job.get('started', '')} -> killed: its process ended without "
                 f"reporting"
             )
-        elif job["status"] != "COMPLETED":
+        elif job["status"] not in SUCCEEDED:
             reasons.append(f"{job['num']}: {job.get('overrides', '')} -> {job.get('error', '')}")
     if expected is not None and len(jobs) < expected:
         reasons.append(
@@ -608,7 +640,7 @@ def _count_metrics(jobs: Sequence[Mapping[str, str]]) -> list[Any]:
     now = int(time.time() * 1000)
     counts = {
         "sweep_jobs": len(jobs),
-        "sweep_jobs_failed": sum(j.get("status") != "COMPLETED" for j in jobs),
+        "sweep_jobs_failed": sum(j.get("status") not in SUCCEEDED for j in jobs),
         "sweep_jobs_reused": sum(j.get("reused") == "true" for j in jobs),
     }
     return [Metric(k, float(v), now, 0) for k, v in counts.items()]
