@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.test_sweeps import sweep_runs
 from tmaze.search import Dim, parse_space, search_problems, storage_url, study_name
 
 SEARCH = (
@@ -188,23 +189,6 @@ def load_study(cwd: Path, name: str = "tmaze-esn"):
     return optuna.load_study(study_name=name, storage=f"sqlite:///{cwd / 'mlruns' / 'optuna.db'}")
 
 
-def parents_and_children(cwd: Path) -> tuple[list, dict[str, list]]:
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient(tracking_uri=f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}")
-    experiment = client.get_experiment_by_name("tmaze")
-    runs = client.search_runs([experiment.experiment_id], max_results=1000)
-    parents = sorted(
-        (r for r in runs if r.data.tags.get("tmaze.kind") == "sweep"),
-        key=lambda r: r.info.start_time,
-    )
-    children = {
-        p.info.run_id: [r for r in runs if r.data.tags.get("mlflow.parentRunId") == p.info.run_id]
-        for p in parents
-    }
-    return parents, children
-
-
 def finished(study) -> list:
     from optuna.trial import TrialState
 
@@ -239,7 +223,7 @@ def test_search_nests_trials_summarises_and_resumes(tmp_path: Path) -> None:
     third = search(tmp_path, "hydra.sweeper.n_trials=6")  # nothing left to run: not a failure
     assert "the study already holds 6 finished trials" in third.stdout
 
-    parents, children = parents_and_children(tmp_path)
+    parents, children = sweep_runs(tmp_path)
     assert [p.info.status for p in parents] == ["FINISHED"] * 3
     assert [p.data.tags["tmaze.sweep_jobs_expected"] for p in parents] == ["3", "3", "0"]
     assert children[parents[2].info.run_id] == []
@@ -366,7 +350,7 @@ def test_allowed_test_search_is_tagged_on_the_parent(tmp_path: Path) -> None:
     search(
         tmp_path, "protocol.split=test", "hydra.sweeper.allow_test=true", "hydra.sweeper.n_trials=1"
     )
-    parents, children = parents_and_children(tmp_path)
+    parents, children = sweep_runs(tmp_path)
     assert parents[0].data.tags["tmaze.search_allow_test"] == "true"
     assert parents[0].data.tags["tmaze.search_split"] == "test"
     (kid,) = children[parents[0].info.run_id]
@@ -439,7 +423,7 @@ def test_median_pruner_stops_trials_after_their_first_cells(tmp_path: Path) -> N
     pruned = [t for t in finished(study) if t.state.name == "PRUNED"]
     assert pruned and all(t.last_step == 1 for t in pruned)
     assert len(finished(study)) == 5
-    parents, children = parents_and_children(tmp_path)
+    parents, children = sweep_runs(tmp_path)
     assert parents[0].info.status == "FINISHED" and "0 failed" in proc.stdout
     states = {
         k.data.tags["tmaze.trial"]: k.data.tags["tmaze.trial_state"]
