@@ -18,25 +18,18 @@ import pytest
 from omegaconf import OmegaConf, open_dict
 
 from tests.conftest import CONF_DIR, compose_config
-from tmaze.app import check_hydra, check_stage, check_sweep, task_overrides
+from tmaze.app import check_hydra, check_sweep, task_overrides
 from tmaze.config import TRACKING_SCHEMES, ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def rejected(stage: str, *overrides: str) -> ConfigError:
-    from hydra import compose, initialize_config_dir
+    """The one-line ConfigError a stage's checks raise for ``overrides``."""
+    from tests.test_validation import checked
 
-    from tmaze.config import register_configs
-
-    register_configs()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose(stage, overrides=list(overrides), return_hydra_config=True)
-        choices = dict(cfg.hydra.runtime.choices)
-        with open_dict(cfg):
-            del cfg["hydra"]
-        with pytest.raises(ConfigError) as err:
-            check_stage(cfg, stage, choices, list(overrides))
+    with pytest.raises(ConfigError) as err:
+        checked(stage, *overrides)
     message = str(err.value)
     assert "\n" not in message and "; allowed: " in message, message
     return err.value
