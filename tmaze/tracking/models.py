@@ -76,12 +76,14 @@ class LoggedController:
     registered_version: str | None = None
 
 
+def model_label(cfg: DictConfig) -> str:
+    """The model part of logged and registered model names (``esn``)."""
+    return str(cfg.model.get("name", "model"))
+
+
 def model_name(cfg: DictConfig, reservoir: int, run_id: str) -> str:
     """``<env>-s<sensors>-<model>-r<reservoir>-<run id[:8]>``, e.g. ``B-s3-esn-r4-0f3a9c1e``."""
-    return (
-        f"{cfg.env.name}-s{cfg.robot.n_sensors}-{cfg.model.get('name', 'model')}"
-        f"-r{reservoir}-{run_id[:8]}"
-    )
+    return f"{cfg.env.name}-s{cfg.robot.n_sensors}-{model_label(cfg)}-r{reservoir}-{run_id[:8]}"
 
 
 def controller_params(cfg: DictConfig, reservoir: int) -> dict[str, str]:
@@ -436,7 +438,7 @@ def _register(
 ) -> list[LoggedController]:
     from mlflow.exceptions import MlflowException
 
-    registered = f"{prefix}-{cfg.env.name}-s{cfg.robot.n_sensors}-{cfg.model.get('name', 'model')}"
+    registered = f"{prefix}-{cfg.env.name}-s{cfg.robot.n_sensors}-{model_label(cfg)}"
     try:
         client.create_registered_model(
             registered,
