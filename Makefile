@@ -54,7 +54,7 @@ wheel-check: $(STAMP)
 
 test-ray: $(STAMP) $(RAY_STAMP)
 	TMAZE_RAY_PYTHON=$(abspath $(RAY_VENV))/bin/python OMP_NUM_THREADS=1 \
-		$(PY) -m pytest -m slow tests/test_sweeps.py -k ray $(ARGS)
+		$(PY) -m pytest -m slow tests/test_sweeps.py tests/test_search.py -k ray $(ARGS)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .

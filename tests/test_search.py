@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.test_sweeps import stage_env as stage_env_for
 from tests.test_sweeps import sweep_runs
 from tmaze.search import Dim, parse_space, search_problems, storage_url, study_name
 
@@ -261,6 +262,39 @@ def test_search_nests_trials_summarises_and_resumes(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(
+    not os.environ.get("TMAZE_RAY_PYTHON"),
+    reason="set TMAZE_RAY_PYTHON to the python of a venv with the `ray` extra (docs/tracking.md)",
+)
+def test_ray_launcher_search(tmp_path: Path) -> None:
+    """Two trials at a time as Ray tasks (``make test-ray``): each job tells its trial through
+    the study storage it shares with the sweeper, and nests under the parent as with joblib."""
+    python = os.environ["TMAZE_RAY_PYTHON"]
+    env = {**stage_env_for(python), "OMP_NUM_THREADS": "1"}
+    args = ["hydra/launcher=ray_local", "hydra.launcher.ray.init.num_cpus=2"]
+    args += ["hydra.sweeper.n_trials=2", "hydra.sweeper.n_jobs=2"]
+    proc = subprocess.run(
+        [python, *command(*args)[1:]],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    trials = finished(load_study(tmp_path))
+    assert sorted(t.number for t in trials) == [0, 1]
+    assert {t.state.name for t in trials} == {"COMPLETE"}
+    parents, children = sweep_runs(tmp_path)
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    kids = children[parents[0].info.run_id]
+    assert sorted(k.info.run_id for k in kids) == sorted(
+        t.user_attrs["tmaze.run_id"] for t in trials
+    )
+    assert {k.info.status for k in kids} == {"FINISHED"}
+
+
+@pytest.mark.slow
 def test_search_killed_by_sigkill_resumes_without_loss_or_repeat(tmp_path: Path) -> None:
     import optuna
     from optuna.trial import TrialState
@@ -430,6 +464,8 @@ def test_median_pruner_stops_trials_after_their_first_cells(tmp_path: Path) -> N
         for k in children[parents[0].info.run_id]
     }
     assert {states[str(t.number)] for t in pruned} == {"PRUNED"}
+    ended = {k.data.tags["tmaze.trial"]: k.info.status for k in children[parents[0].info.run_id]}
+    assert {ended[str(t.number)] for t in pruned} == {"KILLED"}  # stopped, not failed
 
 
 def test_recover_interrupted_fails_and_requeues_only_dead_trials(tmp_path: Path) -> None:

@@ -165,6 +165,8 @@ def exit_status(exc: BaseException | None) -> str:
         return "FINISHED"
     if isinstance(exc, (KeyboardInterrupt, Terminated)):
         return "KILLED"
+    if type(exc).__name__ == "TrialPruned":  # an Optuna search stopped it early, by design
+        return "KILLED"
     if isinstance(exc, SystemExit) and exc.code in (0, None):
         return "FINISHED"
     return "FAILED"
