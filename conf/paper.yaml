@@ -11,6 +11,7 @@ defaults:
   - model: esn
   - tracking: default
   - limits: default
+  - cache: default
   - world: null            # world=standstill: the sign lit during the warm-up too (docs/calibration.md)
   - experiment: null
   - sweep: null

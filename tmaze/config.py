@@ -479,6 +479,25 @@ class TrackingConfig:
 
 
 @dataclass
+class CacheConfig:
+    """Caches of work that never changes a result (``conf/cache/*.yaml``, docs/engine.md)."""
+
+    spectra: bool = MISSING  # keep reservoirs' spectral radii (tmaze.models.spectra)
+    dir: str | None = MISSING  # null: cache/ beside a SQLite store, else ~/.cache/tmaze
+
+    def validate(self, prefix: str = "cache") -> None:
+        allowed = "null or a folder path (it is made when the first entry is written)"
+        _require(self.dir is None or self.dir.strip() != "", f"{prefix}.dir", self.dir, allowed)
+        if self.dir is not None:
+            _require(
+                not Path(self.dir).exists() or Path(self.dir).is_dir(),
+                f"{prefix}.dir",
+                self.dir,
+                f"{allowed}; this one is a file",
+            )
+
+
+@dataclass
 class TrainerConfig:
     """Readout training (``conf/trainer/*.yaml``)."""
 
@@ -695,6 +714,7 @@ class Config:
     protocol: ProtocolConfig = MISSING
     tracking: TrackingConfig = MISSING
     limits: LimitsConfig = MISSING
+    cache: CacheConfig | None = None  # stages that draw reservoirs: train, evaluate, paper
     inputs: Any = None  # upstream run ids / paths for stages that chain (train, evaluate)
     serve: ServeConfig | None = None  # the controller server (stage serve only)
     experiment: Any = None
@@ -736,6 +756,7 @@ _VALIDATED_GROUPS: dict[str, type] = {
     "protocol": ProtocolConfig,
     "tracking": TrackingConfig,
     "limits": LimitsConfig,
+    "cache": CacheConfig,
     "serve": ServeConfig,
 }
 

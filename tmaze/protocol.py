@@ -10,6 +10,7 @@ whether they run in one ``paper`` stage or as separate sweep jobs.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,8 +30,11 @@ from tmaze.demonstrator import Demonstrations, collect_demonstration_sets
 from tmaze.evaluate import EpisodeResults, evaluate_closed_loop
 from tmaze.models.controller import Controller
 from tmaze.models.graph import build_model
+from tmaze.models.spectra import spectrum_cache
 from tmaze.report import wilson_interval
 from tmaze.train import fit_controllers
+
+log = logging.getLogger(__name__)
 
 # Published success rates (Tables I and II): (env, sensors, test noise) -> (left, right)
 PAPER_TABLES: dict[tuple[str, int, float], tuple[float, float]] = {
@@ -109,14 +113,25 @@ def _controller_setups(
             pair.env, pair.robot, pair.demonstrator, cfg.seed, [keys[r] for r in fresh], False
         )
     demos = given | dict(zip(fresh, drawn, strict=True))
+    spectra = spectrum_cache(cfg)
     setups = []
     for r in reservoirs:
         model = build_model(cfg.model, cfg.seed, key=keys[r])
-        # draws the weights (the spectral radius is most of a controller's set-up)
+        if spectra is not None:  # the same weights, the spectral radius from the cache
+            spectra.attach(model)
+        # draws the weights (uncached, the spectral radius is most of a controller's set-up)
         model.initialize(demos[r].inputs[0], demos[r].targets[0])
         setups.append((demos[r], model))
         if bar is not None:
             bar.update()
+    if spectra is not None:
+        log.debug(
+            "spectrum cache %s: %d hits, %d misses, %d rejected",
+            spectra.folder,
+            spectra.hits,
+            spectra.misses,
+            spectra.rejected,
+        )
     return setups
 
 

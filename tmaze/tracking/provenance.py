@@ -48,7 +48,7 @@ from omegaconf import DictConfig, OmegaConf
 from tmaze.products import ProductError, manifest_sha256
 from tmaze.tracking.store import redact_credentials
 
-VOLATILE_KEYS = ("force", "tracking", "hydra")
+VOLATILE_KEYS = ("force", "tracking", "hydra", "cache")
 """Top-level config keys left out of :func:`config_hash`: they do not change a result."""
 
 CODE_PATHS = ("tmaze", "pipelines", "conf", "pyproject.toml")
