@@ -29,6 +29,15 @@ def launch_id() -> None:
     os.environ.setdefault(LAUNCH_ENV, launch_id())
 
 
+@pytest.fixture(scope="session", autouse=True)
+def user_cache(tmp_path_factory) -> None:
+    """Caches that default to the user's (``$XDG_CACHE_HOME/tmaze``, e.g. the spectrum cache
+    of an untracked stage) go to a session folder: tests write nothing outside their tmp."""
+    import os
+
+    os.environ["XDG_CACHE_HOME"] = str(tmp_path_factory.mktemp("xdg-cache"))
+
+
 def compose_config(stage: str = "demonstrate", overrides: Sequence[str] = ()) -> DictConfig:
     """Compose ``conf/<stage>.yaml`` with Hydra overrides (:func:`tmaze.app.compose_config`)."""
     from tmaze.app import compose_config as compose
