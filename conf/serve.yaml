@@ -45,6 +45,7 @@ serve:
   host: 127.0.0.1          # this machine only; 0.0.0.0 listens on every interface (set a token)
   port: 5757               # 0 = any free port; the address is written to <output dir>/endpoint
   engine: batched          # batched (one vectorised step for all waiting sessions) | reference (per-session reservoirpy Model.step)
+  reservoir: all           # which of the source's controllers: all | best (lowest training nrmse_turn, recorded in the product) | an index 0..n-1; one chosen is served as controller 0
   max_sessions: 10000      # [1] open sessions across all connections
   max_connections: 64      # [1] open client connections
   max_pending_connections: 16  # [1] of those, at most this many before HELLO; a new connection beyond it evicts the oldest one still without HELLO (docs/serve.md)

@@ -40,19 +40,21 @@ FIGURES = (
     prestart=ProtocolRun,  # the pairs run while the MLflow run opens
 )
 def main(cfg: DictConfig, run: StageRun, out: Path, started: ProtocolRun) -> float:
-    models: dict[tuple, list] = {}
+    models: dict[tuple, str] = {}  # the model id of each pair's logged controller set
     nrmse = []
     pruning = trial_reporter()  # in an Optuna search with a pruner (docs/search.md)
     so_far: list[float] = []
 
     def log_cell(cell: dict, trained: list, fresh: bool) -> None:
         cell_cfg, pair = cell_of(run.cells, cell), (cell["env"], cell["sensors"])
-        if fresh:  # each controller once, on the stage run, by the cell that trained it
-            models[pair] = run.log_controllers(cell_cfg, trained)
+        if fresh:  # each pair's set once, on the stage run, by the cell that trained it
+            logged = run.log_controllers(cell_cfg, trained)
+            if logged is not None:
+                models[pair] = logged.model_id
             nrmse.extend(t.metrics for t in trained)
         text = describe("cell", cell_cfg) + f" Success {cell['left']:.0%} / {cell['right']:.0%}."
         with run.nested(cell_name(cell), cell_cfg, text) as child:
-            child.log_model_inputs([m.model_id for m in models.get(pair, [])])
+            child.log_model_inputs([models[pair]] if pair in models else [])
             child.log_metrics(
                 {**cell_metrics(cell), **training_means([t.metrics for t in trained])}
             )

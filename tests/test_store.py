@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from tests.conftest import compose_config
+from tmaze.config import ConfigError
 from tmaze.models.batched import compile_batched
 from tmaze.models.controller import Controller
 from tmaze.models.graph import build_model
-from tmaze.models.store import load_controllers, save_controllers
+from tmaze.models.store import load_controller_set, load_controllers, save_controllers
 from tmaze.products import ProductError, manifest_sha256, read_manifest
 from tmaze.protocol import train_one
 from tmaze.stages import check_dataset_fits, load_dataset, save_dataset
@@ -129,6 +130,35 @@ def test_a_rewritten_manifest_is_refused_when_the_run_recorded_another(tmp_path)
     with pytest.raises(ProductError, match="recorded when it was written"):
         load_controllers(d, sha)
     assert manifest_sha256(d) != sha
+
+
+def test_a_set_names_its_best_controller_from_its_checked_training_record(tmp_path):
+    cfg, result = trained(n=3)
+    training = [{"nrmse_turn": 0.4, "n_samples": 10}, {"nrmse_turn": 0.2}, {"nrmse_turn": 0.3}]
+    d = tmp_path / "c"
+    sha = save_controllers([t.controller for t in result], cfg.model, d, {"training": training})
+    found = load_controller_set(d, sha)
+    assert found.training == training and found.best == 1
+    assert found.select() == found.select("best") == 1
+    assert [found.select(i) for i in (0, "2")] == [0, 2]
+    for bad in (3, -1, "x", 1.0, True):
+        with pytest.raises(ConfigError, match=r"^serve\.reservoir: got .*; allowed: best or a "):
+            found.select(bad, "serve.reservoir")
+    # without a record only an index names one (a set of one: its only controller)
+    save_controllers([t.controller for t in result], cfg.model, tmp_path / "plain")
+    plain = load_controller_set(tmp_path / "plain")
+    assert plain.training is None and plain.best is None and plain.select(2) == 2
+    with pytest.raises(ConfigError, match="record no training nrmse_turn"):
+        plain.select()
+    save_controllers([result[0].controller], cfg.model, tmp_path / "one")
+    assert load_controller_set(tmp_path / "one").select() == 0
+    # a record that is not one number-valued mapping per controller, with nrmse_turn, is refused
+    for record in (training[:2], [*training[:2], {"nrmse_speed": 0.1}], [*training[:2], "0.3"]):
+        manifest = json.loads((d / "manifest.json").read_text())
+        manifest["metadata"]["training"] = record
+        (d / "manifest.json").write_text(json.dumps(manifest))
+        with pytest.raises(ProductError, match=r"metadata\.training: got .*; allowed: a list of 3"):
+            load_controller_set(d)
 
 
 def test_datasets_are_verified_and_must_fit_the_config(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import re
@@ -337,49 +338,122 @@ def quick_cfg(*overrides: str, stage: str = "train") -> DictConfig:
     )
 
 
-def test_each_controller_is_a_model_with_its_own_record(store: Path) -> None:
-    cfg = quick_cfg("env=B", "robot=sensors3", "tracking.register=true")
-    trained = small_trained(cfg)
+def test_a_pairs_controllers_are_one_model_with_each_reservoirs_record(store: Path) -> None:
+    cfg = quick_cfg("env=B", "robot=sensors3", "tracking.register=true", "protocol.reservoirs=3")
+    trained = small_trained(cfg, n=3)
     with tracking.stage_run(cfg, "train", store) as run:
         logged = run.log_controllers(cfg, trained)
-        run.log_metrics({"nrmse_turn": 0.5})
-    assert [m.name for m in logged] == [f"B-s3-esn-r{r}-{run.run_id[:8]}" for r in (0, 1)]
-    for r, entry in enumerate(logged):
-        model = client().get_logged_model(entry.model_id)
-        assert model.source_run_id == run.run_id
-        assert model.params["env.name"] == "B" and model.params["robot.n_sensors"] == "3"
-        assert model.params["reservoir"] == str(r) and model.params["seed"] == "0"
-        assert model.params["model.nodes.reservoir.units"] == "30"
-        assert "evaluator.sensor_noise" not in model.params  # not what determines it
-        metrics = {m.key: m.value for m in model.metrics}
-        assert metrics["nrmse_turn"] == pytest.approx(trained[r].metrics["nrmse_turn"])
-        # the models' own values do not become the run's: its metric is its own
-    assert client().get_run(run.run_id).data.metrics["nrmse_turn"] == 0.5
+        run.log_metrics({"nrmse_turn": 0.5, "success_mean": 0.25})
+    nrmse = [t.metrics["nrmse_turn"] for t in trained]
+    best = int(np.argmin(nrmse))
+    assert logged.name == f"B-s3-esn-{run.run_id[:8]}"
+    assert (logged.reservoirs, logged.best) == (3, best)
+    models = client().search_logged_models(experiment_ids=[run.experiment_id])
+    assert [m.model_id for m in models] == [logged.model_id]  # one model for the set
+    model = models[0]
+    assert model.source_run_id == run.run_id
+    assert model.params["env.name"] == "B" and model.params["robot.n_sensors"] == "3"
+    assert model.params["protocol.reservoirs"] == "3" and model.params["seed"] == "0"
+    assert model.params["model.nodes.reservoir.units"] == "30"
+    assert "evaluator.sensor_noise" not in model.params  # not what determines it
+    assert model.tags["tmaze.reservoirs"] == "3" and model.tags["tmaze.best_reservoir"] == str(best)
+    # each reservoir's training metrics, its index as step
+    by_step = {(m.key, m.step): m.value for m in model.metrics}
+    assert {step for _, step in by_step} == {0, 1, 2}
+    for r, item in enumerate(trained):
+        for key, value in item.metrics.items():
+            assert by_step[key, r] == pytest.approx(value)
+    # MLflow records them on the run too; the run's own value comes one step later and stays
+    history = client().get_metric_history(run.run_id, "nrmse_turn")
+    assert sorted(m.step for m in history) == [0, 1, 2, 3]
+    metrics = client().get_run(run.run_id).data.metrics
+    assert metrics["nrmse_turn"] == 0.5 and metrics["success_mean"] == 0.25
+    assert [m.step for m in client().get_metric_history(run.run_id, "success_mean")] == [0]
     # loaded without running the model's code, verified against the recorded digest
     u = np.random.default_rng(1).random((20, 6))
-    for entry, item in zip(logged, trained, strict=True):
-        loaded = tracking.load_model_controller(entry.uri)
-        np.testing.assert_array_equal(loaded.run(u), item.controller.run(u))
+    loaded = tracking.load_model_controllers(logged.uri)
+    assert len(loaded.controllers) == 3 and loaded.best == best
+    assert [r["nrmse_turn"] for r in loaded.training] == pytest.approx(nrmse)
+    for r, item in enumerate(trained):
+        expected = item.controller.run(u)
+        np.testing.assert_array_equal(loaded.controllers[r].run(u), expected)
+        one = tracking.load_model_controller(logged.uri, reservoir=r)
+        np.testing.assert_array_equal(one.run(u), expected)
+    default = tracking.load_model_controller(logged.uri)  # the best
+    np.testing.assert_array_equal(default.run(u), trained[best].controller.run(u))
+    with pytest.raises(ConfigError, match=r"^reservoir: got 3; allowed: best or .* 0\.\.2"):
+        tracking.load_model_controller(logged.uri, reservoir=3)
     # nothing in a model is a pickle: code file, YAML, JSON, arrays, the project's source
-    folder = Path(
-        client().get_logged_model(logged[0].model_id).artifact_location.removeprefix("file://")
-    )
+    folder = Path(model.artifact_location.removeprefix("file://"))
     files = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
     assert {"artifacts/controller/weights.npz", "pyfunc_controller.py", "MLmodel"} <= files
     assert not [f for f in files if f.endswith((".pkl", ".pickle", ".cloudpickle"))]
     requirements = (folder / "requirements.txt").read_text().split()
     assert all("==" in line for line in requirements) and "tmaze" not in requirements
-    # registry: one registered model per (env, sensors, model), alias best = lowest NRMSE
-    best = min(range(2), key=lambda r: trained[r].metrics["nrmse_turn"])
+    # registry: one version per set; alias best = the set whose best reservoir is lowest
     version = client().get_model_version_by_alias("tmaze-B-s3-esn", "best")
-    assert str(version.version) == logged[best].registered_version
+    assert str(version.version) == logged.registered_version == "1"
+    assert version.tags["reservoir"] == str(best)
+    assert float(version.tags["nrmse_turn"]) == pytest.approx(nrmse[best])
+    by_alias = tracking.load_model_controller("models:/tmaze-B-s3-esn@best")
+    np.testing.assert_array_equal(by_alias.run(u), trained[best].controller.run(u))
+
+
+def test_the_registry_alias_follows_the_best_set(store: Path) -> None:
+    """A second set is a second version; the alias moves only to a set whose best
+    reservoir trains to a lower nrmse_turn."""
+    cfg = quick_cfg("tracking.register=true")
+    trained = small_trained(cfg)
+
+    def recorded(factor: float) -> list:  # the same controllers, recorded as worse or better
+        return [
+            dataclasses.replace(
+                t, metrics={**t.metrics, "nrmse_turn": t.metrics["nrmse_turn"] * factor}
+            )
+            for t in trained
+        ]
+
+    def alias() -> str:
+        return str(client().get_model_version_by_alias("tmaze-A-s7-esn", "best").version)
+
+    with tracking.stage_run(cfg, "train", store) as run:
+        first = run.log_controllers(cfg, trained)
+        assert alias() == first.registered_version == "1"
+        worse = run.log_controllers(cfg, recorded(2.0))
+        assert alias() == "1" and worse.registered_version == "2"
+        better = run.log_controllers(cfg, recorded(0.5))
+        assert alias() == better.registered_version == "3"
+    versions = client().search_model_versions("name = 'tmaze-A-s7-esn'")
+    assert sorted(v.source for v in versions) == sorted(m.uri for m in (first, worse, better))
+
+
+def test_a_logged_set_predicts_each_reservoir_through_mlflow(store: Path) -> None:
+    """``mlflow.pyfunc`` runs the model's own code: ``params={"reservoir": i}`` chooses the
+    controller, the signature's default is the best one."""
+    import mlflow.pyfunc
+
+    cfg = quick_cfg("protocol.reservoirs=3")
+    trained = small_trained(cfg, n=3)
+    with tracking.stage_run(cfg, "train", store) as run:
+        logged = run.log_controllers(cfg, trained)
+    pyfunc = mlflow.pyfunc.load_model(logged.uri)
+    (spec,) = pyfunc.metadata.get_params_schema().params
+    assert (spec.name, spec.default) == ("reservoir", logged.best)
+    u = np.random.default_rng(3).random((12, 14))
+    for r, item in enumerate(trained):
+        expected = item.controller.run(u)
+        np.testing.assert_array_equal(pyfunc.predict(u, params={"reservoir": r}), expected)
+    best = trained[logged.best].controller.run(u)
+    np.testing.assert_array_equal(pyfunc.predict(u), best)
+    with pytest.raises(ConfigError, match=r"^reservoir: got 7"):
+        pyfunc.predict(u, params={"reservoir": 7})
 
 
 def test_models_of_another_input_width_keep_their_own_signature_and_identity(
     store: Path,
 ) -> None:
-    """One process reuses one saved model folder for every controller it logs; each model
-    must still describe itself: its input width, its id, its own controller."""
+    """One process reuses one saved model folder for every controller set it logs; each
+    model must still describe itself: its input width, its id, its own controllers."""
     from mlflow.models import Model
 
     IDENTITY = ("model_id", "model_uuid", "run_id", "artifact_path", "utc_time_created")
@@ -391,22 +465,22 @@ def test_models_of_another_input_width_keep_their_own_signature_and_identity(
             for cfg in [quick_cfg(f"robot={robot}")]
         }
     described = {}
-    for robot, entries in logged.items():
-        for entry in entries:
-            folder = client().get_logged_model(entry.model_id).artifact_location
-            model = Model.load(str(Path(folder.removeprefix("file://")) / "MLmodel"))
-            assert model.model_id == entry.model_id and model.run_id == run.run_id
-            assert model.signature.inputs.inputs[0].shape == (-1, widths[robot])
-            assert model.signature.outputs.inputs[0].shape == (-1, 2)
-            artifact = model.flavors["python_function"]["artifacts"]["controller"]
-            assert artifact["path"] == "artifacts/controller"
-            loaded = tracking.load_model_controller(entry.uri)
-            assert loaded.n_inputs == widths[robot]
-            record = model.to_dict()
-            for key in (*IDENTITY, "signature", "model_size_bytes"):
-                record.pop(key, None)
-            record["flavors"]["python_function"]["artifacts"]["controller"].pop("uri")
-            described[entry.model_id] = record
+    for robot, entry in logged.items():
+        folder = client().get_logged_model(entry.model_id).artifact_location
+        model = Model.load(str(Path(folder.removeprefix("file://")) / "MLmodel"))
+        assert model.model_id == entry.model_id and model.run_id == run.run_id
+        assert model.signature.inputs.inputs[0].shape == (-1, widths[robot])
+        assert model.signature.outputs.inputs[0].shape == (-1, 2)
+        assert model.signature.params.params[0].default == entry.best
+        artifact = model.flavors["python_function"]["artifacts"]["controller"]
+        assert artifact["path"] == "artifacts/controller"
+        loaded = tracking.load_model_controllers(entry.uri)
+        assert [c.n_inputs for c in loaded.controllers] == [widths[robot]] * 2
+        record = model.to_dict()
+        for key in (*IDENTITY, "signature", "model_size_bytes"):
+            record.pop(key, None)
+        record["flavors"]["python_function"]["artifacts"]["controller"].pop("uri")
+        described[entry.model_id] = record
     # beyond identity, signature and size, the MLmodels are one and the same
     first, *others = described.values()
     assert all(other == first for other in others)
@@ -417,7 +491,7 @@ def test_a_logged_controller_loads_where_tmaze_is_not_installed(store: Path) -> 
     cfg = quick_cfg()
     trained = small_trained(cfg, n=1)
     with tracking.stage_run(cfg, "train", store) as run:
-        (entry,) = run.log_controllers(cfg, trained)
+        entry = run.log_controllers(cfg, trained)
     model = client().get_logged_model(entry.model_id)
     folder = model.artifact_location.removeprefix("file://")
     u = np.random.default_rng(2).random((15, 14))

@@ -527,6 +527,10 @@ def _is_endpoint(value: Any) -> bool:
     return True
 
 
+SERVE_RESERVOIR_CHOICES = ("all", "best")
+"""``serve.reservoir`` as a word: every controller of the source, or its best one."""
+
+
 @dataclass
 class ServeConfig:
     """The controller server of ``pipelines.serve`` (the ``serve`` keys of ``conf/serve.yaml``).
@@ -538,6 +542,8 @@ class ServeConfig:
     host: str = MISSING  # interface to listen on; 127.0.0.1 = this machine only
     port: int = MISSING  # TCP port; 0 = any free port (written to <output dir>/endpoint)
     engine: str = MISSING  # session engine: batched | reference (per-session Model.step)
+    # which of the source's controllers: all | best (lowest training nrmse_turn) | an index
+    reservoir: Any = MISSING
     max_sessions: int = MISSING  # [1] open sessions across all connections
     max_connections: int = MISSING  # [1] open client connections
     # [1] of those, at most this many before HELLO; a newcomer beyond it evicts the oldest
@@ -561,6 +567,13 @@ class ServeConfig:
         _require(bool(self.host), f"{prefix}.host", self.host, "a host name or IP address")
         _require(0 <= self.port <= 65535, f"{prefix}.port", self.port, "0..65535 (0 = any free)")
         _require(self.engine in ENGINES, f"{prefix}.engine", self.engine, ", ".join(ENGINES))
+        index = isinstance(self.reservoir, int) and not isinstance(self.reservoir, bool)
+        _require(
+            (index and self.reservoir >= 0) or self.reservoir in SERVE_RESERVOIR_CHOICES,
+            f"{prefix}.reservoir",
+            self.reservoir,
+            "all, best (the lowest training nrmse_turn) or a reservoir index >= 0",
+        )
         _require(self.max_sessions >= 1, f"{prefix}.max_sessions", self.max_sessions, ">= 1")
         _require(
             self.max_connections >= 1, f"{prefix}.max_connections", self.max_connections, ">= 1"

@@ -8,6 +8,13 @@ A controllers product is a folder (see :mod:`tmaze.products`)::
     weights.npz     every array-valued attribute of every node of every controller
                     (reservoirpy's W, Win, Wout, bias, ...), dense or scipy-sparse by parts
 
+The controllers of a product are a *set*: those of one (env, sensors) pair, controller ``i``
+being reservoir ``i``. A product that records each controller's training metrics (metadata
+``training``: one mapping per controller with at least ``nrmse_turn``) names its best one
+(:attr:`~tmaze.models.controller.ControllerSet.best`: the lowest training ``nrmse_turn``,
+training data only);
+:func:`load_controller_set` returns them with that record.
+
 Loading treats every file as data from a stranger (whoever can write the store can rewrite a
 manifest too), and checks the whole product before any weight reaches a kernel:
 
@@ -32,7 +39,6 @@ file and the array or key.
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -43,7 +49,7 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from tmaze.errors import ConfigError, shown
-from tmaze.models.controller import Controller
+from tmaze.models.controller import BEST_BY, INDEX_PATTERN, Controller, ControllerSet
 from tmaze.models.sparse import INDEX_DTYPES, compressed_problem
 from tmaze.products import (
     MANIFEST,
@@ -68,7 +74,6 @@ _SPARSE = {
 }
 _SPARSE_PARTS = ("data", "indices", "indptr", "shape")
 _SKIPPED = {"state"}  # per-episode values, zero at every reset
-_INDEX = re.compile(r"0|[1-9][0-9]{0,8}")  # a controller's index in weights.npz keys
 _FLOAT = np.dtype(np.float64)
 N_COMMANDS = 2  # a controller's outputs: turn, speed
 
@@ -115,7 +120,10 @@ def _unflatten(path: Path, data: Mapping[str, np.ndarray]) -> dict[int, dict[str
         parts = key.split("/")
         sparse = len(parts) == 5 and parts[3] in _SPARSE and parts[4] in _SPARSE_PARTS
         if not (
-            (len(parts) == 3 or sparse) and _INDEX.fullmatch(parts[0]) and parts[1] and parts[2]
+            (len(parts) == 3 or sparse)
+            and INDEX_PATTERN.fullmatch(parts[0])
+            and parts[1]
+            and parts[2]
         ):
             raise ProductError(
                 f"{path}: unexpected entry {shown(key)}; entries are "
@@ -192,6 +200,22 @@ def _metadata(path: Path, meta: Mapping[str, Any]) -> dict[str, Any]:
                 f"{path}: metadata.node_dims.{node}: got {shown(d)}; "
                 "allowed: [input_dim, output_dim], ints in [1, 2**31)"
             )
+    training = meta.get("training")
+
+    def is_record(r: Any) -> bool:  # NaN is a number here: a diverged fit is never the best
+        return (
+            isinstance(r, dict)
+            and BEST_BY in r
+            and all(
+                isinstance(k, str) and isinstance(v, (int, float)) and not isinstance(v, bool)
+                for k, v in r.items()
+            )
+        )
+
+    if training is not None and not (
+        isinstance(training, list) and len(training) == n and all(map(is_record, training))
+    ):
+        raise bad("training", f"a list of {n} mappings metric -> number, each with {BEST_BY}")
     return dict(meta)
 
 
@@ -461,6 +485,19 @@ def load_controllers(
     *,
     allowed_modules: Sequence[str] = (),
 ) -> list[Controller]:
+    """The controllers of :func:`load_controller_set` (same arguments, same checks)."""
+    return load_controller_set(
+        directory, expected_sha256, build, allowed_modules=allowed_modules
+    ).controllers
+
+
+def load_controller_set(
+    directory: Path | str,
+    expected_sha256: str | None = None,
+    build: Any = None,
+    *,
+    allowed_modules: Sequence[str] = (),
+) -> ControllerSet:
     """Read a controllers product written by :func:`save_controllers`, checked completely.
 
     Parameters
@@ -480,14 +517,16 @@ def load_controllers(
 
     Returns
     -------
-    list of Controller
-        Initialised, trained, reset (x = 0), in the saved order.
+    ControllerSet
+        The controllers, initialised, trained, reset (x = 0), in the saved order, and their
+        training record (metadata ``training``) if the product has one.
 
     Raises
     ------
     tmaze.products.ProductError
         One line naming the file and key or array: a failed checksum, an unknown format, a
-        file list other than ``model.yaml`` and ``weights.npz``, incomplete metadata, a model
+        file list other than ``model.yaml`` and ``weights.npz``, incomplete or malformed
+        metadata (``training`` included), a model
         file that is not plain data or not a valid graph (or names modules of its own),
         ``node_dims`` other than the graph's, or an array that is not exactly a weight of its
         node (attribute, dtype, shape, sparse structure, finiteness).
@@ -560,4 +599,7 @@ def load_controllers(
         controllers.append(
             Controller(model, np.asarray(meta["output_scale"][i]), name=meta["names"][i])
         )
-    return controllers
+    training = meta.get("training")
+    if training is not None:
+        training = [{k: float(v) for k, v in record.items()} for record in training]
+    return ControllerSet(controllers, training)

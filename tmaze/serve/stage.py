@@ -18,7 +18,7 @@ from tmaze.config import ServeConfig, to_object
 from tmaze.errors import ConfigError
 from tmaze.models.controller import Controller
 from tmaze.models.graph import user_allowlist
-from tmaze.models.store import load_controllers
+from tmaze.models.store import load_controller_set
 from tmaze.products import manifest_sha256
 from tmaze.serve.engine import make_engine
 from tmaze.serve.priority import set_realtime_priority
@@ -34,23 +34,43 @@ ENDPOINT_FILE = "endpoint"
 
 @dataclass(frozen=True)
 class ServedControllers:
-    """The controllers a server holds, with where they came from and their manifest digest."""
+    """The controllers a server holds, with where they came from and their manifest digest.
+
+    ``reservoirs[i]`` is the index in the source's set of served controller ``i``."""
 
     controllers: list[Controller]
     source: str
     sha256: str
+    reservoirs: list[int]
 
 
 def load_served_controllers(
     path: Path, expected_sha256: str | None, cfg: DictConfig, source: str
 ) -> ServedControllers:
     """The serve stage's input loader (``stage_main(consumes=...)``): checksums verified
-    against the digest MLflow recorded (or, for a local folder, its own manifest) and the
-    controllers rebuilt. Unlike a table cell's, they are not fitted to the config's robot
-    or ``protocol.reservoirs``: a server serves whatever it is given and says so in HELLO.
-    Custom node classes come only from the user's ``model.allowed_modules``."""
-    controllers = load_controllers(path, expected_sha256, allowed_modules=user_allowlist(cfg))
-    return ServedControllers(controllers, source, manifest_sha256(path))
+    against the digest MLflow recorded (or, for a local folder, its own manifest), the whole
+    product checked and the controllers rebuilt; ``serve.reservoir`` chooses all of them,
+    the best (lowest training ``nrmse_turn``) or one by index, served as controller 0.
+    Unlike a table cell's, they are not fitted to the config's robot or
+    ``protocol.reservoirs``: a server serves whatever it is given and says so in HELLO.
+    Custom node classes come only from the user's ``model.allowed_modules``.
+
+    Raises
+    ------
+    tmaze.errors.ConfigError
+        ``serve.reservoir`` names no controller of the source (an index past its last, or
+        ``best`` of controllers that record no training metrics).
+    """
+    found = load_controller_set(path, expected_sha256, allowed_modules=user_allowlist(cfg))
+    choice = to_object(cfg.serve, ServeConfig).reservoir
+    if choice == "all":
+        reservoirs = list(range(len(found.controllers)))
+    else:
+        reservoirs = [found.select(choice, "serve.reservoir")]
+        source = f"{source} (reservoir {reservoirs[0]})"
+    return ServedControllers(
+        [found.controllers[i] for i in reservoirs], source, manifest_sha256(path), reservoirs
+    )
 
 
 @dataclass
@@ -114,6 +134,7 @@ def open_server(
             "source": served.source,
             "sha256": served.sha256,
             "names": [str(c.name) for c in served.controllers],
+            "reservoirs": served.reservoirs,
         }
     }
     engine = make_engine(served.controllers, settings.engine)
@@ -131,6 +152,7 @@ def server_tags(server: ControllerServer) -> dict[str, str]:
         "tmaze.serve.endpoint": str(server.endpoint),
         "tmaze.serve.engine": server.engine.name,
         "tmaze.serve.n_controllers": str(server.info.n_controllers),
+        "tmaze.serve.reservoirs": ",".join(map(str, controllers.get("reservoirs", []))),
         "tmaze.serve.token_required": str(server.token_required).lower(),
         "tmaze.serve.realtime_priority": str(server.settings.realtime_priority),
     }

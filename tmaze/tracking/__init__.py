@@ -7,7 +7,7 @@ seconds to import). One concern per module:
 - :mod:`~tmaze.tracking.store` -- opening the store safely (:func:`configure`)
 - :mod:`~tmaze.tracking.provenance` -- config hashes, code version, products, upstream lookup
 - :mod:`~tmaze.tracking.runs` -- stage runs, cell runs, reuse, faults (:func:`stage_run`)
-- :mod:`~tmaze.tracking.models` -- controllers as pyfunc models built from code
+- :mod:`~tmaze.tracking.models` -- controller sets as pyfunc models built from code
 - :mod:`~tmaze.tracking.sweep` -- the Hydra callback behind every multirun's parent run
 
 The stages use it through :func:`tmaze.app.stage_main`; directly::
@@ -24,7 +24,12 @@ as tags and the traceback as ``error/traceback.txt``; ``KeyboardInterrupt`` and 
 KILLED; a run whose process died without ending it is ended KILLED by the next start.
 """
 
-from tmaze.tracking.models import LoggedController, load_model_controller, log_controllers
+from tmaze.tracking.models import (
+    LoggedControllers,
+    load_model_controller,
+    load_model_controllers,
+    log_controllers,
+)
 from tmaze.tracking.provenance import (
     CONTROLLERS,
     DEMOS,
@@ -59,7 +64,7 @@ __all__ = [
     "PRODUCTS",
     "RUN_RECORD",
     "TRACEBACK_ARTIFACT",
-    "LoggedController",
+    "LoggedControllers",
     "MLflowSweepCallback",
     "Product",
     "StageRun",
@@ -75,6 +80,7 @@ __all__ = [
     "flatten_config",
     "lineage_dataset",
     "load_model_controller",
+    "load_model_controllers",
     "log_controllers",
     "pin_blas_threads",
     "product_hash",

@@ -1,25 +1,34 @@
-"""Trained controllers as MLflow models: one pyfunc model per controller, data only.
+"""Trained controllers as MLflow models: one pyfunc model per controller set, data only.
 
-Each controller is a *logged model* (MLflow 3's ``models:/m-...``) of the run that trained
-it, built from code: its code is :mod:`tmaze.tracking.pyfunc_controller` (MLflow's
-models-from-code), its artifacts the controller's product folder (arrays + YAML, see
-:mod:`tmaze.models.store`) -- nothing pickled. The model carries exactly its own record:
+The ``protocol.reservoirs`` controllers one (env, sensors) pair trains are one *logged model*
+(MLflow 3's ``models:/m-...``) of the run that trained them, built from code: its code is
+:mod:`tmaze.tracking.pyfunc_controller` (MLflow's models-from-code), its artifacts the set's
+controllers product (arrays + YAML, see :mod:`tmaze.models.store`) -- nothing pickled.
+Controller ``i`` of the set is reservoir ``i``. The model carries exactly its own record:
 
-- name ``<env>-s<sensors>-<model>-r<reservoir>-<run id[:8]>``, unique and readable;
-- params: the config that determines the controller (seed, env, robot, demonstrator,
-  model, trainer, ``protocol.reservoirs``) and its ``reservoir`` index;
-- metrics: its own training NRMSE (``nrmse_turn``, ``nrmse_speed``, ``n_samples``);
-- tag ``tmaze.sha256.controller``: the manifest digest our loaders verify;
-- a tensor signature ``(-1, n_inputs) float64 -> (-1, 2) float64``, pinned requirements and
-  the project's code (and that of custom nodes) as ``code_paths``, so it loads in a fresh
-  environment.
+- name ``<env>-s<sensors>-<model>-<run id[:8]>``, unique and readable;
+- params: the config that determines the set (seed, env, robot, demonstrator, model,
+  trainer, ``protocol.reservoirs``);
+- metrics: each reservoir's training NRMSE (``nrmse_turn``, ``nrmse_speed``, ``n_samples``)
+  with the reservoir index as ``step``;
+- tags ``tmaze.sha256.controller`` (the manifest digest our loaders verify),
+  ``tmaze.reservoirs`` (how many) and ``tmaze.best_reservoir`` (the lowest training
+  ``nrmse_turn``: what loading and ``predict`` choose unless told otherwise);
+- a tensor signature ``(-1, n_inputs) float64 -> (-1, 2) float64`` with the inference param
+  ``reservoir`` (default: the best), pinned requirements and the project's code (and that of
+  custom nodes) as ``code_paths``, so it loads in a fresh environment.
 
 The models are written with MLflow's public LoggedModel API (create, save the pyfunc flavor,
 upload, finalize, link to the run) rather than ``mlflow.pyfunc.log_model``, which copies the
 run's params over the model's own and its step's run metrics onto the model, and loads the
-model back to check an input example. With ``tracking.register: true`` every controller is
-also a version of the registered model ``<experiment>-<env>-s<sensors>-<model>``, whose alias
-``best`` follows the lowest training ``nrmse_turn`` (training data only, never test episodes).
+model back to check an input example. MLflow records a model's metrics on its run too; the
+run's own value of a training metric is then written after them, one step past the last
+reservoir (:meth:`tmaze.tracking.runs.StageRun.log_metrics`), so it stays the run's.
+
+With ``tracking.register: true`` every set is also a version of the registered model
+``<experiment>-<env>-s<sensors>-<model>`` (version tags ``reservoir``: its best reservoir,
+``nrmse_turn`` and ``nrmse_speed``: that reservoir's), whose alias ``best`` follows the
+version with the lowest ``nrmse_turn`` (training data only, never test episodes).
 """
 
 from __future__ import annotations
@@ -45,9 +54,13 @@ log = logging.getLogger(__name__)
 MODEL_TYPE = "tmaze-controller"
 BEST_ALIAS = "best"
 TAG_MODEL_SHA = TAG_SHA256 + "controller"
-MODEL_ARTIFACT = (
-    "controller"  # = tmaze.tracking.pyfunc_controller.ARTIFACT (that file imports mlflow)
-)
+# = tmaze.tracking.pyfunc_controller.ARTIFACT (that file imports mlflow); named when a model
+# held one controller, kept so that those models still load (as sets of one)
+MODEL_ARTIFACT = "controller"
+TAG_RESERVOIRS = "tmaze.reservoirs"
+TAG_BEST = "tmaze.best_reservoir"
+RESERVOIR_PARAM = "reservoir"
+"""The inference param of a logged set's ``predict`` (= pyfunc_controller.RESERVOIR_PARAM)."""
 REQUIREMENTS = (
     "mlflow",
     "reservoirpy",
@@ -67,12 +80,27 @@ METRICS_PER_BATCH = 1000
 
 
 @dataclass(frozen=True)
-class LoggedController:
-    """A controller logged as an MLflow model."""
+class LoggedControllers:
+    """The controller set of one (env, sensors) pair, logged as one MLflow model.
+
+    Attributes
+    ----------
+    model_id, name : str
+    uri : str
+        ``models:/<model_id>``.
+    reservoirs : int
+        How many controllers it holds (controller ``i`` is reservoir ``i``).
+    best : int
+        The reservoir with the lowest training ``nrmse_turn``.
+    registered_version : str or None
+        Its version of the registered model, with ``tracking.register: true``.
+    """
 
     model_id: str
     name: str
-    uri: str  # models:/<model_id>
+    uri: str
+    reservoirs: int
+    best: int
     registered_version: str | None = None
 
 
@@ -81,13 +109,13 @@ def model_label(cfg: DictConfig) -> str:
     return str(cfg.model.get("name", "model"))
 
 
-def model_name(cfg: DictConfig, reservoir: int, run_id: str) -> str:
-    """``<env>-s<sensors>-<model>-r<reservoir>-<run id[:8]>``, e.g. ``B-s3-esn-r4-0f3a9c1e``."""
-    return f"{cfg.env.name}-s{cfg.robot.n_sensors}-{model_label(cfg)}-r{reservoir}-{run_id[:8]}"
+def model_name(cfg: DictConfig, run_id: str) -> str:
+    """``<env>-s<sensors>-<model>-<run id[:8]>``, e.g. ``B-s3-esn-0f3a9c1e``."""
+    return f"{cfg.env.name}-s{cfg.robot.n_sensors}-{model_label(cfg)}-{run_id[:8]}"
 
 
-def controller_params(cfg: DictConfig, reservoir: int) -> dict[str, str]:
-    """The config that determines controller ``reservoir`` of ``cfg``, flattened."""
+def controller_params(cfg: DictConfig) -> dict[str, str]:
+    """The config that determines the controller set of ``cfg``, flattened."""
     data: dict[str, Any] = {}
     for key in CONTROLLERS.keys:
         node = data
@@ -98,22 +126,24 @@ def controller_params(cfg: DictConfig, reservoir: int) -> dict[str, str]:
         node[leaf] = (
             OmegaConf.to_container(value, resolve=True) if OmegaConf.is_config(value) else value
         )
-    flat = flatten_config(data)
-    flat["reservoir"] = str(reservoir)
-    return flat
+    return flatten_config(data)
 
 
-def describe_controller(
-    cfg: DictConfig, reservoir: int, metrics: Mapping[str, float], run_id: str
+def describe_controllers(
+    cfg: DictConfig, training: Sequence[Mapping[str, float]], best: int, run_id: str
 ) -> str:
-    """A logged controller's description: its cell, seed, model and training NRMSE."""
+    """A logged set's description: its pair, seed, model, size and best training NRMSE."""
+    metrics = training[best]
     return (
-        f"Controller {reservoir} of env {cfg.env.name}, {cfg.robot.n_sensors} sensors: model "
-        f"{cfg.model.get('name')}, seed {cfg.seed}, {cfg.demonstrator.n_demos} demonstrations; "
-        f"training NRMSE turn {metrics.get('nrmse_turn', float('nan')):.3f}, speed "
-        f"{metrics.get('nrmse_speed', float('nan')):.3f}. Trained by run {run_id}. Load it with "
-        f'`tmaze.tracking.load_model_controller("models:/" + model_id)` (runs no code from '
-        f"the store) or `mlflow.pyfunc.load_model`."
+        f"The {len(training)} controllers of env {cfg.env.name}, {cfg.robot.n_sensors} "
+        f"sensors: model {cfg.model.get('name')}, seed {cfg.seed}, "
+        f"{cfg.demonstrator.n_demos} demonstrations each; best reservoir {best} (training "
+        f"NRMSE turn {metrics.get('nrmse_turn', float('nan')):.3f}, speed "
+        f"{metrics.get('nrmse_speed', float('nan')):.3f}); each reservoir's metrics at its "
+        f"index as step. Trained by run {run_id}. Load one with "
+        f'`tmaze.tracking.load_model_controller("models:/" + model_id, reservoir=i)` (runs no '
+        f"code from the store; default the best) or `mlflow.pyfunc.load_model` and "
+        f'`predict(u, params={{"reservoir": i}})`.'
     )
 
 
@@ -153,7 +183,7 @@ def project_code(modules: Sequence[str] = LOADER_MODULES) -> Path:
     ``import`` statements, including those inside functions), made once per process.
 
     A logged controller carries this as its code instead of the whole package (a tenth of
-    the files to copy, upload and delete for each of a paper run's forty models).
+    the files to copy, upload and delete for each model).
 
     Returns
     -------
@@ -223,14 +253,17 @@ def code_paths(model_cfg: DictConfig | Mapping[str, Any]) -> list[str]:
     return paths
 
 
-def _signature(n_inputs: int) -> Any:
+def _signature(n_inputs: int, best: int) -> Any:
+    """``(-1, n_inputs) float64 -> (-1, 2) float64``, with the inference param ``reservoir``
+    (an int, default ``best``)."""
     import numpy as np
     from mlflow.models import ModelSignature
-    from mlflow.types import Schema, TensorSpec
+    from mlflow.types import ParamSchema, ParamSpec, Schema, TensorSpec
 
     return ModelSignature(
         inputs=Schema([TensorSpec(np.dtype(np.float64), (-1, n_inputs))]),
         outputs=Schema([TensorSpec(np.dtype(np.float64), (-1, 2))]),
+        params=ParamSchema([ParamSpec(RESERVOIR_PARAM, "long", best)]),
     )
 
 
@@ -241,37 +274,40 @@ def log_controllers(
     trained: Sequence[Any],
     register: bool = False,
     registry_prefix: str = "tmaze",
-) -> list[LoggedController]:
-    """Log each trained controller of ``cfg``'s (env, sensors) pair as its own model.
+) -> LoggedControllers:
+    """Log the trained controller set of ``cfg``'s (env, sensors) pair as one model.
 
     Parameters
     ----------
     run_id, experiment_id : str
-        The run that trained them (the models' source run) and its experiment.
+        The run that trained them (the model's source run) and its experiment.
     cfg : DictConfig
         The composed config they were trained with (a cell's, for the paper stage).
     trained : sequence of tmaze.protocol.TrainedController
-        In reservoir order; ``.controller`` and ``.metrics`` are used.
+        In reservoir order (at least one); ``.controller`` and ``.metrics`` are used.
     register : bool
-        Also register each as a version of ``<registry_prefix>-<env>-s<sensors>-<model>``
-        and move the alias ``best`` to the lowest training ``nrmse_turn``.
+        Also register the set as a version of ``<registry_prefix>-<env>-s<sensors>-<model>``
+        and move the alias ``best`` to it if its best reservoir has the lowest training
+        ``nrmse_turn`` of all versions.
 
     Returns
     -------
-    list of LoggedController
+    LoggedControllers
     """
     from mlflow.tracking import MlflowClient
 
+    if len(trained) == 0:
+        raise ValueError("log_controllers needs at least one trained controller")
     client = MlflowClient()
     # MLflow warns at every save that there is no input example (on purpose: it would load
-    # each model back to check it); forty controllers would bury the console
+    # the model back to check it)
     quiet = logging.getLogger("mlflow.pyfunc")
     previous = quiet.level
     quiet.setLevel(logging.ERROR)
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=".*input example was not provided.*")
-            logged = _log_each(client, run_id, experiment_id, cfg, trained)
+            logged = _log_set(client, run_id, experiment_id, cfg, trained)
     finally:
         quiet.setLevel(previous)
     if register:
@@ -281,17 +317,16 @@ def log_controllers(
 
 @dataclass(frozen=True)
 class _ModelTemplate:
-    """A pyfunc model folder that ``mlflow.pyfunc.save_model`` wrote for one controller,
-    reused for every other controller logged by this process with the same code and
-    requirements (any (env, sensors) pair, any input size).
+    """A pyfunc model folder that ``mlflow.pyfunc.save_model`` wrote for one controller set,
+    reused for every other set logged by this process with the same code and requirements
+    (any (env, sensors) pair, any input size, any number of reservoirs).
 
-    Their folders differ only in the controller artifact and in the MLmodel's identity
+    Their folders differ only in the controllers artifact and in the MLmodel's identity
     (model id, artifact location, creation time, the artifact's source, the folder size)
-    and signature (the input width). ``save_model`` would check every pinned requirement
-    against the installed packages and copy the project's code again for each of them
-    (~0.15 s a model, most of the logging of forty controllers); the copy is made here from
-    MLflow's own output, and the MLmodel is rewritten through MLflow's
-    :class:`~mlflow.models.Model`.
+    and signature (the input width, the default reservoir). ``save_model`` would check
+    every pinned requirement against the installed packages and copy the project's code
+    again for each of them (~0.15 s a model); the copy is made here from MLflow's own
+    output, and the MLmodel is rewritten through MLflow's :class:`~mlflow.models.Model`.
     """
 
     path: Path  # the saved folder without the controller artifact
@@ -313,10 +348,10 @@ class _ModelTemplate:
         size = (model.model_size_bytes or 0) - (get_total_file_size(saved / artifact) or 0)
         return cls(path, artifact, size)
 
-    def write(self, local: Path, folder: Path, identity: Any, n_inputs: int) -> None:
-        """The model folder of the controller product ``folder`` (``n_inputs`` inputs) at
-        ``local``, with the identity (model id, run, artifact location, time) of the
-        ``Model`` ``identity``."""
+    def write(self, local: Path, folder: Path, identity: Any, signature: Any) -> None:
+        """The model folder of the controllers product ``folder`` at ``local``, with the
+        identity (model id, run, artifact location, time) of the ``Model`` ``identity`` and
+        its own ``signature``."""
         import shutil
 
         from mlflow.models import Model
@@ -327,7 +362,7 @@ class _ModelTemplate:
         model = Model.load(str(self.path / "MLmodel"))
         for key in ("artifact_path", "run_id", "model_uuid", "model_id", "utc_time_created"):
             setattr(model, key, getattr(identity, key))
-        model.signature = _signature(n_inputs)
+        model.signature = signature
         model.flavors["python_function"]["artifacts"][MODEL_ARTIFACT]["uri"] = str(folder)
         model.model_size_bytes = self.base_size + (get_total_file_size(folder) or 0)
         model.save(str(local / "MLmodel"))
@@ -348,131 +383,135 @@ def _template_folder() -> Path:
     return folder
 
 
-def _log_each(
+def _log_set(
     client: Any, run_id: str, experiment_id: str, cfg: DictConfig, trained: Sequence[Any]
-) -> list[LoggedController]:
+) -> LoggedControllers:
     import mlflow.pyfunc
     from mlflow.entities import LoggedModelOutput, LoggedModelStatus, Metric
     from mlflow.models import Model
 
+    from tmaze.models.controller import BEST_BY, best_index
     from tmaze.models.store import save_controllers
 
     requirements = _pip_requirements()
     paths = code_paths(cfg.model)
-    logged, outputs, metrics = [], [], []
     template_key = (tuple(paths), tuple(requirements))
-    for reservoir, item in enumerate(trained):
-        controller = item.controller
-        name = model_name(cfg, reservoir, run_id)
-        with tempfile.TemporaryDirectory(prefix="tmaze-model-") as tmp:
-            folder = Path(tmp) / MODEL_ARTIFACT
-            sha = save_controllers(
-                [controller],
-                cfg.model,
-                folder,
-                {
-                    "env": str(cfg.env.name),
-                    "sensors": int(cfg.robot.n_sensors),
-                    "seed": int(cfg.seed),
-                    "reservoir": reservoir,
-                },
+    training = [dict(item.metrics) for item in trained]
+    best = best_index([float(m[BEST_BY]) for m in training])
+    n_inputs = trained[0].controller.n_inputs
+    name = model_name(cfg, run_id)
+    with tempfile.TemporaryDirectory(prefix="tmaze-model-") as tmp:
+        folder = Path(tmp) / MODEL_ARTIFACT
+        sha = save_controllers(
+            [item.controller for item in trained],
+            cfg.model,
+            folder,
+            {
+                "env": str(cfg.env.name),
+                "sensors": int(cfg.robot.n_sensors),
+                "seed": int(cfg.seed),
+                "training": training,
+            },
+        )
+        model = client.create_logged_model(
+            experiment_id,
+            name=name,
+            source_run_id=run_id,
+            params=controller_params(cfg),
+            tags={
+                TAG_MODEL_SHA: sha,
+                TAG_RESERVOIRS: str(len(trained)),
+                TAG_BEST: str(best),
+                NOTE_TAG: describe_controllers(cfg, training, best, run_id),
+            },
+            model_type=MODEL_TYPE,
+        )
+        local = Path(tmp) / "model"
+        mlflow_model = Model(
+            artifact_path=model.artifact_location,
+            run_id=run_id,
+            model_uuid=model.model_id,
+            model_id=model.model_id,
+        )
+        signature = _signature(n_inputs, best)
+        template = _TEMPLATES.get(template_key)
+        if template is not None:
+            template.write(local, folder, mlflow_model, signature)
+        else:
+            mlflow.pyfunc.save_model(
+                str(local),
+                python_model=pyfunc_code_path(),
+                artifacts={MODEL_ARTIFACT: str(folder)},
+                signature=signature,
+                pip_requirements=requirements,
+                code_paths=paths,
+                mlflow_model=mlflow_model,
             )
-            model = client.create_logged_model(
-                experiment_id,
-                name=name,
-                source_run_id=run_id,
-                params=controller_params(cfg, reservoir),
-                tags={
-                    TAG_MODEL_SHA: sha,
-                    "tmaze.reservoir": str(reservoir),
-                    NOTE_TAG: describe_controller(cfg, reservoir, item.metrics, run_id),
-                },
-                model_type=MODEL_TYPE,
+            _TEMPLATES[template_key] = _ModelTemplate.keep(
+                local, _template_folder() / str(len(_TEMPLATES))
             )
-            local = Path(tmp) / "model"
-            mlflow_model = Model(
-                artifact_path=model.artifact_location,
-                run_id=run_id,
-                model_uuid=model.model_id,
-                model_id=model.model_id,
-            )
-            template = _TEMPLATES.get(template_key)
-            if template is not None:
-                template.write(local, folder, mlflow_model, controller.n_inputs)
-            else:
-                mlflow.pyfunc.save_model(
-                    str(local),
-                    python_model=pyfunc_code_path(),
-                    artifacts={MODEL_ARTIFACT: str(folder)},
-                    signature=_signature(controller.n_inputs),
-                    pip_requirements=requirements,
-                    code_paths=paths,
-                    mlflow_model=mlflow_model,
-                )
-                _TEMPLATES[template_key] = _ModelTemplate.keep(
-                    local, _template_folder() / str(len(_TEMPLATES))
-                )
-            client.log_model_artifacts(model.model_id, str(local))
-        client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
-        outputs.append(LoggedModelOutput(model.model_id, step=reservoir))
-        now = int(time.time() * 1000)
-        metrics += [
-            Metric(k, float(v), now, 0, model_id=model.model_id, run_id=run_id)
-            for k, v in item.metrics.items()
-        ]
-        logged.append(LoggedController(model.model_id, name, f"models:/{model.model_id}"))
-    # one write each for every model's link to the run and metrics (each still carries its
-    # model id), not one per model
-    client.log_outputs(run_id, outputs)
+        client.log_model_artifacts(model.model_id, str(local))
+    client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
+    client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=0)])
+    now = int(time.time() * 1000)
+    metrics = [
+        Metric(k, float(v), now, reservoir, model_id=model.model_id, run_id=run_id)
+        for reservoir, record in enumerate(training)
+        for k, v in record.items()
+    ]
     for start in range(0, len(metrics), METRICS_PER_BATCH):
         client.log_batch(run_id, metrics=metrics[start : start + METRICS_PER_BATCH])
-    return logged
+    return LoggedControllers(model.model_id, name, f"models:/{model.model_id}", len(trained), best)
 
 
 def _register(
     client: Any,
     cfg: DictConfig,
     trained: Sequence[Any],
-    logged: list[LoggedController],
+    logged: LoggedControllers,
     prefix: str,
-) -> list[LoggedController]:
+) -> LoggedControllers:
+    import dataclasses
+
     from mlflow.exceptions import MlflowException
 
     registered = f"{prefix}-{cfg.env.name}-s{cfg.robot.n_sensors}-{model_label(cfg)}"
     try:
         client.create_registered_model(
             registered,
-            description=f"tmaze controllers for env {cfg.env.name}, {cfg.robot.n_sensors} "
-            f"sensors, model {cfg.model.get('name')}; alias '{BEST_ALIAS}': lowest training "
-            f"nrmse_turn",
+            description=f"tmaze controller sets for env {cfg.env.name}, "
+            f"{cfg.robot.n_sensors} sensors, model {model_label(cfg)}: one version per "
+            f"trained set (tag '{RESERVOIR_PARAM}': its best reservoir, with that "
+            f"reservoir's training NRMSE); alias '{BEST_ALIAS}': the lowest nrmse_turn",
         )
     except MlflowException:
         pass  # exists
-    out = []
-    for item, entry in zip(trained, logged, strict=True):
-        version = client.create_model_version(
-            registered,
-            source=entry.uri,
-            model_id=entry.model_id,
-            tags={k: str(v) for k, v in item.metrics.items()},
-        )
-        out.append(LoggedController(entry.model_id, entry.name, entry.uri, str(version.version)))
-    best = min(range(len(out)), key=lambda i: trained[i].metrics["nrmse_turn"])
-    candidate = trained[best].metrics["nrmse_turn"]
+    metrics = trained[logged.best].metrics
+    version = client.create_model_version(
+        registered,
+        source=logged.uri,
+        model_id=logged.model_id,
+        tags={
+            RESERVOIR_PARAM: str(logged.best),
+            "reservoirs": str(logged.reservoirs),
+            **{k: str(v) for k, v in metrics.items()},
+        },
+    )
+    candidate = float(metrics["nrmse_turn"])
     try:
         current = client.get_model_version_by_alias(registered, BEST_ALIAS)
         current_value = float(current.tags.get("nrmse_turn", "inf"))
     except MlflowException:
         current_value = float("inf")
     if candidate < current_value:
-        client.set_registered_model_alias(registered, BEST_ALIAS, out[best].registered_version)
-    return out
+        client.set_registered_model_alias(registered, BEST_ALIAS, str(version.version))
+    return dataclasses.replace(logged, registered_version=str(version.version))
 
 
-def download_model_controller(model_uri: str, dst: Path) -> tuple[Path, str]:
+def download_model_controllers(model_uri: str, dst: Path) -> tuple[Path, str]:
     """The ``controller/`` artifact (a controllers product: arrays + YAML) of a logged
-    model, downloaded into ``dst`` without running any of the model's code, and the digest
-    recorded on the model (tag ``tmaze.sha256.controller``) to verify it against.
+    controller set, downloaded into ``dst`` without running any of the model's code, and
+    the digest recorded on the model (tag ``tmaze.sha256.controller``) to verify it against.
 
     Parameters
     ----------
@@ -492,10 +531,22 @@ def download_model_controller(model_uri: str, dst: Path) -> tuple[Path, str]:
     client = MlflowClient()
     ref = model_uri.removeprefix("models:/")
     name, _, version = ref.partition("/")
-    if version:  # a registered model's version or alias: its logged model
-        model_id = client.get_model_version(name, version).model_id
-    elif "@" in ref:
-        model_id = client.get_model_version_by_alias(*ref.split("@", 1)).model_id
+    if version or "@" in ref:  # a registered model's version or alias: its logged model
+        registered = (
+            client.get_model_version(name, version)
+            if version
+            else client.get_model_version_by_alias(*ref.split("@", 1))
+        )
+        # a SQLite registry does not keep a version's model_id; its source is our models:/ URI
+        source = str(registered.source or "")
+        model_id = registered.model_id or (
+            source.removeprefix("models:/") if source.startswith("models:/m-") else None
+        )
+        if not model_id:
+            raise ProductError(
+                f"{model_uri}: version {registered.version} is not a logged tmaze controller set "
+                f"(source {source!r}); refusing to load it"
+            )
     else:
         model_id = ref
     model = client.get_logged_model(model_id)
@@ -508,12 +559,14 @@ def download_model_controller(model_uri: str, dst: Path) -> tuple[Path, str]:
     return Path(local), sha
 
 
-def load_model_controller(model_uri: str, allowed_modules: Sequence[str] = ()) -> Any:
-    """The Controller of a logged model, without running any of the model's code.
+def load_model_controllers(model_uri: str, allowed_modules: Sequence[str] = ()) -> Any:
+    """The controller set of a logged model, without running any of the model's code.
 
-    Downloads the model's ``controller/`` artifact (arrays + YAML), verifies it against the
-    digest recorded on the model (tag ``tmaze.sha256.controller``) and rebuilds it with the
-    graph builder; ``mlflow.pyfunc.load_model`` would execute the model's code file instead.
+    Downloads the model's ``controller/`` artifact (arrays + YAML), verifies every file
+    against the digest recorded on the model (tag ``tmaze.sha256.controller``) and checks it
+    completely (:func:`tmaze.models.store.load_controller_set`) before rebuilding the
+    controllers with the graph builder; ``mlflow.pyfunc.load_model`` would execute the
+    model's code file instead.
 
     Parameters
     ----------
@@ -525,12 +578,42 @@ def load_model_controller(model_uri: str, allowed_modules: Sequence[str] = ()) -
 
     Returns
     -------
-    tmaze.models.controller.Controller
-        Reset (x = 0), ready to drive the simulator.
+    tmaze.models.controller.ControllerSet
+        Controller ``i`` is reservoir ``i``, each reset (x = 0); ``.best`` is the lowest
+        training ``nrmse_turn`` (of a model that holds one controller, as older tmaze logged
+        them: that one).
     """
-    from tmaze.models.store import load_controllers
+    from tmaze.models.store import load_controller_set
 
     with tempfile.TemporaryDirectory(prefix="tmaze-model-") as tmp:
-        local, sha = download_model_controller(model_uri, Path(tmp))
-        (controller,) = load_controllers(local, sha, allowed_modules=allowed_modules)
-    return controller
+        local, sha = download_model_controllers(model_uri, Path(tmp))
+        return load_controller_set(local, sha, allowed_modules=allowed_modules)
+
+
+def load_model_controller(
+    model_uri: str, allowed_modules: Sequence[str] = (), reservoir: int | str | None = None
+) -> Any:
+    """One controller of a logged set (:func:`load_model_controllers`, same checks).
+
+    Parameters
+    ----------
+    model_uri : str
+        ``models:/<model_id>`` (or a registered ``models:/<name>/<version>``, ``@<alias>``).
+    allowed_modules : sequence of str, default ()
+        As for :func:`load_model_controllers`.
+    reservoir : int, "best" or None, default None
+        Which controller: an index ``0..n-1``; None or ``"best"``: the lowest training
+        ``nrmse_turn`` (tag ``tmaze.best_reservoir``; a registered version's ``reservoir``).
+
+    Returns
+    -------
+    tmaze.models.controller.Controller
+        Reset (x = 0), ready to drive the simulator.
+
+    Raises
+    ------
+    tmaze.errors.ConfigError
+        ``reservoir`` is not an index of the set nor ``best``.
+    """
+    controllers = load_model_controllers(model_uri, allowed_modules)
+    return controllers.controllers[controllers.select(reservoir)]

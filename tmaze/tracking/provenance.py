@@ -490,12 +490,14 @@ def _explicit(spec: str, product: Product, tracking_on: bool, key: bytes | None 
     """The upstream product ``inputs.<name>`` names: a logged model, a local folder, or a
     run of the store; with a signing ``key`` (``tracking.sign_key_env``) a run's product is
     taken only if its HMAC verifies -- a local folder is the user's own choice of trust."""
-    if spec.startswith("models:/") and tracking_on:  # a logged controller (the serve stage)
+    if spec.startswith("models:/") and tracking_on:  # a logged controller set (the serve stage)
         import tempfile
 
-        from tmaze.tracking.models import download_model_controller
+        from tmaze.tracking.models import download_model_controllers
 
-        folder, sha = download_model_controller(spec, Path(tempfile.mkdtemp(prefix="tmaze-model-")))
+        folder, sha = download_model_controllers(
+            spec, Path(tempfile.mkdtemp(prefix="tmaze-model-"))
+        )
         origin = f"logged model {spec} (named by inputs.{product.name})"
         return Upstream(product.name, spec, None, sha, folder, explicit=True, origin=origin)
     path = Path(spec)

@@ -313,6 +313,8 @@ class StageRun:
     cells: list[DictConfig] | None = None
     origin: str = ""
     _live: bool = field(default=False, repr=False)
+    # the last step a logged model's metrics took on this run, by key (log_controllers)
+    _model_steps: dict[str, int] = field(default_factory=dict, repr=False)
 
     @property
     def experiment_id(self) -> str | None:
@@ -334,7 +336,10 @@ class StageRun:
         ----------
         metrics : mapping of str to float
         step : int, optional
-            Step of the metric history; default 0.
+            Step of the metric history. Default 0, except for a key a logged controller set
+            of this run has metrics of (one per reservoir, step = reservoir index, which
+            MLflow records on the run too): one step past its last reservoir, because the
+            run's value of a metric is the one of the highest step.
         model_id : str, optional
             Link the metrics to this logged model (they show on the model's page).
         """
@@ -345,7 +350,14 @@ class StageRun:
 
         now = int(time.time() * 1000)
         items = [
-            Metric(metric_key(k), float(v), now, step or 0, model_id=model_id, run_id=self.run_id)
+            Metric(
+                metric_key(k),
+                float(v),
+                now,
+                self._model_steps.get(metric_key(k), -1) + 1 if step is None else step,
+                model_id=model_id,
+                run_id=self.run_id,
+            )
             for k, v in metrics.items()
         ]
         client = MlflowClient()
@@ -445,26 +457,32 @@ class StageRun:
             ],
         )
 
-    def log_controllers(self, cfg: DictConfig, trained: Sequence[Any]) -> list[Any]:
-        """Log each trained controller of ``cfg`` as its own MLflow model of this run.
+    def log_controllers(self, cfg: DictConfig, trained: Sequence[Any]) -> Any:
+        """Log the trained controller set of ``cfg`` (one (env, sensors) pair) as one MLflow
+        model of this run.
 
-        See :mod:`tmaze.tracking.models`; with ``tracking.register: true`` they are also
-        registered. Log them before the run's own metrics of step 0: a model's metrics are
-        recorded on the run too, and the run's value must be the last one written.
+        See :mod:`tmaze.tracking.models`; with ``tracking.register: true`` it is also
+        registered. Log it before the run's own training metrics: the model's metrics (step
+        = reservoir index) are recorded on the run too, and :meth:`log_metrics` then writes
+        the run's own one step further, so they stay the run's values.
 
         Returns
         -------
-        list of tmaze.tracking.models.LoggedController
+        tmaze.tracking.models.LoggedControllers or None
+            None when nothing is logged (tracking off, a reused run).
         """
         if not self._writable("log_controllers"):
-            return []
+            return None
         from tmaze.tracking.models import log_controllers
 
         assert self.store is not None and self.run_id is not None
         register = bool(OmegaConf.select(cfg, "tracking.register", default=False))
-        return log_controllers(
+        logged = log_controllers(
             self.run_id, self.store.experiment_id, cfg, trained, register, self.store.experiment
         )
+        for key in trained[0].metrics:
+            self._model_steps[key] = max(self._model_steps.get(key, 0), len(trained) - 1)
+        return logged
 
     def log_model_inputs(self, model_ids: Sequence[str]) -> None:
         """Record logged models as inputs of the run (e.g. the controllers a cell tested)."""

@@ -48,8 +48,9 @@ EXPERIMENT_DESCRIPTION = (
     "tmaze: reservoir-computing robot control on the road sign problem (Antonelo et al., "
     "ICRA 2008). One run per stage execution (tag tmaze.stage: demonstrate, train, evaluate, "
     "paper); paper runs have one nested run per table cell (tmaze.kind=cell); every Hydra "
-    "multirun has a parent run (tmaze.kind=sweep) with a summary table. Controllers are "
-    "logged models named <env>-s<sensors>-<model>-r<reservoir>-<run>. See docs/tracking.md."
+    "multirun has a parent run (tmaze.kind=sweep) with a summary table. Each trained "
+    "(env, sensors) controller set is one logged model named <env>-s<sensors>-<model>-<run>, "
+    "its reservoirs chosen at load or predict time. See docs/tracking.md."
 )
 NOTE_TAG = "mlflow.note.content"
 """MLflow's description tag, shown on run and experiment pages."""
