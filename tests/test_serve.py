@@ -313,7 +313,7 @@ def test_serve_listens_before_its_run_opens_and_a_taken_port_is_a_config_error(
     """serve's prestart: the socket is bound before any run or folder exists, so a taken
     port (or a host that is not this machine's) is one config error naming the key, exit 2;
     the server then takes that very socket."""
-    served = ServedControllers(controllers, "test", "0" * 64)
+    served = ServedControllers(controllers, "test", "0" * 64, [0, 1])
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
@@ -815,6 +815,8 @@ def test_serve_config_composes_and_its_bad_values_name_the_key(monkeypatch) -> N
         ("serve.hello_timeout_s=0", "serve.hello_timeout_s"),
         ("serve.hello_timeout_s=-1", "serve.hello_timeout_s"),
         ("serve.engine=gpu", "serve.engine"),
+        ("serve.reservoir=-1", "serve.reservoir"),
+        ("serve.reservoir=first", "serve.reservoir"),
         ("serve.realtime_priority=100", "serve.realtime_priority"),
         ("serve.require_token=true", "serve.require_token"),
         ("evaluator.engine=remote", "evaluator.endpoint"),
@@ -866,9 +868,10 @@ def test_a_realtime_server_runs_its_event_loop_sched_fifo(controllers, tmp_path)
 
 
 def test_model_and_run_uris_resolve_to_verified_controllers(tmp_path, monkeypatch, sensors):
-    """``inputs.controllers`` of the serve stage as ``models:/`` (a logged controller:
+    """``inputs.controllers`` of the serve stage as ``models:/`` (a logged controller set:
     arrays + YAML, no code run) and ``runs:/<id>/controllers``: downloaded, verified
-    against the recorded digest, stepping exactly like the controllers that were logged."""
+    against the recorded digest, stepping exactly like the controllers that were logged;
+    ``serve.reservoir`` serves all of them, the best or one by index."""
     import mlflow
 
     from tmaze import tracking
@@ -881,7 +884,9 @@ def test_model_and_run_uris_resolve_to_verified_controllers(tmp_path, monkeypatc
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv(tracking.PARENT_RUN_ENV, raising=False)
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    train_cfg = compose_config("train", [*SMALL, "tracking=sqlite", "protocol.reservoirs=2"])
+    train_cfg = compose_config(
+        "train", [*SMALL, "tracking=sqlite", "protocol.reservoirs=3", "tracking.register=true"]
+    )
     store = tracking.configure(train_cfg.tracking)
     trained = train_controllers(train_cfg, progress=False)
     sha = save_controllers([t.controller for t in trained], train_cfg.model, tmp_path / "c")
@@ -889,26 +894,44 @@ def test_model_and_run_uris_resolve_to_verified_controllers(tmp_path, monkeypatc
         mlflow.log_artifacts(str(tmp_path / "c"), "controllers")
         mlflow.set_tags({"tmaze.sha256.controllers": sha, "tmaze.kind": "stage"})
         mlflow.set_tag("tmaze.stage", "train")
-        logged = log_controllers(run.info.run_id, store.experiment_id, train_cfg, trained)
+        logged = log_controllers(
+            run.info.run_id, store.experiment_id, train_cfg, trained, register=True
+        )
 
-    def served(spec: str):
-        cfg = compose_config("serve", ["tracking=sqlite", f"inputs.controllers={spec}"])
+    def served(spec: str, *overrides: str):
+        cfg = compose_config("serve", ["tracking=sqlite", f"inputs.controllers={spec}", *overrides])
         validate(cfg)
         (found,) = tracking.resolve_inputs(cfg, ["controllers"], store.experiment_id).values()
         found = fetch(found, tmp_path / "fetched")
         return load_served_controllers(found.path, found.expected_sha256, cfg, found.source)
 
-    one = served(logged[1].uri)
-    both = served(f"runs:/{run.info.run_id}/controllers")
-    assert len(one.controllers) == 1 and len(both.controllers) == 2
-    assert one.source == logged[1].uri and both.sha256 == sha
     u = sensors[0, :15]
-    expected = reference_commands(trained[1].controller, u)
-    assert np.array_equal(reference_commands(one.controllers[0], u), expected)
-    assert np.array_equal(reference_commands(both.controllers[1], u), expected)
+    expected = [reference_commands(t.controller, u) for t in trained]
+    best = int(np.argmin([t.metrics["nrmse_turn"] for t in trained]))
+    assert logged.best == best
+    whole = served(logged.uri)  # serve.reservoir=all: the set, as from its train run
+    assert whole.source == logged.uri and whole.reservoirs == [0, 1, 2]
+    from_run = served(f"runs:/{run.info.run_id}/controllers")
+    assert from_run.sha256 == sha and from_run.reservoirs == [0, 1, 2]
+    for r in range(3):
+        assert np.array_equal(reference_commands(whole.controllers[r], u), expected[r])
+        assert np.array_equal(reference_commands(from_run.controllers[r], u), expected[r])
+        one = served(logged.uri, f"serve.reservoir={r}")
+        assert len(one.controllers) == 1 and one.reservoirs == [r]
+        assert one.source == f"{logged.uri} (reservoir {r})"
+        assert np.array_equal(reference_commands(one.controllers[0], u), expected[r])
+    for spec in (logged.uri, "models:/tmaze-A-s7-esn@best", "models:/tmaze-A-s7-esn/1"):
+        chosen = served(spec, "serve.reservoir=best")
+        assert chosen.reservoirs == [best]
+        assert np.array_equal(reference_commands(chosen.controllers[0], u), expected[best])
+    # a train run's product names no best without its training record: an index does
+    with pytest.raises(ConfigError, match=r"^serve\.reservoir: got 'best', but these 3"):
+        served(f"runs:/{run.info.run_id}/controllers", "serve.reservoir=best")
+    with pytest.raises(ConfigError, match=r"^serve\.reservoir: got 3; allowed: best or .*0\.\.2"):
+        served(logged.uri, "serve.reservoir=3")
     with pytest.raises(ConfigError, match=r"inputs\.controllers"):  # only serve takes models:/
         validate(
-            compose_config("evaluate", ["tracking=sqlite", f"inputs.controllers={logged[0].uri}"])
+            compose_config("evaluate", ["tracking=sqlite", f"inputs.controllers={logged.uri}"])
         )
 
 
