@@ -127,16 +127,18 @@ def test_stages_chained_through_mlflow_equal_the_paper_cell(tmp_path):
     from tmaze.tracking import load_model_controller
 
     c = client(tmp_path)
-    models = [
+    (model,) = [  # the pair's two controllers are one model
         m
         for m in c.search_logged_models(experiment_ids=[train.info.experiment_id])
         if m.source_run_id == train.info.run_id
     ]
-    assert len(models) == 2
-    commands = load_model_controller(f"models:/{models[0].model_id}").run(
-        np.random.default_rng(0).random((25, 14))
+    assert model.tags["tmaze.reservoirs"] == "2"
+    u = np.random.default_rng(0).random((25, 14))
+    first, second = (
+        load_model_controller(f"models:/{model.model_id}", reservoir=r).run(u) for r in (0, 1)
     )
-    assert commands.shape == (25, 2) and np.isfinite(commands).all()
+    assert first.shape == (25, 2) and np.isfinite(first).all()
+    assert not np.array_equal(first, second)  # two reservoirs, not one twice
 
     again = stage("evaluate", tmp_path, *cell, name="evaluate_again")
     assert again.returncode == 0, again.stderr[-2000:]
@@ -150,8 +152,10 @@ def test_stages_chained_through_mlflow_equal_the_paper_cell(tmp_path):
     assert len(runs_of(tmp_path, "evaluate")) == 1
 
 
-def test_a_paper_run_logs_its_cells_and_each_controller_with_its_own_cell(tmp_path):
-    proc = stage("paper", tmp_path, *QUICK, "protocol.envs=[B]", name="paper")
+def test_a_paper_run_logs_its_cells_and_one_model_per_pair(tmp_path):
+    """``debug=quick``: 2 envs x 2 sensor counts = 4 (env, sensors) pairs, 8 cells; each pair's
+    controllers are one logged model (both reservoirs), the input of both its cells."""
+    proc = stage("paper", tmp_path, "debug=quick", name="paper")
     assert proc.returncode == 0, proc.stderr[-3000:]
     # the console: both tables, the folder, the run and how to open it
     assert "Table I" in proc.stdout and "Table II" in proc.stdout
@@ -163,7 +167,7 @@ def test_a_paper_run_logs_its_cells_and_each_controller_with_its_own_cell(tmp_pa
     assert f"MLflow run: {paper.info.run_id} (new)" in proc.stdout
     assert paper.data.params["robot.n_sensors"] == "[3, 7]"
     assert paper.data.params["evaluator.sensor_noise"] == "[0.01, 0.05]"
-    assert paper.data.params["env.name"] == "B"
+    assert paper.data.params["env.name"] == '["A", "B"]'
     assert set(paper.data.metrics) == {
         "success_mean",
         "success_min",
@@ -173,29 +177,38 @@ def test_a_paper_run_logs_its_cells_and_each_controller_with_its_own_cell(tmp_pa
         "n_samples",
     }
     c = client(tmp_path)
+    models = c.search_logged_models(experiment_ids=[paper.info.experiment_id])
+    pairs = {(m.params["env.name"], m.params["robot.n_sensors"]): m for m in models}
+    assert len(models) == len(pairs) == 4  # one model per pair, not one per reservoir
+    for (env, sensors), model in pairs.items():
+        assert model.name == f"{env}-s{sensors}-esn-{paper.info.run_id[:8]}"
+        assert model.source_run_id == paper.info.run_id
+        assert model.tags["tmaze.reservoirs"] == "2"
+        assert sorted((m.key, m.step) for m in model.metrics if m.key == "nrmse_turn") == [
+            ("nrmse_turn", 0),
+            ("nrmse_turn", 1),
+        ]
     cells = c.search_runs(
         [paper.info.experiment_id], f"tags.`mlflow.parentRunId` = '{paper.info.run_id}'"
     )
-    assert len(cells) == 4
+    assert len(cells) == 8
+    tested_by: dict[str, int] = {}
     for cell in cells:
         params = cell.data.params
+        env, sensors = params["env.name"], params["robot.n_sensors"]
         assert cell.info.run_name == (
-            f"B sensors{params['robot.n_sensors']} noise{float(params['evaluator.sensor_noise']):g}"
+            f"{env} sensors{sensors} noise{float(params['evaluator.sensor_noise']):g}"
         )
         names = {a.path for a in c.list_artifacts(cell.info.run_id)}
         assert {"tables.json", "tables.md", "episodes.npz", "final_positions.png"} <= names
         assert {"success_left", "success_right", "success_overall", "nrmse_turn"} <= set(
             cell.data.metrics
         )
-        tested = [m.model_id for m in c.get_run(cell.info.run_id).inputs.model_inputs]
-        assert len(tested) == 2
-        for model_id in tested:  # the controllers it tested carry its (env, sensors)
-            model = c.get_logged_model(model_id)
-            assert model.params["env.name"] == "B"
-            assert model.params["robot.n_sensors"] == params["robot.n_sensors"]
-            assert model.name.startswith(f"B-s{params['robot.n_sensors']}-esn-r")
-    models = c.search_logged_models(experiment_ids=[paper.info.experiment_id])
-    assert len({m.name for m in models}) == len(models) == 4
+        # the controllers it tested: its own pair's model
+        (tested,) = [m.model_id for m in c.get_run(cell.info.run_id).inputs.model_inputs]
+        assert tested == pairs[env, sensors].model_id
+        tested_by[tested] = tested_by.get(tested, 0) + 1
+    assert sorted(tested_by.values()) == [2, 2, 2, 2]  # both noise levels of each pair
 
 
 def _processes_mentioning(text: str) -> list[str]:
@@ -243,12 +256,12 @@ def test_a_three_reservoir_train_is_not_what_a_ten_reservoir_evaluate_tests(tmp_
     assert evaluate.data.tags["tmaze.input.controllers"] == "none"  # it trained its own
     assert evaluate.data.params["protocol.reservoirs"] == "2"
     c = client(tmp_path)
-    own = [
+    (own,) = [
         m
         for m in c.search_logged_models(experiment_ids=[evaluate.info.experiment_id])
         if m.source_run_id == evaluate.info.run_id
     ]
-    assert len(own) == 2
+    assert own.tags["tmaze.reservoirs"] == "2"
 
 
 def test_mlflow_tracking_uri_is_used_unless_tracking_is_chosen(tmp_path):

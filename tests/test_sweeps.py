@@ -159,27 +159,27 @@ def test_a_bad_job_under_joblib_refuses_the_sweep_then_the_good_jobs_run(tmp_pat
     assert parent.info.status == "FINISHED"
     assert parent.info.end_time is not None
 
-    # a finished job's controllers are models of their own, loadable without their code
+    # a finished job's controller set is a model of its own, loadable without its code
     from tmaze.tracking import load_model_controller
 
     client = store_client(tmp_path)
     good = kids["38"]
-    models = [
+    (model,) = [
         m
         for m in client.search_logged_models(experiment_ids=[good.info.experiment_id])
         if m.source_run_id == good.info.run_id
     ]
-    assert sorted(m.params["reservoir"] for m in models) == ["0", "1"]
-    assert all(m.params["env.horizon"] == "38" for m in models)
+    assert model.tags["tmaze.reservoirs"] == "2" and model.params["env.horizon"] == "38"
     import mlflow
 
     mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
-    controller = load_model_controller(f"models:/{models[0].model_id}")
+    pyfunc = mlflow.pyfunc.load_model(f"models:/{model.model_id}")
     u = np.random.default_rng(0).random((30, 14))  # 7 sensors: 14 inputs
-    out = controller.run(u)
-    assert out.shape == (30, 2) and np.all(np.isfinite(out))
-    pyfunc = mlflow.pyfunc.load_model(f"models:/{models[0].model_id}")
-    np.testing.assert_allclose(pyfunc.predict(u), out)  # reset at the start of every sequence
+    for r in (0, 1):
+        out = load_model_controller(f"models:/{model.model_id}", reservoir=r).run(u)
+        assert out.shape == (30, 2) and np.all(np.isfinite(out))
+        # reset at the start of every sequence: the same commands as the fresh controller
+        np.testing.assert_array_equal(pyfunc.predict(u, params={"reservoir": r}), out)
 
 
 def _children_of(pid: int) -> list[int]:
