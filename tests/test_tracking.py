@@ -96,6 +96,43 @@ def test_configure_creates_store_experiment_description_and_marker(
     assert opened.ui_command() == f"mlflow ui --backend-store-uri sqlite:///{db}"
 
 
+def test_a_process_opens_each_store_once_and_another_uri_anew(
+    store: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A sweep worker is a reused process: its next trials get the store its first one
+    checked and opened; another URI, or a database file replaced since, is opened anew."""
+    import mlflow
+
+    opened: list[str] = []
+    real_open = tracking.store._open
+
+    def counted(uri: str, *args: object) -> tracking.Store:  # the real opening, recorded
+        opened.append(uri)
+        return real_open(uri, *args)
+
+    monkeypatch.setattr(tracking.store, "_open", counted)
+    here, there = store / "mlruns" / "mlflow.db", store / "elsewhere" / "runs.db"
+    (store / "elsewhere").mkdir()
+    shutil.copyfile(here, there)
+    first = tracking.configure(make_cfg().tracking)
+    assert tracking.configure(make_cfg().tracking) is first
+    assert opened == [f"sqlite:///{here}"]
+    other = tracking.configure(make_cfg(f"tracking.uri=sqlite:///{there}").tracking)
+    assert other.uri == mlflow.get_tracking_uri() == f"sqlite:///{there}"
+    assert other.experiment_id and opened == [f"sqlite:///{here}", f"sqlite:///{there}"]
+    assert "MLFLOW_TRACKING_URI" not in os.environ  # the user's variable stays unset
+    assert tracking.configure(make_cfg().tracking) is first  # back: MLflow follows
+    assert mlflow.get_tracking_uri() == f"sqlite:///{here}" and len(opened) == 2
+    with tracking.stage_run(make_cfg(), "demonstrate", store) as run:
+        pass
+    assert client().get_run(run.run_id).info.experiment_id == first.experiment_id
+    # the database replaced by another file (a restored backup): checked and opened again
+    shutil.copyfile(here, store / "backup.db")
+    os.replace(store / "backup.db", here)
+    again = tracking.configure(make_cfg().tracking)
+    assert again is not first and again == first and len(opened) == 3
+
+
 def test_mlflow_tracking_uri_is_the_default_store_unless_tracking_is_chosen(
     store: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -751,7 +788,8 @@ def test_a_damaged_store_is_refused_not_replaced(store: Path, damage: str) -> No
         with open(db, "r+b") as handle:
             handle.seek(offset)
             handle.write(np.random.default_rng(0).bytes(8192))
-    tracking.store._ensure_experiment.cache_clear()
+    if damage in ("header", "pages"):  # in place: what a new process finds, checked again
+        tracking.store.forget_opened_stores()
     with pytest.raises(tracking.StoreError) as err:
         tracking.configure(make_cfg().tracking)
     assert "\n" not in str(err.value) and str(db) in str(err.value)

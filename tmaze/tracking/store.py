@@ -15,6 +15,13 @@ MLflow touches anything it checks what a user would otherwise discover too late:
 The first touch of a new SQLite store (schema migration, experiment creation) happens under a
 file lock: eight processes that all migrate a new database collide in MLflow 3.18
 (``duplicate column name: step``) and leave it unusable.
+
+A process opens each store once: the checks above run at the first :func:`configure` of a
+store in a process, and later calls (the next trials of a sweep worker, which the joblib
+launcher reuses) get the same :class:`Store` back, MLflow pointed at it again. The cache is
+keyed by process, URI, experiment, artifact root, signing key variable and -- for SQLite --
+the database file's identity and writability, so another URI, or a database file that was
+replaced, removed, emptied or made read-only since, is opened and checked afresh.
 """
 
 from __future__ import annotations
@@ -424,11 +431,54 @@ def _ensure_experiment(uri: str, name: str, artifact_location: str | None, read_
         return experiment.experiment_id
 
 
+_OPENED: dict[tuple[Any, ...], Store] = {}
+"""The stores this process has checked and opened, by :func:`_opened_key`."""
+
+
+def _opened_key(uri: str, name: str, root: str, sign_key_env: str | None) -> tuple[Any, ...]:
+    """What must not have changed for a store this process opened to be used unchecked: the
+    process (a forked child opens its own), the configuration and, for SQLite, the database
+    file (device and inode, whether it is empty, whether it can be written)."""
+    db = sqlite_path(uri)
+    identity: tuple[Any, ...] | None = None
+    if db is not None:
+        try:
+            st = db.stat()
+        except OSError:
+            identity = ("missing",)
+        else:
+            identity = (st.st_dev, st.st_ino, st.st_size == 0, _writable(db))
+    return (os.getpid(), uri, name, root, sign_key_env, identity)
+
+
+def forget_opened_stores() -> None:
+    """Make the next :func:`configure` of every store check it again, as a new process
+    would (for tests that damage a store in place after opening it)."""
+    _OPENED.clear()
+    _ensure_experiment.cache_clear()
+
+
+def _point_mlflow(uri: str) -> None:
+    """Point MLflow at ``uri`` in this process only."""
+    import mlflow
+
+    previous = os.environ.get(ENV_URI)
+    mlflow.set_tracking_uri(uri)
+    # MLflow exports the URI in MLFLOW_TRACKING_URI for child processes; that variable is the
+    # user's choice of store (tracking=default reads it), so it keeps what the user set
+    if previous is None:
+        os.environ.pop(ENV_URI, None)
+    else:
+        os.environ[ENV_URI] = previous
+
+
 def configure(tracking_cfg: Any) -> Store | None:
     """Check the configured store, point MLflow at it and make sure the experiment exists.
 
     Safe to call from many processes (see the module docstring); the sweep callback calls it
-    once before any worker starts, so workers only find what exists.
+    once before any worker starts, so workers only find what exists. A store is checked
+    once per process: calling again with the same configuration, while its database file
+    is the same, returns the same :class:`Store` (MLflow pointed at it again).
 
     Parameters
     ----------
@@ -455,6 +505,20 @@ def configure(tracking_cfg: Any) -> Store | None:
     configured = resolve_uri(str(tracking_cfg.uri))
     name = str(tracking_cfg.experiment)
     root = str(tracking_cfg.artifact_root or "")
+    sign_key_env = tracking_cfg.get("sign_key_env") if hasattr(tracking_cfg, "get") else None
+    sign_key_env = str(sign_key_env) if sign_key_env else None
+    opened = _OPENED.get(_opened_key(configured, name, root, sign_key_env))
+    if opened is not None:
+        _point_mlflow(opened.uri)
+        return opened
+    store = _open(configured, name, root, sign_key_env)
+    # keyed as it is now: opening a new SQLite store created its database file
+    _OPENED[_opened_key(configured, name, root, sign_key_env)] = store
+    return store
+
+
+def _open(configured: str, name: str, root: str, sign_key_env: str | None) -> Store:
+    """:func:`configure` of a store this process has not opened: every check."""
     uri, artifact_location, read_only = configured, None, False
     db = sqlite_path(configured)
     if db is not None:
@@ -482,16 +546,7 @@ def configure(tracking_cfg: Any) -> Store | None:
             check_server(configured)
         if "://" in root:
             artifact_location = f"{root.rstrip('/')}/{name}"
-    import mlflow
-
-    previous = os.environ.get(ENV_URI)
-    mlflow.set_tracking_uri(uri)
-    # MLflow exports the URI in MLFLOW_TRACKING_URI for child processes; that variable is the
-    # user's choice of store (tracking=default reads it), so it keeps what the user set
-    if previous is None:
-        os.environ.pop(ENV_URI, None)
-    else:
-        os.environ[ENV_URI] = previous
+    _point_mlflow(uri)
     try:
         experiment_id = _ensure_experiment(uri, name, artifact_location, read_only)
     except StoreError:
@@ -507,12 +562,4 @@ def configure(tracking_cfg: Any) -> Store | None:
                 f"tracking.uri {redact_credentials(configured)}: MLflow cannot open it ({first})"
             ) from None
         raise
-    sign_key_env = tracking_cfg.get("sign_key_env") if hasattr(tracking_cfg, "get") else None
-    return Store(
-        uri,
-        redact_credentials(configured),
-        name,
-        experiment_id,
-        read_only,
-        str(sign_key_env) if sign_key_env else None,
-    )
+    return Store(uri, redact_credentials(configured), name, experiment_id, read_only, sign_key_env)
