@@ -924,6 +924,29 @@ def test_model_and_run_uris_resolve_to_verified_controllers(tmp_path, monkeypatc
         chosen = served(spec, "serve.reservoir=best")
         assert chosen.reservoirs == [best]
         assert np.array_equal(reference_commands(chosen.controllers[0], u), expected[best])
+
+    def over_tcp(spec: str, *overrides: str) -> tuple[list[np.ndarray], dict]:
+        # the server pipelines.serve runs, over a real socket: each controller's commands
+        loaded = served(spec, *overrides)
+        cfg = compose_config("serve", [f"inputs.controllers={spec}", "serve.port=0", *overrides])
+        server = open_server(cfg, loaded)
+        thread = threading.Thread(target=server.serve, daemon=True)
+        thread.start()
+        try:
+            with connect(server.endpoint) as client:
+                sessions = [client.open(controller=i) for i in range(len(loaded.controllers))]
+                out = [np.array([s.step(x) for x in u]) for s in sessions]
+                return out, client.info.details["controllers"]
+        finally:
+            server.stop()
+            thread.join(30)
+
+    commands, details = over_tcp(logged.uri)  # every reservoir of the one model
+    assert details["reservoirs"] == [0, 1, 2] and details["source"] == logged.uri
+    for r in range(3):
+        assert np.array_equal(commands[r], expected[r])
+        (alone,), details = over_tcp(logged.uri, f"serve.reservoir={r}")
+        assert details["reservoirs"] == [r] and np.array_equal(alone, expected[r])
     # a train run's product names no best without its training record: an index does
     with pytest.raises(ConfigError, match=r"^serve\.reservoir: got 'best', but these 3"):
         served(f"runs:/{run.info.run_id}/controllers", "serve.reservoir=best")
