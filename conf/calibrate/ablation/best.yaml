@@ -1,0 +1,4 @@
+# @package _global_
+# experiment=best.
+defaults:
+  - override /experiment: best

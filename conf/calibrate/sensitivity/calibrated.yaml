@@ -1,0 +1,2 @@
+# @package _global_
+# The calibrated world itself (conf/ defaults): the row the others are read against.
