@@ -1,355 +1,329 @@
-"""Calibrate the simulated world to what the paper publishes (issue 8; docs/calibration.md).
+"""Score the calibration sweeps against the paper and write their report (issues 8, 17, 20;
+docs/calibration.md).
 
-    python -m experiments.calibrate                      # every stage: hours on 2 cores
-    python -m experiments.calibrate --stage sensitivity  # one stage (expert, search, confirm,
-                                                         # sensitivity, best, ablation, protocol)
-    python -m experiments.calibrate --stage report       # markdown tables of stored results
-    python -m experiments.calibrate --quick --output /tmp/c.json  # smoke run, a minute
+Every candidate world or training is a config override set, run as a Hydra sweep of a stage
+on the seeds reserved for calibration (:data:`tmaze.protocol.CALIBRATION_SEEDS`, never the
+reported seeds 0, 1, 2) and tracked in MLflow, one nested run per job::
 
-Every number comes from the library's own protocol code (the ``paper`` stage's cells,
-:func:`tmaze.stages.cell_configs`, trained and tested by :mod:`tmaze.protocol`), run on the
-seeds reserved for calibration (:data:`tmaze.protocol.CALIBRATION_SEEDS`), never on the
-reported seeds 0, 1, 2. Stages:
+    python -m pipelines.demonstrate -m sweep=calibrate_expert   # expert rules x distances
+    python -m pipelines.paper -m sweep=calibrate_search         # open choices of the world
+    python -m experiments.calibrate confirm --parent calibrate_search   # prints the 6 below
+    python -m pipelines.paper -m sweep=calibrate_confirm +calibrate/sign=... ...
+    python -m pipelines.paper -m sweep=calibrate_sensitivity    # each choice moved alone
+    python -m pipelines.paper -m sweep=calibrate_best           # experiment=best's levers
+    python -m pipelines.paper -m sweep=calibrate_ablation       # validation episodes
+    python -m pipelines.paper -m sweep=calibrate_protocol       # paper and best, test episodes
 
-1. ``expert`` — the demonstrator's path length (the paper: 26.3 ± 1.6 steps in env A, 34.9 ±
-   1.5 in B) for each way the expert can decide where to turn and stop, and the turn and goal
-   distances of the sensor-cued expert: which rule set matches the paper's mean *and* spread.
-2. ``search`` — the choices the paper leaves open (sign position and length, sensor model,
-   collision rule) as a grid of plausible values, the full paper protocol (8 cells × 10
-   reservoirs × 30 runs) on two calibration seeds each; every world is checked against the
-   paper's non-table facts (cue perceived while driving, cue-to-turn gap ≥ 5 steps in A) and
-   ranked by how far its 16 entries lie from Tables I and II.
-3. ``confirm`` — the best worlds of the search on four further calibration seeds.
-4. ``sensitivity`` — from the calibrated world (the defaults in ``conf/``), each choice moved
-   alone to its alternatives: how it moves the 16 entries.
-5. ``best`` — ``experiment=best``'s levers (DART turn noise, leak rate, number of
-   demonstrations, ridge) as a grid, on *validation* episodes (``protocol.split=validation``)
-   of calibration seeds: the choice in ``conf/experiment/best.yaml``.
-6. ``ablation`` — each of ``best``'s levers alone from the paper's settings and each removed
-   from ``best``, on validation episodes.
-7. ``protocol`` — ``experiment=paper`` and ``experiment=best`` on test episodes of three
-   calibration seeds (the reported seeds 0, 1, 2 are run with ``pipelines.paper``).
+What stays here reads them back from MLflow and scores them against the paper's published
+facts::
 
-Results go to ``experiments/calibration.json`` (one key per stage; a stage rerun replaces its
-own key), with the exact overrides of every world so each row can be rerun with
-``python -m pipelines.paper <overrides> seed=<seed>``.
+    python -m experiments.calibrate report --parent calibrate_search [--parent <run id> ...]
+    python -m experiments.calibrate visibility    # geometry: where a sign lit from the start is seen
+    python -m experiments.calibrate history       # the tables of experiments/calibration.json
+
+``--parent`` is a sweep parent's run id, its run name, or the name of its sweep
+(``calibrate_search``: the newest parent launched with ``sweep=calibrate_search``); several
+parents pool their jobs by candidate (search + confirm: every seed of a world together).
+Trailing Hydra overrides choose the store (``tracking=server``, ``tracking.uri=...``).
+``experiments/calibration.json`` and ``calibration_standstill.json`` are the historical
+record of the calibrations documented in docs/calibration.md (written by this script before
+its grids became sweeps); nothing writes them any more.
 """
 
 from __future__ import annotations
 
-import os
+import argparse
+import json
+import re
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
-for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")  # before numpy: two processes share two cores
-
-import argparse  # noqa: E402
-import dataclasses  # noqa: E402
-import itertools  # noqa: E402
-import json  # noqa: E402
-import time  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
-from multiprocessing import get_context  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "calibration.json"
 #: The stand-still world's calibration (issue 8: the sign lit during the warm-up too), kept
-#: for the side-by-side in docs/calibration.md; ``--output`` it to rerun that world.
+#: for the side-by-side in docs/calibration.md.
 STANDSTILL_RESULTS = HERE / "calibration_standstill.json"
 
 #: The paper's expert: mean and SD of its path length [steps] (section III.A).
 PAPER_EXPERT = {"A": (26.3, 1.6), "B": (34.9, 1.5)}
 
-#: Options of the ``expert`` stage: how the demonstrator decides where to turn and stop.
-EXPERT_RULES: dict[str, list[str]] = {
-    "pose turn, pose goal": ["demonstrator.turn_cue=pose", "demonstrator.goal_cue=pose"],
-    "pose turn, sensed goal": ["demonstrator.turn_cue=pose", "demonstrator.goal_cue=front"],
-    "sensed opening, sensed goal": ["demonstrator.turn_cue=opening"],
-    "sensed wall ahead, sensed goal": ["demonstrator.turn_cue=front"],
-}
-EXPERT_TURN_DISTANCES = (90.0, 100.0, 110.0)
-EXPERT_GOAL_DEPTHS = (35.0, 40.0, 45.0)
-
-#: The ``search`` grid: each axis a choice the paper leaves open, with its plausible values.
-SIGN_Y_MIN = (20.0, 30.0, 40.0, 50.0)  # [d.u.] beside the start to a third of A's corridor
-SIGN_LENGTH = (20.0, 25.0, 35.0, 50.0)  # [d.u.]
-SENSOR_MODELS: dict[str, list[str]] = {
-    "cone 20 deg": ["robot.aperture_deg=20", "robot.rays_per_sensor=3"],
-    "cone 10 deg": ["robot.aperture_deg=10", "robot.rays_per_sensor=3"],
-    "single ray": ["robot.aperture_deg=0", "robot.rays_per_sensor=1"],
-}
-COLLISION_RULES: dict[str, list[str]] = {
-    "back 3, turn 5": ["robot.collision_step_back=3", "robot.collision_turn_deg=5"],
-    "back 10, turn 10": ["robot.collision_step_back=10", "robot.collision_turn_deg=10"],
-}
 #: A world fits Figs. 4 and 5 only if (nearly) every demonstration sees the sign while
 #: driving: an episode that never sees it cannot be solved but by chance.
 MIN_CUE_DRIVE_RATE = 0.995
 #: The paper's cue is "received while driving": at most this fraction of the demonstrations
 #: and of the test episodes of any cell may have the sign in view during the stand-still.
 MAX_CUE_WARMUP_RATE = 0.02
-SEARCH_SEEDS = (1000, 1001)
-CONFIRM_SEEDS = (1002, 1003, 1004, 1005)
+#: How many of the search's best worlds the confirmation reruns on further seeds.
 CONFIRM_TOP = 6
-SENSITIVITY_SEEDS = (1000, 1001, 1002, 1003)
-
-
-def sensitivity_worlds() -> dict[str, list[str]]:
-    """``sensitivity`` rows: one choice moved from the calibrated world (``conf/`` defaults)."""
-    from tmaze.app import compose_config
-
-    env = compose_config("paper").env
-    y0, y1 = float(env.sign_y_min), float(env.sign_y_max)
-    rows: dict[str, list[str]] = {
-        "calibrated world (conf/ defaults)": [],
-        # the cue: the light sign on during the stand-still too (issue 8's world)
-        "sign lit from the start (the stand-still world)": ["env.sign_lit_from=start"],
-        # the demonstrations
-        "demos run the full horizon, expert standing at the goal": [
-            "demonstrator.end_at_goal=false"
-        ],
-        "expert turns by its true pose": ["demonstrator.turn_cue=pose"],
-        "expert turns and stops by its true pose": [
-            "demonstrator.turn_cue=pose",
-            "demonstrator.goal_cue=pose",
-        ],
-        "expert turns when the goal side opens": ["demonstrator.turn_cue=opening"],
-        "failed expert runs kept": ["demonstrator.only_correct=false"],
-        # the world
-        f"sign 5 d.u. longer ({y0:g}-{y1 + 5:g})": [f"env.sign_y_max={y1 + 5}"],
-        f"sign 5 d.u. shorter ({y0:g}-{y1 - 5:g})": [f"env.sign_y_max={y1 - 5}"],
-        f"sign 10 d.u. higher ({y0 + 10:g}-{y1 + 10:g})": [
-            f"env.sign_y_min={y0 + 10}",
-            f"env.sign_y_max={y1 + 10}",
-        ],
-        "sign 50-100 (before calibration)": ["env.sign_y_min=50", "env.sign_y_max=100"],
-        "start y 40 (before calibration)": ["env.start_y=40"],
-        "corridor 80 wide": ["env.corridor_right_x=380", "env.start_x=340"],
-        "corridor 120 wide": ["env.corridor_right_x=420", "env.start_x=360"],
-        "robot radius 15 (start y 25)": ["robot.radius=15", "env.start_y=25"],
-        "colour of nothing in range = red (0)": ["robot.empty_hue=0.0"],
-        # the readout and reservoir the paper leaves open
-        "ridge 1e-9 (plain least squares)": ["model.nodes.readout.ridge=1e-9"],
-        "ridge 1e-4": ["model.nodes.readout.ridge=1e-4"],
-        "reservoir connectivity 1.0 (dense)": ["model.nodes.reservoir.rc_connectivity=1.0"],
-        "reservoir connectivity 0.02": ["model.nodes.reservoir.rc_connectivity=0.02"],
-    }
-    for name, over in SENSOR_MODELS.items():
-        rows[f"sensors: {name}"] = over
-    for name, over in COLLISION_RULES.items():
-        rows[f"collision: {name}"] = over
-    rows[
-        "world before calibration (start 40, sign 50-100, corridor 150, pose expert, full horizon)"
-    ] = [
-        "env.start_y=40",
-        "env.sign_y_min=50",
-        "env.sign_y_max=100",
-        "env.corridor_length=150",
-        "env.goal_depth=35",
-        "demonstrator.turn_cue=pose",
-        "demonstrator.goal_cue=pose",
-        "demonstrator.end_at_goal=false",
-        "demonstrator.only_correct=false",
-    ]
-    return rows
-
-
-#: ``best`` stage: ``experiment=best``'s levers, each world tested on *validation* episodes
-#: (``protocol.split=validation``) of calibration seeds; the test episodes of the reported
-#: seeds never inform the choice.
-BEST_BASE = ["experiment=best", "protocol.split=validation"]
-BEST_GRID = {
-    "demonstrator.perturb_turn_deg": (10.0, 15.0, 20.0),
-    "model.nodes.reservoir.lr": (0.2, 0.3, 0.5),
-    "demonstrator.n_demos": (200, 400),
-    "model.nodes.readout.ridge": (1e-5, 1e-4),
-}
-BEST_SEEDS = (1000, 1001)
-
-
-def best_grid() -> dict[str, list[str]]:
-    """Every combination of :data:`BEST_GRID` on top of ``experiment=best``."""
-    keys = list(BEST_GRID)
-    worlds = {}
-    for values in itertools.product(*BEST_GRID.values()):
-        pairs = list(zip(keys, values, strict=True))
-        name = ", ".join(f"{k.rsplit('.', 1)[-1]} {v:g}" for k, v in pairs)
-        worlds[name] = [*BEST_BASE, *(f"{k}={v}" for k, v in pairs)]
-    return worlds
-
-
-def best_rank_key(agg: dict) -> tuple:
-    """``best``'s targets: every entry at least the paper's, 7-sensor entries >= 0.95 (A) /
-    0.90 (B), robots that stay in the arm they reached (in no cell do more than
-    :data:`MAX_GOAL_ARM_LEFT_RATE` of the runs reach the goal and leave its arm), then the
-    highest mean of 16 (on validation episodes)."""
-    mean = np.array(agg["entries_mean"])
-    paper = np.array(agg["paper"])
-    seven = [i for i, lab in enumerate(agg["labels"]) if lab[1] == "7"]
-    floor = np.array([0.95 if agg["labels"][i][0] == "A" else 0.90 for i in seven])
-    misses = int((mean < paper).sum() + (mean[seven] < floor).sum())
-    left = agg["facts"].get("cell_goal_arm_left_rate_max", float("nan"))
-    misses += int(bool(left > MAX_GOAL_ARM_LEFT_RATE))
-    return (misses, -agg["mean16"])
-
-
 #: ``best``'s robots stay where they arrived: at most this fraction of a cell's runs may reach
 #: the goal and then end outside its arm.
 MAX_GOAL_ARM_LEFT_RATE = 0.01
 
-
-#: ``ablation`` stage: each of ``best``'s levers alone from the paper's settings, and each
-#: removed from ``best``, on validation episodes of calibration seeds.
-_DART = [
-    "demonstrator.perturb_turn_deg=20",
-    "demonstrator.turn_cue=pose",
-    "demonstrator.goal_cue=pose",
-    "demonstrator.only_correct=false",
-]
-ABLATION: dict[str, list[str]] = {
-    "paper settings (experiment=paper)": ["experiment=paper"],
-    "+ DART 20 deg (pose-cued expert)": ["experiment=paper", *_DART],
-    "+ pose-cued expert only (no DART)": ["experiment=paper", *_DART[1:]],
-    "+ leaky reservoir lr 0.2": [
-        "experiment=paper",
-        "model=leaky_esn",
-        "model.nodes.reservoir.lr=0.2",
-    ],
-    "+ 400 demonstrations": ["experiment=paper", "demonstrator.n_demos=400"],
-    "+ ridge 1e-5": ["experiment=paper", "model.nodes.readout.ridge=1e-5"],
-    "experiment=best": ["experiment=best"],
-    "best without DART": ["experiment=best", "demonstrator.perturb_turn_deg=0"],
-    "best with the paper's lr 1.0": ["experiment=best", "model.nodes.reservoir.lr=1.0"],
-    "best with 50 demonstrations": ["experiment=best", "demonstrator.n_demos=50"],
-    "best with DART on the sensor-cued expert": [
-        "experiment=best",
-        "demonstrator.turn_cue=front",
-        "demonstrator.goal_cue=front",
-    ],
-    "best trained on demos that end at the goal (never shown a stop)": [
-        "experiment=best",
-        "demonstrator.end_at_goal=true",
-    ],
-    "+ expert shown standing at the goal to the horizon": [
-        "experiment=paper",
-        "demonstrator.end_at_goal=false",
-    ],
+#: The calibration sweeps (``conf/sweep/calibrate_<stage>.yaml``) and the stage each runs.
+STAGES = {
+    "expert": "demonstrate",
+    "search": "paper",
+    "confirm": "paper",
+    "sensitivity": "paper",
+    "best": "paper",
+    "ablation": "paper",
+    "protocol": "paper",
 }
-ABLATION_SEEDS = (1000, 1001)
+#: Stages that choose a training: measured on validation episodes, never on test episodes.
+VALIDATION_STAGES = ("best", "ablation")
+#: The part of a sweep's overrides that is not the candidate: the sweep itself and the seed.
+_NOT_CANDIDATE = re.compile(r"^(sweep|seed)=")
+#: The cell summaries a paper run logs (:func:`tmaze.stages.write_tables`) are read at most
+#: this large: a stranger's file.
+MAX_TABLES_BYTES = 10_000_000
+#: Keys every cell of a paper run's ``tables.json`` must hold for the scoring.
+CELL_KEYS = ("env", "sensors", "noise", "left", "right", "neither", "difficulty", "demos")
 
-PROTOCOL_RUNS: dict[str, list[str]] = {
-    "experiment=paper": ["experiment=paper"],
-    "experiment=best": ["experiment=best"],
-}
-PROTOCOL_SEEDS = (1000, 1001, 1002)
 
-QUICK = [
-    "protocol.reservoirs=2",
-    "protocol.runs_per_reservoir=4",
-    "demonstrator.n_demos=6",
-    "model.nodes.reservoir.units=60",
-]
+class CalibrationError(ValueError):
+    """A sweep or run that cannot be scored (one line, naming the run and what is wrong)."""
 
 
 # --------------------------------------------------------------------------------------------
-# evaluating one world
+# reading the sweeps back from MLflow
 
 
-def evaluate_world(overrides: Sequence[str], seed: int) -> dict:
-    """The ``paper`` stage's computation (tables and difficulty, no figures) for one world.
+def open_store(overrides: Sequence[str] = ()) -> Any:
+    """The configured MLflow store (``conf/tracking``, with Hydra ``overrides``), MLflow
+    pointed at it; returns :class:`tmaze.tracking.store.Store`."""
+    from tmaze.app import compose_config
+    from tmaze.config import validate
+    from tmaze.tracking.store import configure
 
-    Parameters
-    ----------
-    overrides : sequence of str
-        Hydra overrides of ``conf/paper.yaml`` that make the world (applied to every cell).
-    seed : int
-        Run seed; must be a calibration seed unless ``--allow-reported-seeds``.
+    cfg = compose_config("paper", list(overrides))
+    validate(cfg)
+    store = configure(cfg.tracking)
+    if store is None:
+        raise CalibrationError("tracking is off: the calibration sweeps are read from MLflow")
+    return store
 
-    Returns
-    -------
-    dict
-        ``cells`` (:func:`tmaze.protocol.cell_summary` of each cell), ``demos`` (per env and
-        sensors: the summary of all the controllers' demonstrations), ``entries`` (the 16
-        table entries, order of :func:`paper_entries`), ``seconds``.
-    """
-    import warnings
 
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
+def find_parent(client: Any, experiment_id: str, ref: str) -> Any:
+    """The sweep parent run ``ref`` names: a run id, a run name, or a sweep (``calibrate_search``:
+    the newest parent launched with ``sweep=calibrate_search``)."""
+    from tmaze.tracking.provenance import TAG_KIND, TAG_OVERRIDES
 
-    from tmaze.app import CONF_DIR
-    from tmaze.config import EnvConfig, register_configs, to_object, validate
-    from tmaze.demonstrator import Demonstrations
-    from tmaze.protocol import cell_summary, evaluate_controllers, train_controllers
-    from tmaze.sim.geometry import MazeGeometry
-    from tmaze.stages import cell_configs
+    if re.fullmatch(r"[0-9a-f]{32}", ref):
+        run = client.get_run(ref)
+        if run.data.tags.get(TAG_KIND) != "sweep":
+            raise CalibrationError(f"run {ref} is not a sweep's parent run")
+        return run
+    parents = client.search_runs(
+        [experiment_id],
+        filter_string=f"tags.`{TAG_KIND}` = 'sweep'",
+        order_by=["attributes.start_time DESC"],
+        max_results=1000,
+    )
+    for run in parents:
+        overrides = run.data.tags.get(TAG_OVERRIDES, "").split()
+        if ref in (run.info.run_name, run.data.tags.get("mlflow.runName")) or (
+            f"sweep={ref}" in overrides
+        ):
+            return run
+    raise CalibrationError(
+        f"--parent {ref}: no sweep parent run of that id, name or sweep in experiment "
+        f"{experiment_id}"
+    )
 
-    warnings.filterwarnings("ignore", category=RuntimeWarning)
-    t0 = time.perf_counter()
-    register_configs()
-    overrides = [*overrides, f"seed={seed}", "tracking=off"]
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-        cfg = compose("paper", overrides=overrides)
-        validate(cfg)
-        cells_cfg = cell_configs(cfg, overrides)
-    trained, cells, demos = {}, [], {}
-    for cell_cfg in cells_cfg:
-        pair = (str(cell_cfg.env.name), int(cell_cfg.robot.n_sensors))
-        if pair not in trained:
-            trained[pair] = train_controllers(cell_cfg, progress=False)
-            env = to_object(cell_cfg.env, EnvConfig)
-            pooled = Demonstrations.concat([t.demos for t in trained[pair]])
-            demos[f"{pair[0]}{pair[1]}"] = pooled.summary(
-                MazeGeometry.from_config(env), env.warmup_steps
+
+def sweep_stage(parent: Any) -> str | None:
+    """The calibration stage a parent ran (``sweep=calibrate_<stage>``), None if another sweep."""
+    from tmaze.tracking.provenance import TAG_OVERRIDES
+
+    for override in parent.data.tags.get(TAG_OVERRIDES, "").split():
+        match = re.fullmatch(r"sweep=calibrate_(\w+)", override)
+        if match and match.group(1) in STAGES:
+            return match.group(1)
+    return None
+
+
+def candidate_jobs(parent: Any) -> list[tuple[list[str], str]]:
+    """``(candidate overrides, run id)`` of every completed job of a sweep (reused jobs too:
+    their run is the finished one they found); a job that did not complete is named on
+    stderr and left out."""
+    from tmaze.tracking.sweep import jobs_from_tags
+
+    out = []
+    for job in jobs_from_tags(parent.data.tags):
+        overrides = (job.get("overrides") or job.get("started", "")).split()
+        if job.get("status") != "COMPLETED" or not job.get("run_id"):
+            print(
+                f"left out: job {job['num']} ({' '.join(overrides)}) of sweep "
+                f"{parent.info.run_id}: {job.get('status', 'never reported')}",
+                file=sys.stderr,
             )
-        res = evaluate_controllers(cell_cfg, [t.controller for t in trained[pair]], False)
-        cells.append(cell_summary(*pair, cell_cfg.evaluator.sensor_noise, res))
+            continue
+        out.append(([o for o in overrides if not _NOT_CANDIDATE.match(o)], job["run_id"]))
+    return out
+
+
+def check_run(run: Any, stage: str) -> int:
+    """The run's seed, after checking that the run may inform a calibration: a calibration
+    seed, and for :data:`VALIDATION_STAGES` validation episodes."""
+    from tmaze.protocol import CALIBRATION_SEEDS
+
+    params = run.data.params
+    try:
+        seed = int(params["seed"])
+    except (KeyError, ValueError):
+        raise CalibrationError(f"run {run.info.run_id}: no integer param seed") from None
+    if seed not in CALIBRATION_SEEDS:
+        raise CalibrationError(
+            f"run {run.info.run_id}: seed {seed} is not a calibration seed "
+            f"{tuple(CALIBRATION_SEEDS)}: the reported seeds never inform a choice"
+        )
+    if stage in VALIDATION_STAGES and params.get("protocol.split") != "validation":
+        raise CalibrationError(
+            f"run {run.info.run_id}: protocol.split is {params.get('protocol.split')!r}; the "
+            f"{stage} stage chooses a training on validation episodes only"
+        )
+    return seed
+
+
+def read_cells(client: Any, run_id: str) -> list[dict]:
+    """The cells of a paper run's ``tables.json`` artifact, checked before use: JSON (never a
+    pickle), at most :data:`MAX_TABLES_BYTES`, a non-empty list of cells each holding
+    :data:`CELL_KEYS` with finite success fractions."""
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            path = Path(client.download_artifacts(run_id, "tables.json", tmp))
+        except Exception as err:  # MLflow raises many types for a missing artifact
+            raise CalibrationError(f"run {run_id}: no tables.json artifact ({err})") from None
+        if path.stat().st_size > MAX_TABLES_BYTES:
+            raise CalibrationError(f"run {run_id}: tables.json larger than {MAX_TABLES_BYTES} B")
+        try:
+            data = json.loads(path.read_text())
+        except (UnicodeDecodeError, ValueError) as err:
+            raise CalibrationError(f"run {run_id}: tables.json is not JSON ({err})") from None
+    cells = data.get("cells") if isinstance(data, dict) else None
+    if not isinstance(cells, list) or not cells:
+        raise CalibrationError(f"run {run_id}: tables.json holds no list of cells")
+    for i, cell in enumerate(cells):
+        missing = [k for k in CELL_KEYS if not isinstance(cell, dict) or k not in cell]
+        if missing:
+            raise CalibrationError(f"run {run_id}: tables.json cell {i} lacks {missing}")
+        if not all(
+            isinstance(cell[k], (int, float)) and 0.0 <= cell[k] <= 1.0 for k in ("left", "right")
+        ):
+            raise CalibrationError(f"run {run_id}: tables.json cell {i}: success not in [0, 1]")
+        if not isinstance(cell["difficulty"], dict) or not isinstance(cell["demos"], dict):
+            raise CalibrationError(f"run {run_id}: tables.json cell {i}: difficulty/demos")
+    return cells
+
+
+def world_record(cells: list[dict], seconds: float) -> dict:
+    """One paper run as :func:`aggregate` reads it: its cells, the demonstrations of each
+    (env, sensors) pair, its 16 entries and how long it took [s]."""
     return {
-        "cells": [_jsonable(c) for c in cells],
-        "demos": demos,
+        "cells": [{k: v for k, v in c.items() if k != "demos"} for c in cells],
+        "demos": {f"{c['env']}{c['sensors']}": c["demos"] for c in cells},
         "entries": [v for c in cells for v in (c["left"], c["right"])],
-        "seconds": time.perf_counter() - t0,
+        "seconds": seconds,
     }
 
 
-def _jsonable(cell: dict) -> dict:
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in cell.items()}
+def candidate_name(overrides: Sequence[str], common: set[str]) -> str:
+    """A candidate's name: its overrides that differ between candidates, option groups of
+    ``conf/calibrate/`` shortened (``+calibrate/sign=sign_40-60`` -> ``sign=sign_40-60``)."""
+    own = [o.removeprefix("+calibrate/") for o in overrides if o not in common]
+    return ", ".join(own) or " ".join(overrides) or "(defaults)"
 
 
-def _job(args: tuple[str, tuple[str, ...], int]) -> tuple[str, int, dict]:
-    name, overrides, seed = args
-    return name, seed, evaluate_world(list(overrides), seed)
+def collect(client: Any, parents: Sequence[Any], stage: str) -> dict[str, dict]:
+    """Every candidate of the parents' sweeps, its seeds pooled: ``{name: aggregate}`` in the
+    order the candidates first ran (:func:`aggregate`; the expert stage:
+    :func:`expert_rows`)."""
+    grouped: dict[tuple[str, ...], tuple[list[str], list[str]]] = {}
+    for parent in parents:
+        for overrides, run_id in candidate_jobs(parent):
+            grouped.setdefault(tuple(sorted(overrides)), (overrides, []))[1].append(run_id)
+    if not grouped:
+        raise CalibrationError("the sweeps hold no completed job")
+    sets = [set(o) for o, _ in grouped.values()]
+    common = set.intersection(*sets) if len(sets) > 1 else set()
+    results: dict[str, dict] = {}
+    for overrides, jobs in grouped.values():
+        runs, seeds = [], []
+        for run_id in jobs:
+            run = client.get_run(run_id)
+            seeds.append(check_run(run, stage))
+            if stage == "expert":
+                runs.append(run)
+                continue
+            seconds = ((run.info.end_time or run.info.start_time) - run.info.start_time) / 1e3
+            runs.append(world_record(read_cells(client, run_id), seconds))
+        order = np.argsort(seeds, kind="stable")
+        runs, seeds = [runs[i] for i in order], [seeds[i] for i in order]
+        results[candidate_name(overrides, common)] = (
+            {"overrides": overrides, "seeds": seeds, "runs": runs}
+            if stage == "expert"
+            else aggregate(overrides, runs, seeds)
+        )
+    return results
 
 
-def evaluate_many(
-    worlds: dict[str, list[str]], seeds: Sequence[int], jobs: int, extra: Sequence[str] = ()
-) -> dict[str, dict]:
-    """Every world on every seed, ``jobs`` processes; returns ``{name: aggregate}``."""
-    from tqdm.auto import tqdm
+def expert_rows(results: dict[str, dict]) -> list[dict]:
+    """The ``expert`` stage's rows from its demonstrate runs: one per rule set and distance
+    (the candidates that differ only in ``env=``), its path length in A and B against the
+    paper's."""
+    rows: dict[str, dict] = {}
+    for res in results.values():
+        env = next((o.split("=", 1)[1] for o in res["overrides"] if o.startswith("env=")), None)
+        if env not in PAPER_EXPERT:
+            raise CalibrationError(f"expert candidate {res['overrides']}: no env=A or env=B")
+        rule = [o for o in res["overrides"] if not o.startswith("env=")]
+        metrics = [r.data.metrics for r in res["runs"]]
+        row = rows.setdefault(" ".join(rule), {"rule": rule})
+        row[env] = {
+            k: float(np.mean([m[k] for m in metrics]))
+            for k in ("steps_mean", "steps_sd", "success_rate")
+        }
+    out = []
+    for name, row in rows.items():
+        if not all(e in row for e in PAPER_EXPERT):
+            print(f"left out: expert rule {name}: not run in both A and B", file=sys.stderr)
+            continue
+        m = {e: row[e]["steps_mean"] for e in PAPER_EXPERT}
+        s = {e: row[e]["steps_sd"] for e in PAPER_EXPERT}
+        row["b_minus_a"] = m["B"] - m["A"]
+        row["meets_paper"] = all(
+            abs(m[e] - PAPER_EXPERT[e][0]) <= 0.03 * PAPER_EXPERT[e][0]
+            and abs(s[e] - PAPER_EXPERT[e][1]) <= 0.3 * PAPER_EXPERT[e][1]
+            for e in PAPER_EXPERT
+        )
+        out.append(row)
+    return out
 
-    from tmaze.protocol import CALIBRATION_SEEDS
 
-    bad = [s for s in seeds if s not in CALIBRATION_SEEDS]
-    if bad:
-        raise SystemExit(f"seeds {bad} are not calibration seeds {CALIBRATION_SEEDS}")
-    tasks = [(n, tuple([*o, *extra]), s) for n, o in worlds.items() for s in seeds]
-    runs: dict[str, dict[int, dict]] = {n: {} for n in worlds}
-    bar = tqdm(total=len(tasks), desc="worlds x seeds")
-    if jobs > 1:
-        with get_context("spawn").Pool(jobs) as pool:
-            for name, seed, res in pool.imap_unordered(_job, tasks):
-                runs[name][seed] = res
-                bar.update()
-    else:
-        for task in tasks:
-            name, seed, res = _job(task)
-            runs[name][seed] = res
-            bar.update()
-    bar.close()
-    return {n: aggregate(worlds[n], [runs[n][s] for s in seeds], seeds) for n in worlds}
+def markdown_expert_sweep(rows: Sequence[dict]) -> str:
+    """The expert table of a ``calibrate_expert`` sweep (path length of the demonstrations
+    kept: the paper's expert is judged on its successful runs)."""
+    common = set.intersection(*(set(r["rule"]) for r in rows)) if rows else set()
+    lines = [
+        "| rule (overrides) | A steps | B steps | B − A | meets the paper |",
+        "|---|---|---|---|---|",
+    ]
+    for r in sorted(
+        rows,
+        key=lambda r: sum(abs(r[e]["steps_mean"] / PAPER_EXPERT[e][0] - 1) for e in PAPER_EXPERT),
+    ):
+        name = ", ".join(o.removeprefix("demonstrator.") for o in r["rule"] if o not in common)
+        lines.append(
+            f"| {name or '(defaults)'} | {r['A']['steps_mean']:.2f} ± {r['A']['steps_sd']:.2f} | "
+            f"{r['B']['steps_mean']:.2f} ± {r['B']['steps_sd']:.2f} | {r['b_minus_a']:.2f} | "
+            f"{'yes' if r['meets_paper'] else 'no'} |"
+        )
+    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------------------------
@@ -511,80 +485,23 @@ def line(name: str, agg: dict) -> str:
     )
 
 
+def best_rank_key(agg: dict) -> tuple:
+    """``best``'s targets: every entry at least the paper's, 7-sensor entries >= 0.95 (A) /
+    0.90 (B), robots that stay in the arm they reached (in no cell do more than
+    :data:`MAX_GOAL_ARM_LEFT_RATE` of the runs reach the goal and leave its arm), then the
+    highest mean of 16 (on validation episodes)."""
+    mean = np.array(agg["entries_mean"])
+    paper = np.array(agg["paper"])
+    seven = [i for i, lab in enumerate(agg["labels"]) if lab[1] == "7"]
+    floor = np.array([0.95 if agg["labels"][i][0] == "A" else 0.90 for i in seven])
+    misses = int((mean < paper).sum() + (mean[seven] < floor).sum())
+    left = agg["facts"].get("cell_goal_arm_left_rate_max", float("nan"))
+    misses += int(bool(left > MAX_GOAL_ARM_LEFT_RATE))
+    return (misses, -agg["mean16"])
+
+
 # --------------------------------------------------------------------------------------------
-# stages
-
-
-def stage_expert(quick: bool) -> dict:
-    """Expert path length (mean, SD) per rule set and per turn / goal distance."""
-    from tmaze.app import compose_config
-    from tmaze.config import DemonstratorConfig, EnvConfig, RobotConfig, to_object
-    from tmaze.demonstrator import collect_demonstrations
-    from tmaze.protocol import CALIBRATION_SEEDS
-    from tmaze.sim.geometry import MazeGeometry
-
-    n_demos = 40 if quick else 400
-    rows = []
-    grid = [(r, 100.0, 40.0) for r in EXPERT_RULES]
-    grid += [
-        ("sensed wall ahead, sensed goal", t, g)
-        for t, g in itertools.product(EXPERT_TURN_DISTANCES, EXPERT_GOAL_DEPTHS)
-        if (t, g) != (100.0, 40.0)
-    ]
-    for rule, turn, goal in grid:
-        row = {"rule": rule, "turn_distance": turn, "goal_depth": goal}
-        for env_name in ("A", "B"):
-            over = [
-                f"env={env_name}",
-                *EXPERT_RULES[rule],
-                f"demonstrator.turn_distance={turn}",
-                f"env.goal_depth={goal}",
-                f"demonstrator.n_demos={n_demos}",
-            ]
-            cfg = compose_config("demonstrate", over)
-            env = to_object(cfg.env, EnvConfig)
-            robot = to_object(cfg.robot, RobotConfig)
-            demo_cfg = to_object(cfg.demonstrator, DemonstratorConfig)
-            every = dataclasses.replace(demo_cfg, only_correct=False)
-            raw = collect_demonstrations(env, robot, every, CALIBRATION_SEEDS[0], progress=False)
-            kept = collect_demonstrations(
-                env, robot, demo_cfg, CALIBRATION_SEEDS[0], progress=False
-            )
-            geometry = MazeGeometry.from_config(env)
-            summary = kept.summary(geometry, env.warmup_steps)
-            row[env_name] = {
-                "steps_mean": summary["steps_mean"],
-                "steps_sd": summary["steps_sd"],
-                "expert_failure_rate": float(1.0 - raw.correct(geometry).mean()),
-                "turn_start_mean": summary["difficulty.turn_start_mean"],
-                "collision_rate": summary["collision_rate"],
-            }
-        m = {e: row[e]["steps_mean"] for e in ("A", "B")}
-        s = {e: row[e]["steps_sd"] for e in ("A", "B")}
-        row["b_minus_a"] = m["B"] - m["A"]
-        row["meets_paper"] = all(
-            abs(m[e] - PAPER_EXPERT[e][0]) <= 0.03 * PAPER_EXPERT[e][0]
-            and abs(s[e] - PAPER_EXPERT[e][1]) <= 0.3 * PAPER_EXPERT[e][1]
-            for e in ("A", "B")
-        )
-        rows.append(row)
-        print(
-            f"{rule:32s} turn {turn:5.0f} goal {goal:4.0f} | A {m['A']:.2f} ± {s['A']:.2f} "
-            f"B {m['B']:.2f} ± {s['B']:.2f} (paper 26.3 ± 1.6, 34.9 ± 1.5) "
-            f"fail A {row['A']['expert_failure_rate']:.3f} {'ok' if row['meets_paper'] else ''}"
-        )
-    ok = [r for r in rows if r["meets_paper"]]
-    chosen = min(
-        ok,
-        key=lambda r: sum(abs(r[e]["steps_mean"] / PAPER_EXPERT[e][0] - 1) for e in ("A", "B")),
-        default=None,
-    )
-    if chosen is not None:
-        print(
-            f"chosen: {chosen['rule']}, turn_distance {chosen['turn_distance']:g}, "
-            f"goal_depth {chosen['goal_depth']:g} (closest mean path to the paper's)"
-        )
-    return {"n_demos": n_demos, "seed": CALIBRATION_SEEDS[0], "rows": rows, "chosen": chosen}
+# geometry, and the stored calibration's markdown
 
 
 #: ``visibility`` stage: a sign lit from the start, 20 d.u. long, at each of these positions
@@ -653,22 +570,6 @@ def markdown_visibility(vis: dict) -> str:
     return "\n".join(rows)
 
 
-def search_grid() -> dict[str, list[str]]:
-    """The ``search`` worlds: sign position x length x sensor model x collision rule."""
-    worlds = {}
-    for y0, length, (sname, sover), (cname, cover) in itertools.product(
-        SIGN_Y_MIN, SIGN_LENGTH, SENSOR_MODELS.items(), COLLISION_RULES.items()
-    ):
-        name = f"sign {y0:.0f}-{y0 + length:.0f}, {sname}, {cname}"
-        worlds[name] = [
-            f"env.sign_y_min={y0}",
-            f"env.sign_y_max={y0 + length}",
-            *sover,
-            *cover,
-        ]
-    return worlds
-
-
 def pooled_ranking(store: dict) -> list[dict]:
     """The confirmed worlds ranked on all their seeds (search + confirm): the calibration's
     choice is the first."""
@@ -690,23 +591,6 @@ def pooled_ranking(store: dict) -> list[dict]:
         }
         rows.append(agg)
     return sorted(rows, key=rank_key)
-
-
-def print_ranked(results: dict[str, dict], top: int | None = None) -> None:
-    for name, agg in sorted(results.items(), key=lambda kv: rank_key(kv[1]))[:top]:
-        print(line(name, agg))
-
-
-def strip_runs(results: dict[str, dict], keep_runs: bool) -> dict[str, dict]:
-    """Per-seed cell details are kept only where asked (they make the JSON large)."""
-    return {
-        n: a if keep_runs else {k: v for k, v in a.items() if k != "runs"}
-        for n, a in results.items()
-    }
-
-
-# --------------------------------------------------------------------------------------------
-# markdown for docs/calibration.md, from the stored results (no computation)
 
 
 def _fmt(v: float, spec: str = ".2f") -> str:
@@ -783,7 +667,24 @@ def markdown_training(results: dict[str, dict]) -> str:
     return "\n".join(rows)
 
 
+def markdown_stage(stage: str, res: dict[str, dict]) -> str:
+    """One stage's section: the worlds (search and confirm: the 12 best by :func:`rank_key`;
+    sensitivity: each entry's change from the first row) or the trainings (best: the 12 best
+    by :func:`best_rank_key`)."""
+    if stage in ("search", "confirm"):
+        res = dict(sorted(res.items(), key=lambda kv: rank_key(recheck(kv[1])))[:12])
+    if stage == "best":
+        res = dict(sorted(res.items(), key=lambda kv: best_rank_key(kv[1]))[:12])
+    ref = next(iter(res)) if stage == "sensitivity" else None
+    parts = [f"### {stage} (seeds {next(iter(res.values()))['seeds']})", ""]
+    training = stage in ("best", "ablation")
+    parts.append(markdown_training(res) if training else markdown_worlds(res, ref))
+    return "\n".join(parts)
+
+
 def markdown_report(store: dict) -> str:
+    """The report of a stored calibration (``experiments/calibration.json``: one key per
+    stage, the form this script wrote before its grids became sweeps)."""
     parts = []
     if "expert" in store:
         parts += ["### Expert", "", markdown_expert(store["expert"])]
@@ -792,15 +693,7 @@ def markdown_report(store: dict) -> str:
     for stage in ("search", "confirm", "sensitivity", "best", "ablation", "protocol"):
         if stage not in store:
             continue
-        res = store[stage]
-        if stage in ("search", "confirm"):
-            res = dict(sorted(res.items(), key=lambda kv: rank_key(recheck(kv[1])))[:12])
-        if stage == "best":
-            res = dict(sorted(res.items(), key=lambda kv: best_rank_key(kv[1]))[:12])
-        ref = next(iter(res)) if stage == "sensitivity" else None
-        parts += ["", f"### {stage} (seeds {next(iter(res.values()))['seeds']})", ""]
-        training = stage in ("best", "ablation")
-        parts.append(markdown_training(res) if training else markdown_worlds(res, ref))
+        parts += ["", markdown_stage(stage, store[stage])]
         if stage == "confirm":
             parts += ["", "### search + confirm, pooled (the first row is the choice)", ""]
             parts.append("| world | seeds | mean of 16 | rms dev. | entries > ±0.12 per seed |")
@@ -813,95 +706,94 @@ def markdown_report(store: dict) -> str:
     return "\n".join(parts)
 
 
+# --------------------------------------------------------------------------------------------
+# the command line
+
+
+def sweep_report(client: Any, parents: Sequence[Any], stage: str) -> str:
+    """The markdown section of a calibration stage's sweeps, read from MLflow; the console
+    gets one line per candidate."""
+    results = collect(client, parents, stage)
+    if stage == "expert":
+        return "### expert\n\n" + markdown_expert_sweep(expert_rows(results))
+    for name, agg in results.items():
+        print(line(name, agg), file=sys.stderr)
+    return markdown_stage(stage, results)
+
+
+def confirm_commands(results: dict[str, dict]) -> list[str]:
+    """The confirmation sweeps of the search's :data:`CONFIRM_TOP` best worlds."""
+    ranked = sorted(results.values(), key=rank_key)[:CONFIRM_TOP]
+    return [
+        f"python -m pipelines.paper -m sweep=calibrate_confirm {' '.join(a['overrides'])}"
+        for a in ranked
+    ]
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument(
-        "--stage",
-        choices=[
-            "expert",
-            "visibility",
-            "search",
-            "confirm",
-            "sensitivity",
-            "best",
-            "ablation",
-            "protocol",
-            "all",
-            "report",
-        ],
-        default="all",
-    )
-    parser.add_argument("--jobs", type=int, default=2, help="processes (one BLAS thread each)")
-    parser.add_argument("--quick", action="store_true", help="tiny protocol: a smoke run")
-    parser.add_argument("--output", type=Path, default=RESULTS)
+    commands = parser.add_subparsers(dest="command", required=True)
+    for name, text in (
+        ("report", "markdown tables of calibration sweeps, scored against the paper"),
+        ("confirm", "the confirmation sweeps of a search's best worlds"),
+    ):
+        sub = commands.add_parser(name, help=text)
+        sub.add_argument(
+            "--parent",
+            action="append",
+            required=True,
+            help="sweep parent: run id, run name or sweep (calibrate_search); repeatable",
+        )
+        sub.add_argument("--stage", choices=sorted(STAGES), help="default: from the sweep")
+        sub.add_argument("overrides", nargs="*", help="Hydra overrides choosing the store")
+        if name == "report":
+            sub.add_argument("--output", type=Path, help="also write the markdown here")
+    vis = commands.add_parser("visibility", help=stage_visibility.__doc__.split("\n")[0])
+    vis.add_argument("--quick", action="store_true", help="500 start poses, not 20 000")
+    old = commands.add_parser("history", help="the tables of a stored calibration (JSON)")
+    old.add_argument("path", type=Path, nargs="?", default=RESULTS)
     args = parser.parse_args(argv)
-    extra = QUICK if args.quick else []
-    stages = (
-        ["expert", "visibility", "search", "confirm", "sensitivity", "best", "ablation", "protocol"]
-        if args.stage == "all"
-        else [args.stage]
-    )
-    store = json.loads(args.output.read_text()) if args.output.exists() else {}
-    if args.stage == "report":
-        print(markdown_report(store))
+    try:
+        if args.command == "visibility":
+            print(markdown_visibility(stage_visibility(args.quick)))
+        elif args.command == "history":
+            print(markdown_report(json.loads(args.path.read_text())))
+        else:
+            run_sweep_command(args)
+    except CalibrationError as err:
+        print(f"calibration error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def run_sweep_command(args: argparse.Namespace) -> None:
+    """``report`` and ``confirm``: read the parents' sweeps and print (and write) the result."""
+    from mlflow.tracking import MlflowClient
+
+    from tmaze.errors import ConfigError
+    from tmaze.tracking.store import StoreError
+
+    try:
+        store = open_store(args.overrides)
+    except (ConfigError, StoreError) as err:
+        raise CalibrationError(str(err)) from None
+    client = MlflowClient()
+    parents = [find_parent(client, store.experiment_id, ref) for ref in args.parent]
+    stages = {args.stage or sweep_stage(p) for p in parents}
+    if None in stages or len(stages) != 1:
+        raise CalibrationError(
+            f"--parent {' '.join(args.parent)}: not the sweeps of one calibration stage "
+            f"(sweep=calibrate_<stage>); name it with --stage {{{','.join(sorted(STAGES))}}}"
+        )
+    stage = stages.pop()
+    if args.command == "confirm":
+        if stage not in ("search", "confirm"):
+            raise CalibrationError(f"confirm reads a search sweep, not a {stage} sweep")
+        print("\n".join(confirm_commands(collect(client, parents, stage))))
         return
-    for stage in stages:
-        print(f"== stage {stage}")
-        t0 = time.perf_counter()
-        if stage == "expert":
-            store["expert"] = stage_expert(args.quick)
-        elif stage == "visibility":
-            store["visibility"] = stage_visibility(args.quick)
-        elif stage == "search":
-            worlds = search_grid()
-            if args.quick:
-                worlds = dict(list(worlds.items())[:2])
-            res = evaluate_many(worlds, SEARCH_SEEDS, args.jobs, extra)
-            print_ranked(res, 20)
-            store["search"] = strip_runs(res, keep_runs=False)
-        elif stage == "confirm":
-            searched = store.get("search")
-            if not searched:
-                raise SystemExit("run --stage search first")
-            for agg in searched.values():  # the checks as they stand now
-                recheck(agg)
-            ranked = sorted(searched.items(), key=lambda kv: rank_key(kv[1]))[:CONFIRM_TOP]
-            worlds = {n: a["overrides"] for n, a in ranked}
-            res = evaluate_many(worlds, CONFIRM_SEEDS, args.jobs, extra)
-            print_ranked(res)
-            store["confirm"] = strip_runs(res, keep_runs=False)
-            store["chosen"] = pooled_ranking(store)[0]
-            print(f"chosen (all {len(store['chosen']['seeds'])} seeds): {store['chosen']}")
-        elif stage == "sensitivity":
-            worlds = sensitivity_worlds()
-            worlds = dict(list(worlds.items())[:2]) if args.quick else worlds
-            res = evaluate_many(worlds, SENSITIVITY_SEEDS, args.jobs, extra)
-            for name, agg in res.items():
-                print(line(name, agg))
-            store["sensitivity"] = strip_runs(res, keep_runs=False)
-        elif stage == "best":
-            worlds = best_grid()
-            worlds = dict(list(worlds.items())[:2]) if args.quick else worlds
-            res = evaluate_many(worlds, BEST_SEEDS, args.jobs, extra)
-            for name, agg in sorted(res.items(), key=lambda kv: best_rank_key(kv[1])):
-                print(f"misses {best_rank_key(agg)[0]} " + line(name, agg))
-            store["best"] = strip_runs(res, keep_runs=False)
-        elif stage == "ablation":
-            worlds = {n: [*o, "protocol.split=validation"] for n, o in ABLATION.items()}
-            worlds = dict(list(worlds.items())[:2]) if args.quick else worlds
-            res = evaluate_many(worlds, ABLATION_SEEDS, args.jobs, extra)
-            for name, agg in res.items():
-                print(line(name, agg))
-            store["ablation"] = strip_runs(res, keep_runs=False)
-        elif stage == "protocol":
-            res = evaluate_many(PROTOCOL_RUNS, PROTOCOL_SEEDS, args.jobs, extra)
-            for name, agg in res.items():
-                print(line(name, agg))
-            store["protocol"] = strip_runs(res, keep_runs=True)
-        store.setdefault("seconds", {})[stage] = time.perf_counter() - t0
-        store["quick"] = bool(args.quick)
-        args.output.write_text(json.dumps(store, indent=1, default=float) + "\n")
-    print(f"wrote {args.output}")
+    text = sweep_report(client, parents, stage)
+    print(text)
+    if args.output is not None:
+        args.output.write_text(text + "\n")
 
 
 if __name__ == "__main__":
