@@ -4,7 +4,8 @@
 # actuator noise, robot sensors and limits, 10 reservoirs x 30 runs, 500 units); only how the
 # controller is trained changes.
 # Chosen on validation episodes (protocol.split=validation) of calibration seeds 1000 and 1001
-# from a grid of 36 (python -m experiments.calibrate --stage best; experiments/calibration.json
+# from a grid of 36 (python -m pipelines.paper -m sweep=calibrate_best, scored by
+# python -m experiments.calibrate report --parent calibrate_best; experiments/calibration.json
 # "best"): DART turn 10 / 15 / 20 deg x leak rate 0.2 / 0.3 / 0.5 x 200 / 400 demos x ridge
 # 1e-5 / 1e-4, on the driving world. The winner meets every target on validation episodes
 # (every entry >= the paper's, 7-sensor entries >= 0.95 / 0.90, no robot leaves the arm it
