@@ -44,10 +44,9 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+#: The record of the driving world's calibration (docs/calibration.md Part I; Part II's is
+#: ``calibration_standstill.json`` beside it): what ``history`` renders by default.
 RESULTS = HERE / "calibration.json"
-#: The stand-still world's calibration (issue 8: the sign lit during the warm-up too), kept
-#: for the side-by-side in docs/calibration.md.
-STANDSTILL_RESULTS = HERE / "calibration_standstill.json"
 
 #: The paper's expert: mean and SD of its path length [steps] (section III.A).
 PAPER_EXPERT = {"A": (26.3, 1.6), "B": (34.9, 1.5)}
