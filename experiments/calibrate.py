@@ -778,21 +778,41 @@ def run_sweep_command(args: argparse.Namespace) -> None:
     client = MlflowClient()
     parents = [find_parent(client, store.experiment_id, ref) for ref in args.parent]
     stages = {args.stage or sweep_stage(p) for p in parents}
-    if None in stages or len(stages) != 1:
+    pooled = stages == {"search", "confirm"}  # a search and its confirmations, seeds pooled
+    if not pooled and (None in stages or len(stages) != 1):
         raise CalibrationError(
             f"--parent {' '.join(args.parent)}: not the sweeps of one calibration stage "
             f"(sweep=calibrate_<stage>); name it with --stage {{{','.join(sorted(STAGES))}}}"
         )
-    stage = stages.pop()
+    stage = "confirm" if pooled else stages.pop()
     if args.command == "confirm":
         if stage not in ("search", "confirm"):
             raise CalibrationError(f"confirm reads a search sweep, not a {stage} sweep")
         print("\n".join(confirm_commands(collect(client, parents, stage))))
         return
-    text = sweep_report(client, parents, stage)
+    text = pooled_report(client, parents) if pooled else sweep_report(client, parents, stage)
     print(text)
     if args.output is not None:
         args.output.write_text(text + "\n")
+
+
+def pooled_report(client: Any, parents: Sequence[Any]) -> str:
+    """A search and its confirmation sweeps: the confirmed worlds, each on all its seeds,
+    ranked by :func:`rank_key` (the first row is the calibration's choice)."""
+    confirmed = {
+        tuple(sorted(overrides))
+        for p in parents
+        if sweep_stage(p) == "confirm"
+        for overrides, _ in candidate_jobs(p)
+    }
+    results = collect(client, parents, "confirm")
+    ranked = sorted(
+        ((n, a) for n, a in results.items() if tuple(sorted(a["overrides"])) in confirmed),
+        key=lambda kv: rank_key(kv[1]),
+    )
+    title = "### search + confirm, pooled (the first row is the choice)"
+    seeds = [f"* {n}: seeds {a['seeds']}" for n, a in ranked]
+    return "\n".join([title, "", markdown_worlds(dict(ranked)), "", *seeds])
 
 
 if __name__ == "__main__":
