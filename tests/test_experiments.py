@@ -133,7 +133,7 @@ def test_sensitivity_sweep_and_report_from_mlflow(tmp_path: Path) -> None:
             if o.startswith("+calibrate/sensitivity=")
         )
         assert name in rows, text
-        assert float(rows[name][2]) == pytest.approx(kid.data.metrics["success_mean"], abs=5e-4)
+        assert rows[name][2] == f"{kid.data.metrics['success_mean']:.3f}"
     assert "Change of each entry from the first row" in text
 
     # the same report by the parent's run id; an unknown parent is one line
@@ -143,6 +143,14 @@ def test_sensitivity_sweep_and_report_from_mlflow(tmp_path: Path) -> None:
     assert missing.returncode == 2
     (only,) = missing.stderr.strip().splitlines()
     assert only.startswith("calibration error: --parent calibrate_best: no sweep parent run")
+
+    # a training is chosen on validation episodes only: the test-episode runs are refused
+    as_best = calibrate(tmp_path, "report", "--parent", "calibrate_sensitivity", "--stage", "best")
+    assert as_best.returncode == 2
+    (only,) = as_best.stderr.strip().splitlines()
+    assert only.endswith(
+        "protocol.split is 'test'; the best stage chooses a training on validation episodes only"
+    )
 
     # a run on a reported seed never informs the calibration
     run_stage(tmp_path, "paper", "sweep=calibrate_protocol", "experiment=paper", "seed=0")
