@@ -97,10 +97,13 @@ def open_store(overrides: Sequence[str] = ()) -> Any:
     pointed at it; returns :class:`tmaze.tracking.store.Store`."""
     from tmaze.app import compose_config
     from tmaze.config import validate
-    from tmaze.tracking.store import configure
+    from tmaze.tracking.store import configure, resolve_uri, sqlite_path
 
     cfg = compose_config("paper", list(overrides))
     validate(cfg)
+    db = sqlite_path(resolve_uri(str(cfg.tracking.uri))) if cfg.tracking.enabled else None
+    if db is not None and not db.exists():  # a reader makes no empty store
+        raise CalibrationError(f"{db}: no MLflow store here; run the calibration sweeps first")
     store = configure(cfg.tracking)
     if store is None:
         raise CalibrationError("tracking is off: the calibration sweeps are read from MLflow")
