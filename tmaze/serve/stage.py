@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from tmaze.config import ServeConfig, to_object
 from tmaze.errors import ConfigError
@@ -62,7 +62,8 @@ def load_served_controllers(
         ``best`` of controllers that record no training metrics).
     """
     found = load_controller_set(path, expected_sha256, allowed_modules=user_allowlist(cfg))
-    choice = to_object(cfg.serve, ServeConfig).reservoir
+    # checked with the rest of serve by validate(); a config without serve keys serves all
+    choice = OmegaConf.select(cfg, "serve.reservoir", default="all")
     if choice == "all":
         reservoirs = list(range(len(found.controllers)))
     else:
