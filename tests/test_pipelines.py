@@ -193,7 +193,9 @@ def test_a_paper_run_logs_its_cells_and_each_controller_with_its_own_cell(tmp_pa
             model = c.get_logged_model(model_id)
             assert model.params["env.name"] == "B"
             assert model.params["robot.n_sensors"] == params["robot.n_sensors"]
-            assert model.name.startswith(f"B-s{params['robot.n_sensors']}-esn-r")
+            # named after what the run overrode that makes its controllers
+            label = "esn-reservoirs2-n_demos6"
+            assert model.name.startswith(f"B-s{params['robot.n_sensors']}-{label}-r")
     models = c.search_logged_models(experiment_ids=[paper.info.experiment_id])
     assert len({m.name for m in models}) == len(models) == 4
 

@@ -76,9 +76,55 @@ class LoggedController:
     registered_version: str | None = None
 
 
-def model_label(cfg: DictConfig) -> str:
-    """The model part of logged and registered model names (``esn``)."""
-    return str(cfg.model.get("name", "model"))
+def model_label(cfg: DictConfig, overrides: Sequence[str] | None = None) -> str:
+    """The model part of logged and registered model names: the model's name and the
+    overrides that change its controllers, e.g. ``esn`` or ``esn-sr0p9-lr0p3``.
+
+    Parameters
+    ----------
+    cfg : DictConfig
+        The composed config (``cfg.model.name``).
+    overrides : sequence of str, optional
+        The run's Hydra overrides; default those of the running Hydra job (none outside one).
+
+    Returns
+    -------
+    str
+        ``<model name>[-<choice>...][-<short key><value>...]``, at most
+        :data:`~tmaze.tracking.names.LABEL_MAX` characters of letters, digits, ``_`` and
+        ``-``: a choice of :data:`~tmaze.tracking.names.LABEL_GROUPS` by its option (``best``, ``quick``), a
+        ``key=value`` under a key that determines the controllers
+        (:data:`~tmaze.tracking.provenance.CONTROLLERS`) by its shortest distinct key and its
+        value (``sr0p9``: MLflow refuses ``.`` in model names). The ``env``, ``robot`` and
+        ``model`` choices are left out: the name says them already.
+    """
+    from tmaze.tracking.names import (
+        LABEL_GROUPS,
+        LABEL_MAX,
+        clip_name,
+        named_overrides,
+        safe_part,
+        short_keys,
+    )
+    from tmaze.tracking.provenance import hydra_overrides
+
+    if overrides is None:
+        overrides = hydra_overrides() or []
+    choices, leaves = [], []
+    for key, value in named_overrides(overrides):
+        if key in LABEL_GROUPS:
+            choices.append(safe_part(value))
+        elif key not in ("env", "robot", "model") and any(
+            key == k or key.startswith(k + ".") for k in CONTROLLERS.keys
+        ):
+            leaves.append((key, value))
+    shorts = short_keys(k for k, _ in leaves)
+    parts = [
+        safe_part(str(cfg.model.get("name", "model"))),
+        *choices,
+        *(safe_part(shorts[k]) + safe_part(v) for k, v in leaves),
+    ]
+    return clip_name("-".join(p for p in parts if p), LABEL_MAX, mark="_")
 
 
 def model_name(cfg: DictConfig, reservoir: int, run_id: str) -> str:

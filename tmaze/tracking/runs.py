@@ -32,6 +32,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from tmaze.tracking.names import run_name
 from tmaze.tracking.provenance import (
     MAX_KEY,
     MAX_PARAM_VALUE,
@@ -799,9 +800,7 @@ def _started(
             log.warning("%s=%s is not a run of this store; not nesting", PARENT_RUN_ENV, parent)
             parent = None
     try:
-        run_id = _create_run(
-            store.experiment_id, " ".join([stage, *(overrides or [])]), tags, parent
-        )
+        run_id = _create_run(store.experiment_id, run_name(stage, overrides), tags, parent)
     except Exception as err:  # e.g. a SQLite store locked beyond MLflow's busy timeout
         root: BaseException = err  # MLflow wraps SQLAlchemy wraps sqlite3: say the driver's
         while root.__cause__ is not None or root.__context__ is not None:
