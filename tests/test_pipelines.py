@@ -166,6 +166,8 @@ def test_a_paper_run_logs_its_cells_and_each_controller_with_its_own_cell(tmp_pa
     assert paper.data.params["env.name"] == "B"
     assert set(paper.data.metrics) == {
         "success_mean",
+        "success_mean_ci_low",
+        "success_mean_ci_high",
         "success_min",
         "neither_mean",
         "nrmse_turn",

@@ -141,3 +141,17 @@ def test_a_reused_runs_result_file_is_read_as_data_from_a_stranger(
     (tmp_path / name).write_bytes(content.encode("utf-8", "surrogateescape"))
     text = result_text(stage, tmp_path)
     assert text.startswith(f"{name}: not readable as a {stage} result (") and "\n" not in text
+
+
+def test_paper_metrics_interval_pools_every_entry_episodes() -> None:
+    from tmaze.report import wilson_interval
+    from tmaze.stages import paper_metrics
+
+    cells = [
+        {"left": 0.5, "right": 1.0, "n_left": 10, "n_right": 10, "neither": 0.0},
+        {"left": 0.25, "right": 0.75, "n_left": 4, "n_right": 4, "neither": 0.1},
+    ]
+    out = paper_metrics(cells, [])
+    k, n = 5 + 10 + 1 + 3, 28
+    assert (out["success_mean_ci_low"], out["success_mean_ci_high"]) == wilson_interval(k, n)
+    assert out["success_mean_ci_low"] < out["success_mean"] < out["success_mean_ci_high"]

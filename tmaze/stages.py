@@ -49,6 +49,7 @@ from tmaze.report import (
     plot_final_positions,
     plot_trajectories,
     table_markdown,
+    wilson_interval,
 )
 from tmaze.sim.geometry import MazeGeometry
 from tmaze.tracking.provenance import CONTROLLERS, DEMOS
@@ -806,12 +807,21 @@ def paper_metrics(cells: list[dict], nrmse: list[dict[str, float]]) -> dict[str,
     -------
     dict
         ``success_mean`` / ``success_min`` (over the table entries, left and right of every
-        cell), ``neither_mean`` (runs ending in no arm), ``nrmse_turn``, ``nrmse_speed``
-        (training NRMSE, mean over controllers).
+        cell), ``success_mean_ci_low`` / ``success_mean_ci_high`` (95 % Wilson interval of
+        the episodes pooled: ``success_mean`` itself when every entry has as many episodes),
+        ``neither_mean`` (runs ending in no arm), ``nrmse_turn``, ``nrmse_speed`` (training
+        NRMSE, mean over controllers).
     """
     entries = [c[side] for c in cells for side in ("left", "right")]
+    # successes per entry back from its fraction: n * (k / n) is k up to rounding
+    counts = [(c[side], c[f"n_{side}"]) for c in cells for side in ("left", "right")]
+    k = sum(round(p * n) for p, n in counts if n)
+    n = sum(n for _, n in counts)
+    low, high = wilson_interval(int(k), int(n))
     out = {
         "success_mean": mean_success(cells),
+        "success_mean_ci_low": low,
+        "success_mean_ci_high": high,
         "success_min": float(min(entries)),
         "neither_mean": float(np.mean([c["neither"] for c in cells])),
     }
