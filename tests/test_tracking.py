@@ -837,11 +837,14 @@ def test_sweep_callback_records_jobs_and_fails_with_the_reasons(store: Path) -> 
     assert sorted(c.info.status for c in children) == ["FAILED", "FINISHED"]
     table = client().load_table(data.info.experiment_id, "sweep_summary.json", [parent])
     assert list(table["env"]) == ["A", "B", "B"]
-    assert list(table["status"]) == ["COMPLETED", "FAILED", "KILLED"]
+    assert list(table["status"]) == ["FINISHED", "FAILED", "KILLED"]  # as the runs ended
     assert table["success_left"][0] == 0.9
+    assert list(table["success"][:1]) == [0.85]  # the job's return: no objective recorded
     assert set(table["run_id"][:2]) == {c.info.run_id for c in children}
-    png = tracking.download_artifact(parent, "sweep_summary.png").read_bytes()
+    png = tracking.download_artifact(parent, "sweep_success.png").read_bytes()
     assert png.startswith(b"\x89PNG")
+    assert data.data.tags["tmaze.best_job"] == "0"
+    assert data.data.tags["tmaze.best_run_id"] == table["run_id"][0]
 
 
 def test_a_sweep_whose_jobs_never_start_fails(store: Path) -> None:

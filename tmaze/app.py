@@ -805,6 +805,7 @@ def stage_main(
                             covers=cells,
                             results=results,
                             description=stages.describe(config_name, cfg, cells),
+                            objective=objective,
                         )
                     )
                 except (ConfigError, ProductError, tracking.StoreError) as err:

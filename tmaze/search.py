@@ -45,6 +45,7 @@ DIRECTIONS = ("maximize", "minimize")
 SUMMARY_CSV = "search_summary.csv"
 SUMMARY_MD = "search_summary.md"
 HISTORY_PNG = "optimization_history.png"
+IMPORTANCE_PNG = "param_importances.png"
 TRIALS_FILE = "optuna_trials.json"
 TAG_TRIAL = "tmaze.trial"
 TAG_STATE = "tmaze.trial_state"
@@ -865,17 +866,62 @@ def history_plot(study: Any, path: Path) -> bool:
     return True
 
 
+def importance_plot(study: Any, path: Path) -> bool:
+    """Optuna's parameter importances (:func:`optuna.importance.get_param_importances`, its
+    default evaluator) of the completed trials as horizontal bars, drawn without pyplot;
+    False (nothing drawn) with fewer than two completed trials, no searched key that varied
+    among them or one objective value for all (nothing to attribute)."""
+    from optuna.importance import get_param_importances
+    from optuna.trial import TrialState
+
+    done = [t for t in study.get_trials(deepcopy=False) if t.state == TrialState.COMPLETE]
+    varied = [
+        k for k in {k for t in done for k in t.params} if len({t.params.get(k) for t in done}) > 1
+    ]
+    if len(done) < 2 or not varied or len({t.value for t in done}) < 2:
+        return False
+    try:
+        importances = get_param_importances(study, params=sorted(varied))
+    except (RuntimeError, ValueError) as err:  # e.g. every objective value the same
+        log.info("no parameter importances: %s", err)
+        return False
+    if not importances:
+        return False
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from tmaze.tracking.names import short_keys
+
+    names = short_keys(importances)
+    keys = sorted(importances, key=importances.get)
+    fig = Figure(figsize=(6.0, 1.2 + 0.45 * len(keys)))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.barh([names[k] for k in keys], [importances[k] for k in keys], color="tab:blue")
+    for i, k in enumerate(keys):
+        ax.text(importances[k], i, f" {importances[k]:.2f}", va="center", fontsize=8)
+    ax.set_xlim(0, 1.1)
+    ax.set_xlabel("importance (Optuna's default evaluator; sums to 1)")
+    ax.set_title(f"parameter importances: {study.study_name} ({len(done)} trials)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    return True
+
+
 def summarise(study: Any, space: Mapping[str, Dim], sweep_dir: Path, storage: str) -> Any:
-    """Write ``search_summary.csv``/``.md`` beside ``multirun.yaml``, print the best trial,
-    tag it on the parent run and log the summary and the history figure there."""
+    """Write ``search_summary.csv``/``.md`` (every trial of the study, this search's and
+    earlier ones') beside ``multirun.yaml``, print the best trial, tag it on the parent run
+    and log the summary, the optimisation history and the parameter importances there (the
+    sweep callback adds this search's own jobs: ``sweep_summary.*``)."""
     from optuna.trial import TrialState
 
     from tmaze.tracking.runs import PARENT_RUN_ENV
 
     rows = summary_rows(study, space)
     files = write_summary(rows, sweep_dir)
-    if history_plot(study, sweep_dir / HISTORY_PNG):
-        files.append(sweep_dir / HISTORY_PNG)
+    for name, plot in ((HISTORY_PNG, history_plot), (IMPORTANCE_PNG, importance_plot)):
+        if plot(study, sweep_dir / name):
+            files.append(sweep_dir / name)
     finished = finished_trials(study)
     counts = {s: sum(t.state == s for t in finished) for s in TrialState}
     complete = [t for t in finished if t.state == TrialState.COMPLETE]

@@ -304,6 +304,9 @@ class StageRun:
     origin : str
         For a reused run: which run it is, its experiment, start time and user
         (:func:`~tmaze.tracking.provenance.run_origin`).
+    objective : str
+        The metric the stage returns (``success_mean``), recorded in ``mlflow_run.json`` for
+        the sweep summary; empty when not given.
     """
 
     run_id: str | None
@@ -313,6 +316,7 @@ class StageRun:
     upstream: dict[str, Upstream | None] = field(default_factory=dict)
     cells: list[DictConfig] | None = None
     origin: str = ""
+    objective: str = ""
     _live: bool = field(default=False, repr=False)
 
     @property
@@ -589,6 +593,8 @@ def write_run_record(output_dir: Path | None, run: StageRun, stage: str, status:
     }
     if run.origin:
         record["origin"] = run.origin
+    if run.objective:
+        record["objective"] = run.objective
     inputs = {n: u.origin for n, u in run.upstream.items() if u is not None and u.origin}
     if inputs:
         record["inputs"] = inputs
@@ -626,6 +632,7 @@ def stage_run(
     covers: Sequence[DictConfig] | None = None,
     results: Sequence[str] = (),
     description: str = "",
+    objective: str = "",
 ) -> Iterator[StageRun]:
     """One MLflow run for one stage execution, or the finished run it reuses.
 
@@ -665,6 +672,9 @@ def stage_run(
         Artifacts a reused run copies into the new output folder.
     description : str
         The run's description at start (update it with :meth:`StageRun.describe`).
+    objective : str
+        The metric the stage returns, written to ``mlflow_run.json`` (the sweep summary's
+        success column and its interval, ``<objective>_ci_low`` / ``_ci_high``).
 
     Yields
     ------
@@ -709,7 +719,13 @@ def stage_run(
             origin = run_origin(found[0], "the finished run of this config, yours")
             log.info("stage %s: reusing %s (force=true recomputes)", stage, origin)
             handle = StageRun(
-                run_id, reused=True, store=store, upstream=upstream, cells=cells, origin=origin
+                run_id,
+                reused=True,
+                store=store,
+                upstream=upstream,
+                cells=cells,
+                origin=origin,
+                objective=objective,
             )
             _restore(run_id, results, output)
             write_run_record(output, handle, stage, "FINISHED")
@@ -748,6 +764,7 @@ def stage_run(
             produces,
             cells,
             description,
+            objective,
         )
 
 
@@ -763,6 +780,7 @@ def _started(
     produces: str | None,
     cells: list[DictConfig] | None,
     description: str,
+    objective: str = "",
 ) -> Iterator[StageRun]:
     import mlflow
     from mlflow.tracking import MlflowClient
@@ -811,7 +829,13 @@ def _started(
             "nothing was started -- try again once the store is free, or use tracking=off"
         ) from err
     handle = StageRun(
-        run_id, store=store, inputs=inputs, upstream=upstream, cells=cells, _live=True
+        run_id,
+        store=store,
+        inputs=inputs,
+        upstream=upstream,
+        cells=cells,
+        objective=objective,
+        _live=True,
     )
     write_run_record(output, handle, stage, "RUNNING")
 

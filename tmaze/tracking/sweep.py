@@ -1,9 +1,13 @@
 """Hydra sweep callback: one MLflow parent run per multirun, whose status tells the truth.
 
 The parent (tag ``tmaze.kind=sweep``) nests every job's stage run, logs the swept axes as
-params (lists), and ends with ``sweep_summary.json`` (one row per job: swept values, status,
-run id, metrics), ``sweep_summary.png`` and the metrics ``sweep_jobs``,
-``sweep_jobs_failed``, ``sweep_jobs_reused``. It ends FINISHED only when every job the sweep
+params (lists), and ends with the sweep's results (:mod:`tmaze.tracking.results`):
+``sweep_summary.csv`` / ``.md`` beside ``multirun.yaml`` and on the parent (one row per job:
+swept values, success with its 95 % interval, status, run id), ``sweep_summary.json`` (the
+same rows with every metric, as an MLflow table), ``sweep_success.png`` (success against each
+swept key) and ``sweep_heatmap.png`` (two keys), the best job tagged (``tmaze.best_job``,
+``tmaze.best_run_id``, ``tmaze.best_value``) and printed with the next best, a saved view
+with charts, and the metrics ``sweep_jobs``, ``sweep_jobs_failed``, ``sweep_jobs_reused``. It ends FINISHED only when every job the sweep
 was to run reported success; otherwise FAILED with ``tmaze.failed_jobs`` giving each reason:
 a job that raised, a job whose worker was killed after it started, or jobs that never
 reported (a launcher that could not start them). Ctrl-C / SIGTERM end it KILLED.
@@ -20,7 +24,6 @@ import atexit
 import contextlib
 import json
 import logging
-import math
 import os
 import re
 import signal
@@ -35,6 +38,8 @@ from typing import TYPE_CHECKING, Any
 from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
+from tmaze.tracking import results
+from tmaze.tracking.names import parse_override, run_name
 from tmaze.tracking.provenance import (
     MAX_KEY,
     MAX_PARAM_VALUE,
@@ -124,13 +129,6 @@ def die_with_parent() -> None:
         os._exit(128 + signal.SIGTERM)
 
     threading.Thread(target=watch, name=_WATCHDOG_THREAD, daemon=True).start()
-
-
-def _parse_override(override: str) -> tuple[str, str] | None:
-    key, sep, value = override.partition("=")
-    if not sep:
-        return None
-    return key.lstrip("+~"), value
 
 
 def _sweep_args(config: DictConfig) -> list[str]:
@@ -267,8 +265,8 @@ class MLflowSweepCallback(Callback):
     blas_threads : int or None
         Threads per worker for BLAS/OpenMP; None leaves them alone.
     summary_metrics : list of str, optional
-        Metrics to plot; default every metric whose name contains ``"success"``, else the
-        jobs' return values.
+        Accepted for configs written before the results summary; the summary charts each
+        job's objective (the metric its stage returns).
     """
 
     def __init__(
@@ -279,9 +277,13 @@ class MLflowSweepCallback(Callback):
         self.parent_run_id: str | None = None
         self.tracking_uri: str | None = None
         self.expected_jobs: int | None = None
+        self.swept: list[str] = []
+        self.sweep_dir: str | None = None
+        self.direction = "maximize"
         self._store: Any = None
         self._launcher_pid: int | None = None
         self._finalised = False
+        self._best_text = ""
         self._interrupted = False
         self._previous_handlers: dict[int, Any] = {}
 
@@ -316,6 +318,9 @@ class MLflowSweepCallback(Callback):
         stage = str(config.get("stage", ""))
         overrides = [redact_credentials(o) for o in config.hydra.overrides.task]
         self.expected_jobs, swept = sweep_plan(config)
+        self.swept = list(swept)
+        self.sweep_dir = str(config.hydra.sweep.dir)
+        self.direction = str(OmegaConf.select(config, "hydra.sweeper.direction") or "maximize")
         axes = ", ".join(f"{k} = {', '.join(v)}" for k, v in swept.items()) or "no swept keys"
         jobs = "an unknown number of" if self.expected_jobs is None else str(self.expected_jobs)
         note = f"sweep of the {stage} stage: {jobs} jobs over {axes}."
@@ -326,7 +331,7 @@ class MLflowSweepCallback(Callback):
             )
         self.parent_run_id = _create_run(
             store.experiment_id,
-            " ".join(["sweep", stage, *overrides]),
+            run_name(f"sweep {stage}", overrides),
             {
                 TAG_KIND: "sweep",
                 "tmaze.sweep_stage": stage,
@@ -342,7 +347,7 @@ class MLflowSweepCallback(Callback):
         self._launcher_pid = os.getpid()
         params = {"hydra.overrides": clip(" ".join(overrides), MAX_PARAM_VALUE)}
         for override in overrides:
-            parsed = _parse_override(override)
+            parsed = parse_override(override)
             if parsed is not None and parsed[0] not in swept:
                 params[parsed[0]] = clip(parsed[1], MAX_PARAM_VALUE)
         for key, values in swept.items():
@@ -422,6 +427,7 @@ class MLflowSweepCallback(Callback):
             "overrides": " ".join(job_return.overrides or []),
             "run_id": str(record.get("run_id", "")),
             "reused": str(bool(record.get("reused", False))).lower(),
+            "objective_metric": str(record.get("objective", "")),
         }
         value = job_return._return_value
         if job_return.status == JobStatus.FAILED and type(value).__name__ == "TrialPruned":
@@ -472,15 +478,9 @@ class MLflowSweepCallback(Callback):
                 client.set_tag(parent, TAG_FAILED_JOBS, clip("\n".join(reasons), MAX_TAG_VALUE))
                 if status == "FINISHED":
                     status = "FAILED"
-            rows = summary_rows(client, jobs)
+            rows = results.job_rows(client, jobs, self.swept)
             if rows:
-                import pandas as pd
-
-                client.log_table(parent, pd.DataFrame(rows), "sweep_summary.json")
-                with tempfile.TemporaryDirectory(prefix="tmaze-sweep-") as tmp:
-                    png = Path(tmp) / "sweep_summary.png"
-                    if summary_plot(rows, self.summary_metrics, png):
-                        client.log_artifact(parent, str(png))
+                self._log_results(client, rows, run.data.tags)
             client.log_batch(parent, metrics=_count_metrics(jobs))
             self._save_view(client, run.info.experiment_id, rows)
             client.set_tag(
@@ -494,6 +494,37 @@ class MLflowSweepCallback(Callback):
         os.environ.pop(PARENT_RUN_ENV, None)
         self._report(jobs, status, reasons)
 
+    def _log_results(
+        self, client: Any, rows: Sequence[Mapping[str, Any]], tags: Mapping[str, str]
+    ) -> None:
+        """The summary files and figures, in the sweep folder and on the parent run; the
+        best job tagged (a search has tagged its study's best trial already: left as is)."""
+        import pandas as pd
+
+        parent = str(self.parent_run_id)
+        table = [{**{k: v for k, v in r.items() if k != "metrics"}, **r["metrics"]} for r in rows]
+        client.log_table(parent, pd.DataFrame(table), "sweep_summary.json")
+        with tempfile.TemporaryDirectory(prefix="tmaze-sweep-") as tmp:
+            folder = Path(self.sweep_dir or tmp)
+            if not folder.is_dir():  # the sweeper made no folder (no job was launched)
+                folder = Path(tmp)
+            files = results.write_summary(rows, folder)
+            for name, plot in (
+                (results.SUCCESS_PNG, results.success_plot),
+                (results.HEATMAP_PNG, results.heatmap_plot),
+            ):
+                if plot(rows, folder / name):
+                    files.append(folder / name)
+            for path in files:
+                client.log_artifact(parent, str(path))
+        if "tmaze.best_trial" not in tags:
+            best = results.best_tags(rows, self.direction)
+            if best:
+                self._tag_parent(best)
+        self._best_text = results.best_text(rows, self.direction)
+        if files:
+            self._best_text += f"\nsummary: {files[0].parent / results.SUMMARY_MD}"
+
     def _save_view(
         self, client: Any, experiment_id: str, rows: Sequence[Mapping[str, Any]]
     ) -> None:
@@ -501,12 +532,15 @@ class MLflowSweepCallback(Callback):
         ids = [str(r["run_id"]) for r in rows if r.get("run_id")]
         if not ids or self.parent_run_id is None:
             return
-        fixed = {"job", "status", "reused", "run_id", "return_value"}
-        swept = [k for k in rows[0] if k not in fixed and isinstance(rows[0][k], str)]
-        leaves = [f"params.`{k}`" for k in swept if "." in k]  # group choices are not params
-        columns = [*dict.fromkeys([*CELL_COLUMNS, *leaves]), *SUCCESS_COLUMNS]
+        params: set[str] = set()
+        with contextlib.suppress(Exception):  # group choices (env=A,B) are not params
+            params = set(client.get_run(ids[0]).data.params)
+        leaves = [f"params.`{k}`" for k in results.swept_keys(rows) if k in params]
+        objectives = [f"metrics.`{r['objective']}`" for r in rows if r["objective"] in r["metrics"]]
+        columns = [*dict.fromkeys([*CELL_COLUMNS, *leaves, *objectives[:1]]), *SUCCESS_COLUMNS]
         quoted = ", ".join(f"'{i}'" for i in ids)
         state = view_state(columns, f"attributes.run_id IN ({quoted})", "params.`hydra.overrides`")
+        state = results.view_with_charts(state, rows, params)
         client.set_experiment_tag(experiment_id, VIEW_TAG + self.view_name, state)
 
     @property
@@ -525,6 +559,8 @@ class MLflowSweepCallback(Callback):
             f"{self.parent_run_id} ended {status}",
             *(f"  {r}" for r in reasons),
         ]
+        if self._best_text:
+            lines.append(self._best_text)
         if store is not None:
             lines.append(f"MLflow store: {store.display_uri} (experiment {store.experiment})")
             lines.append(f"open: {store.ui_command()}  ->  {store.view_url(self.view_name)}")
@@ -571,67 +607,6 @@ def failure_reasons(jobs: Sequence[Mapping[str, str]], expected: int | None) -> 
     elif expected is None and not jobs:
         reasons.append("no job reported (the launcher failed or was killed)")
     return reasons
-
-
-def summary_rows(client: Any, jobs: Sequence[Mapping[str, str]]) -> list[dict[str, Any]]:
-    """One row per job: its override values as columns, status, run id and the run's metrics."""
-    rows = []
-    for job in jobs:
-        row: dict[str, Any] = {"job": int(job["num"])}
-        for override in (job.get("overrides") or job.get("started", "")).split():
-            parsed = _parse_override(override)
-            if parsed is not None:
-                row[parsed[0]] = parsed[1]
-        row["status"] = job.get("status", "KILLED")
-        row["reused"] = job.get("reused", "false") == "true"
-        row["run_id"] = job.get("run_id", "")
-        if "return_value" in job:
-            row["return_value"] = float(job["return_value"])
-        if row["run_id"]:
-            with contextlib.suppress(Exception):
-                row.update(client.get_run(row["run_id"]).data.metrics)
-        rows.append(row)
-    return rows
-
-
-def summary_plot(
-    rows: Sequence[Mapping[str, Any]], metrics: Sequence[str] | None, path: Path
-) -> bool:
-    """Grouped bars of the chosen metrics per job, labelled by the swept values; False if none."""
-    if metrics is None:
-        numeric = {k for r in rows for k in r if _is_number(r[k])}
-        names = sorted(k for k in numeric if k.startswith("success") and "_ci_" not in k)
-        metrics = names or (["return_value"] if "return_value" in numeric else [])
-    metrics = [m for m in metrics if any(_is_number(r.get(m)) for r in rows)][:8]
-    if not metrics:
-        return False
-    # Pyplot-free Agg figure: no global backend switch in the launching process.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fixed = {"job", "status", "reused", "run_id", "return_value"}
-    swept = [k for k in rows[0] if k not in fixed and isinstance(rows[0][k], str)]
-    swept = [k for k in swept if len({str(r.get(k)) for r in rows}) > 1] or swept
-    labels = [" ".join(f"{k}={r.get(k)}" for k in swept) or f"job {r['job']}" for r in rows]
-    fig = Figure(figsize=(max(6.0, 0.9 * len(rows) * max(1, len(metrics)) ** 0.5), 4.5))
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    width = 0.8 / len(metrics)
-    for i, name in enumerate(metrics):
-        xs = [j + (i - (len(metrics) - 1) / 2) * width for j in range(len(rows))]
-        ys = [float(r[name]) if _is_number(r.get(name)) else math.nan for r in rows]
-        ax.bar(xs, ys, width=width, label=name)
-    ax.set_xticks(range(len(rows)), labels, rotation=30, ha="right", fontsize=8)
-    ax.set_ylabel("value")
-    ax.set_title("sweep summary")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    return True
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 def _count_metrics(jobs: Sequence[Mapping[str, str]]) -> list[Any]:
