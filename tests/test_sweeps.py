@@ -6,6 +6,8 @@ SQLite store there with MLflow's own client, the way a user would.
 
 from __future__ import annotations
 
+import csv
+import json
 import os
 import signal
 import subprocess
@@ -68,6 +70,40 @@ def sweep_runs(cwd: Path) -> tuple[list, dict[str, list]]:
     return parents, children
 
 
+def sweep_summary(cwd: Path, parent, kids: list, objective: str = "success_mean") -> list[dict]:
+    """The rows of ``sweep_summary.csv`` beside the sweep's ``multirun.yaml``, each checked
+    against the MLflow run it names (status, success and its interval, swept values), and
+    the parent's best-job tags against the rows' best."""
+    folder = Path(parent.data.tags["tmaze.sweep_dir"])
+    folder = folder if folder.is_absolute() else cwd / folder
+    assert (folder / "multirun.yaml").is_file()
+    with (folder / "sweep_summary.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    header = list(rows[0])
+    keys = header[header.index("trial") + 1 : header.index("objective")]
+    by_id = {k.info.run_id: k for k in kids}
+    assert sorted(r["run_id"] for r in rows) == sorted(by_id)  # one row per job, no other
+    for row in rows:
+        run = by_id[row["run_id"]]
+        metrics = run.data.metrics
+        assert row["status"] == run.info.status and row["objective"] == objective
+        assert float(row["success"]) == metrics[objective]
+        assert float(row["ci_low"]) == metrics[f"{objective}_ci_low"] <= metrics[objective]
+        assert float(row["ci_high"]) == metrics[f"{objective}_ci_high"] >= metrics[objective]
+        for key in keys:
+            assert float(row[key]) == float(run.data.params[key]), (key, row)
+    md = (folder / "sweep_summary.md").read_text().splitlines()
+    assert len(md) == len(rows) + 2 and all(r["run_id"] in "".join(md) for r in rows)
+    best = max(float(r["success"]) for r in rows)
+    tags = parent.data.tags
+    assert float(tags["tmaze.best_value"]) == best
+    (tagged,) = [r for r in rows if r["run_id"] == tags["tmaze.best_run_id"]]
+    assert float(tagged["success"]) == best
+    names = {a.path for a in store_client(cwd).list_artifacts(parent.info.run_id)}
+    assert {"sweep_summary.csv", "sweep_summary.md", "sweep_success.png"} <= names
+    return rows
+
+
 def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
     grid = ("hydra/launcher=joblib", "env=A,B", "robot=sensors3,sensors7")
     proc = run_stage(tmp_path, "demonstrate", *grid)
@@ -104,7 +140,7 @@ def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
         ("B", "sensors7"),
     ]
     assert set(table["status"]) == {"COMPLETED"}
-    assert {a.path for a in client.list_artifacts(parent.info.run_id)} >= {"sweep_summary.png"}
+    assert {a.path for a in client.list_artifacts(parent.info.run_id)} >= {"sweep_summary.csv"}
 
     # The same sweep again: a new parent, every job reuses its finished run, no new child.
     run_stage(tmp_path, "demonstrate", *grid)
@@ -124,6 +160,47 @@ def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
     forced = children[parents[2].info.run_id]
     assert len(forced) == 4
     assert not {r.info.run_id for r in forced} & {r.info.run_id for r in kids}
+
+
+def test_a_two_by_two_grid_ends_with_its_summary_heat_map_and_charts(tmp_path: Path) -> None:
+    grid = ("model.nodes.reservoir.sr=0.5,0.9", "model.nodes.reservoir.lr=0.3,1.0")
+    one_cell = ("protocol.envs=[A]", "protocol.sensors=[7]", "protocol.noises=[0.01]")
+    proc = run_stage(tmp_path, "paper", *one_cell, *grid)
+    (parent,), children = sweep_runs(tmp_path)
+    kids = children[parent.info.run_id]
+    assert len(kids) == 4
+    rows = sweep_summary(tmp_path, parent, kids)
+    pairs = sorted((r["model.nodes.reservoir.sr"], r["model.nodes.reservoir.lr"]) for r in rows)
+    assert pairs == [("0.5", "0.3"), ("0.5", "1.0"), ("0.9", "0.3"), ("0.9", "1.0")]
+    folder = tmp_path / parent.data.tags["tmaze.sweep_dir"]
+    assert (folder / "sweep_heatmap.png").read_bytes().startswith(b"\x89PNG")
+    client = store_client(tmp_path)
+    assert "sweep_heatmap.png" in {a.path for a in client.list_artifacts(parent.info.run_id)}
+    # the console: the best jobs, best first, and the summary's path
+    lines = proc.stdout.splitlines()
+    at = next(i for i, line in enumerate(lines) if line.startswith("best 4 of 4 jobs by"))
+    printed = [float(line.split()[3]) for line in lines[at + 2 : at + 6]]
+    assert printed == sorted((float(r["success"]) for r in rows), reverse=True)
+    assert f"summary: {parent.data.tags['tmaze.sweep_dir']}/sweep_summary.md" in proc.stdout
+    # names that say what each job overrode: its run and its controllers' models
+    for kid in kids:
+        sr, lr = (kid.data.params[f"model.nodes.reservoir.{k}"] for k in ("sr", "lr"))
+        assert kid.info.run_name.endswith(f" sr={sr} lr={lr}")
+        models = client.search_logged_models(
+            experiment_ids=[kid.info.experiment_id],
+            filter_string=f"source_run_id = '{kid.info.run_id}'",
+        )
+        label = f"-esn-quick-sr{sr.replace('.', 'p')}-lr{lr.replace('.', 'p')}-r"
+        assert models and all(label in m.name for m in models), [m.name for m in models]
+    # the saved view charts success against the swept params
+    tags = client.get_experiment(parent.info.experiment_id).tags
+    view = json.loads(tags[f"mlflow.sharedViewState.sweep-{parent.info.run_id[:8]}"])
+    charts = {c["type"]: c for c in view["compareRunCharts"]}
+    assert charts["PARALLEL"]["selectedParams"] == [k for k in rows[0] if k.startswith("model.")]
+    assert charts["PARALLEL"]["selectedMetrics"] == ["success_mean"]
+    sections = {s["uuid"] for s in view["compareRunSections"]}
+    assert {c["metricSectionId"] for c in view["compareRunCharts"]} <= sections
+    assert set(charts) == {"PARALLEL", "SCATTER", "CONTOUR"}
 
 
 def test_a_bad_job_under_joblib_refuses_the_sweep_then_the_good_jobs_run(tmp_path: Path) -> None:

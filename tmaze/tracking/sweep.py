@@ -564,6 +564,8 @@ class MLflowSweepCallback(Callback):
         if store is not None:
             lines.append(f"MLflow store: {store.display_uri} (experiment {store.experiment})")
             lines.append(f"open: {store.ui_command()}  ->  {store.view_url(self.view_name)}")
+            # the saved view's charts (parallel coordinates, scatters) open in chart mode
+            lines.append(f"charts: {store.view_url(self.view_name)}&compareRunsMode=CHART")
         print("\n".join(lines), flush=True)
 
 
