@@ -819,6 +819,9 @@ def summary_rows(study: Any, space: Mapping[str, Dim]) -> list[dict[str, Any]]:
 
 
 def write_summary(rows: Sequence[Mapping[str, Any]], folder: Path) -> list[Path]:
+    """``search_summary.csv`` and ``.md`` of :func:`summary_rows` in ``folder``."""
+    from tmaze.tracking.results import markdown_table
+
     if not rows:
         return []
     columns = list(rows[0])
@@ -827,12 +830,7 @@ def write_summary(rows: Sequence[Mapping[str, Any]], folder: Path) -> list[Path]
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
-    lines = [
-        "| " + " | ".join(columns) + " |",
-        "|" + "---|" * len(columns),
-        *("| " + " | ".join(str(r[c]) for c in columns) + " |" for r in rows),
-    ]
-    md_path.write_text("\n".join(lines) + "\n")
+    md_path.write_text(markdown_table(columns, [[r[c] for c in columns] for r in rows]))
     return [csv_path, md_path]
 
 

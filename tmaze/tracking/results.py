@@ -166,14 +166,18 @@ def write_summary(rows: Sequence[Mapping[str, Any]], folder: Path) -> list[Path]
         writer.writerow(columns)  # exact values: repr of floats, full keys and run ids
         for row in rows:
             writer.writerow(["" if row[c] is None else row[c] for c in columns])
-    header, cells = _table(rows)
-    lines = [
-        "| " + " | ".join(header) + " |",
-        "|" + "---|" * len(header),
-        *("| " + " | ".join(c) + " |" for c in cells),
-    ]
-    md_path.write_text("\n".join(lines) + "\n")
+    md_path.write_text(markdown_table(*_table(rows)))
     return [csv_path, md_path]
+
+
+def markdown_table(header: Sequence[str], cells: Sequence[Sequence[Any]]) -> str:
+    """A Markdown (GitHub) table of ``cells`` under ``header``, ending with a newline."""
+    lines = [
+        "| " + " | ".join(map(str, header)) + " |",
+        "|" + "---|" * len(header),
+        *("| " + " | ".join(map(str, c)) + " |" for c in cells),
+    ]
+    return "\n".join(lines) + "\n"
 
 
 def best_rows(

@@ -258,22 +258,18 @@ class MLflowSweepCallback(Callback):
     pickled callback), records the job as started, and in a worker process pins BLAS threads
     and starts the launcher watchdog. ``on_job_end`` records the job's status, error and run.
     The parent is finalised by ``on_multirun_end`` or, because Hydra skips that hook when a
-    job or the launcher fails, by an ``atexit`` hook; finalising is idempotent.
+    job or the launcher fails, by an ``atexit`` hook; finalising is idempotent. It ends
+    with the sweep's results (:mod:`tmaze.tracking.results`), each job's success being the
+    metric its stage returns.
 
     Parameters
     ----------
     blas_threads : int or None
         Threads per worker for BLAS/OpenMP; None leaves them alone.
-    summary_metrics : list of str, optional
-        Accepted for configs written before the results summary; the summary charts each
-        job's objective (the metric its stage returns).
     """
 
-    def __init__(
-        self, blas_threads: int | None = 1, summary_metrics: Sequence[str] | None = None
-    ) -> None:
+    def __init__(self, blas_threads: int | None = 1) -> None:
         self.blas_threads = blas_threads
-        self.summary_metrics = list(summary_metrics) if summary_metrics else None
         self.parent_run_id: str | None = None
         self.tracking_uri: str | None = None
         self.expected_jobs: int | None = None
