@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.test_sweeps import sweep_runs
+from tests.test_sweeps import store_client, sweep_runs, sweep_summary
 from tmaze.search import Dim, parse_space, search_problems, storage_url, study_name
 
 SEARCH = (
@@ -258,6 +258,31 @@ def test_search_nests_trials_summarises_and_resumes(tmp_path: Path) -> None:
     assert {"model.nodes.reservoir.sr", "objective", "run_id"} <= set(rows[0])
     assert (sweep_dir / "search_summary.md").read_text().count("| COMPLETE |") == 6
     assert (sweep_dir / "optimization_history.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_a_six_trial_search_ends_with_its_summary_best_and_figures(tmp_path: Path) -> None:
+    proc = search(tmp_path, "hydra.sweeper.n_trials=6")
+    (parent,), children = sweep_runs(tmp_path)
+    kids = children[parent.info.run_id]
+    assert len(kids) == 6
+    rows = sweep_summary(tmp_path, parent, kids)  # 6 rows, each as its MLflow run says
+    study = load_study(tmp_path)
+    assert sorted(int(r["trial"]) for r in rows) == list(range(6))
+    for row in rows:
+        trial = study.trials[int(row["trial"])]
+        assert float(row["success"]) == trial.value
+        assert trial.user_attrs["tmaze.run_id"] == row["run_id"]
+        for key, value in trial.params.items():
+            assert float(row[key]) == value
+    assert parent.data.tags["tmaze.best_trial"] == str(study.best_trial.number)
+    assert parent.data.tags["tmaze.best_run_id"] == study.best_trial.user_attrs["tmaze.run_id"]
+    assert "best 5 of 6 jobs by success_mean:" in proc.stdout
+    names = {a.path for a in store_client(tmp_path).list_artifacts(parent.info.run_id, "search")}
+    assert {"search/optimization_history.png", "search/param_importances.png"} <= names
+    # each trial's run is named after its sampled values, not all "paper search=esn ..."
+    assert len({k.info.run_name for k in kids}) == 6
+    assert all(" sr=" in k.info.run_name and " ridge=" in k.info.run_name for k in kids)
 
 
 @pytest.mark.slow

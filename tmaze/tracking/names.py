@@ -12,8 +12,9 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable, Sequence
 
-RUN_NAME_MAX = 100
-"""Longest run name [characters]: a column of MLflow's runs table, not a record."""
+RUN_NAME_MAX = 160
+"""Longest run name [characters]: a column of MLflow's runs table, not a record (a search
+trial: its fixed overrides, then its sampled values, which must still show)."""
 LABEL_MAX = 60
 """Longest model label [characters] (the model name adds env, sensors, reservoir, run id)."""
 LABEL_GROUPS = ("experiment", "debug", "world")
