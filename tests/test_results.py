@@ -79,6 +79,8 @@ def test_heat_map_only_for_two_keys_over_few_values(tmp_path: Path) -> None:
     many = [row(i, success=0.5, **{SR: str(i), LR: str(i)}) for i in range(13)]
     assert not results.heatmap_plot(many, tmp_path / "many.png")
     assert not results.heatmap_plot(grid([None] * 4), tmp_path / "none.png")
+    drawn = [row(i, success=0.5, **{SR: str(0.5 + i / 10), LR: str(i / 7)}) for i in range(5)]
+    assert not results.heatmap_plot(drawn, tmp_path / "drawn.png")  # 5 of 25 cells
     assert not (tmp_path / "one.png").exists()
 
 

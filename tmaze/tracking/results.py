@@ -300,8 +300,8 @@ def success_plot(rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
 
 def heatmap_plot(rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
     """Mean success over the grid of two swept keys, each cell annotated; False unless
-    exactly two keys are swept, each over at most :data:`HEATMAP_MAX_VALUES` values, and some
-    job finished."""
+    exactly two keys are swept, each over at most :data:`HEATMAP_MAX_VALUES` values, the
+    jobs cover at least half of the grid, and some job finished."""
     import numpy as np
 
     keys = swept_keys(rows)
@@ -319,6 +319,8 @@ def heatmap_plot(rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
             order = sorted(order, key=float)
         axes.append(order)
     (ykey, xkey), (yvals, xvals) = keys, axes
+    if 2 * len({(str(r[ykey]), str(r[xkey])) for r in rows}) < len(yvals) * len(xvals):
+        return False  # values drawn at random (a search): a sparse grid says nothing
     cells: dict[tuple[int, int], list[float]] = {}
     for r in done:
         cells.setdefault((yvals.index(str(r[ykey])), xvals.index(str(r[xkey]))), []).append(
