@@ -170,6 +170,8 @@ def test_a_paper_run_logs_its_cells_and_one_model_per_pair(tmp_path):
     assert paper.data.params["env.name"] == '["A", "B"]'
     assert set(paper.data.metrics) == {
         "success_mean",
+        "success_mean_ci_low",
+        "success_mean_ci_high",
         "success_min",
         "neither_mean",
         "nrmse_turn",
@@ -181,7 +183,8 @@ def test_a_paper_run_logs_its_cells_and_one_model_per_pair(tmp_path):
     pairs = {(m.params["env.name"], m.params["robot.n_sensors"]): m for m in models}
     assert len(models) == len(pairs) == 4  # one model per pair, not one per reservoir
     for (env, sensors), model in pairs.items():
-        assert model.name == f"{env}-s{sensors}-esn-{paper.info.run_id[:8]}"
+        # named after what the run overrode that makes its controllers (debug=quick)
+        assert model.name == f"{env}-s{sensors}-esn-quick-{paper.info.run_id[:8]}"
         assert model.source_run_id == paper.info.run_id
         assert model.tags["tmaze.reservoirs"] == "2"
         assert sorted((m.key, m.step) for m in model.metrics if m.key == "nrmse_turn") == [

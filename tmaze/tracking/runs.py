@@ -32,6 +32,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from tmaze.tracking.names import run_name
 from tmaze.tracking.provenance import (
     MAX_KEY,
     MAX_PARAM_VALUE,
@@ -305,6 +306,9 @@ class StageRun:
     origin : str
         For a reused run: which run it is, its experiment, start time and user
         (:func:`~tmaze.tracking.provenance.run_origin`).
+    objective : str
+        The metric the stage returns (``success_mean``), recorded in ``mlflow_run.json`` for
+        the sweep summary; empty when not given.
     """
 
     run_id: str | None
@@ -314,6 +318,7 @@ class StageRun:
     upstream: dict[str, Upstream | None] = field(default_factory=dict)
     cells: list[DictConfig] | None = None
     origin: str = ""
+    objective: str = ""
     _live: bool = field(default=False, repr=False)
     # the last step a logged model's metrics took on this run, by key (log_controllers)
     _model_steps: dict[str, int] = field(default_factory=dict, repr=False)
@@ -608,6 +613,8 @@ def write_run_record(output_dir: Path | None, run: StageRun, stage: str, status:
     }
     if run.origin:
         record["origin"] = run.origin
+    if run.objective:
+        record["objective"] = run.objective
     inputs = {n: u.origin for n, u in run.upstream.items() if u is not None and u.origin}
     if inputs:
         record["inputs"] = inputs
@@ -645,6 +652,7 @@ def stage_run(
     covers: Sequence[DictConfig] | None = None,
     results: Sequence[str] = (),
     description: str = "",
+    objective: str = "",
 ) -> Iterator[StageRun]:
     """One MLflow run for one stage execution, or the finished run it reuses.
 
@@ -684,6 +692,9 @@ def stage_run(
         Artifacts a reused run copies into the new output folder.
     description : str
         The run's description at start (update it with :meth:`StageRun.describe`).
+    objective : str
+        The metric the stage returns, written to ``mlflow_run.json`` (the sweep summary's
+        success column and its interval, ``<objective>_ci_low`` / ``_ci_high``).
 
     Yields
     ------
@@ -728,7 +739,13 @@ def stage_run(
             origin = run_origin(found[0], "the finished run of this config, yours")
             log.info("stage %s: reusing %s (force=true recomputes)", stage, origin)
             handle = StageRun(
-                run_id, reused=True, store=store, upstream=upstream, cells=cells, origin=origin
+                run_id,
+                reused=True,
+                store=store,
+                upstream=upstream,
+                cells=cells,
+                origin=origin,
+                objective=objective,
             )
             _restore(run_id, results, output)
             write_run_record(output, handle, stage, "FINISHED")
@@ -767,6 +784,7 @@ def stage_run(
             produces,
             cells,
             description,
+            objective,
         )
 
 
@@ -782,6 +800,7 @@ def _started(
     produces: str | None,
     cells: list[DictConfig] | None,
     description: str,
+    objective: str = "",
 ) -> Iterator[StageRun]:
     import mlflow
     from mlflow.tracking import MlflowClient
@@ -819,9 +838,7 @@ def _started(
             log.warning("%s=%s is not a run of this store; not nesting", PARENT_RUN_ENV, parent)
             parent = None
     try:
-        run_id = _create_run(
-            store.experiment_id, " ".join([stage, *(overrides or [])]), tags, parent
-        )
+        run_id = _create_run(store.experiment_id, run_name(stage, overrides), tags, parent)
     except Exception as err:  # e.g. a SQLite store locked beyond MLflow's busy timeout
         root: BaseException = err  # MLflow wraps SQLAlchemy wraps sqlite3: say the driver's
         while root.__cause__ is not None or root.__context__ is not None:
@@ -832,7 +849,13 @@ def _started(
             "nothing was started -- try again once the store is free, or use tracking=off"
         ) from err
     handle = StageRun(
-        run_id, store=store, inputs=inputs, upstream=upstream, cells=cells, _live=True
+        run_id,
+        store=store,
+        inputs=inputs,
+        upstream=upstream,
+        cells=cells,
+        objective=objective,
+        _live=True,
     )
     write_run_record(output, handle, stage, "RUNNING")
 
