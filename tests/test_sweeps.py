@@ -139,7 +139,7 @@ def test_joblib_sweep_parent_children_reuse_and_force(tmp_path: Path) -> None:
         ("B", "sensors3"),
         ("B", "sensors7"),
     ]
-    assert set(table["status"]) == {"COMPLETED"}
+    assert set(table["status"]) == {"FINISHED"}  # the runs' own status, as in sweep_summary.csv
     assert {a.path for a in client.list_artifacts(parent.info.run_id)} >= {"sweep_summary.csv"}
 
     # The same sweep again: a new parent, every job reuses its finished run, no new child.
