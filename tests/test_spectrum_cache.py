@@ -235,7 +235,11 @@ def test_the_config_chooses_the_folder_or_no_cache(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize(
     ("override", "key"),
-    [("cache.dir=' '", "cache.dir"), (None, "cache.dir")],
+    [
+        ("cache.dir=' '", "cache.dir"),
+        (None, "cache.dir"),
+        ("cache.dir=" + "x" * 300, "cache.dir"),  # longer than a file name may be
+    ],
 )
 def test_bad_cache_settings_are_one_line_config_errors(tmp_path, override, key):
     if override is None:  # a folder path that is a file

@@ -489,12 +489,16 @@ class CacheConfig:
         allowed = "null or a folder path (it is made when the first entry is written)"
         _require(self.dir is None or self.dir.strip() != "", f"{prefix}.dir", self.dir, allowed)
         if self.dir is not None:
-            _require(
-                not Path(self.dir).exists() or Path(self.dir).is_dir(),
-                f"{prefix}.dir",
-                self.dir,
-                f"{allowed}; this one is a file",
-            )
+            try:
+                is_file = Path(self.dir).exists() and not Path(self.dir).is_dir()
+            except OSError as err:  # e.g. a name longer than the file system allows
+                _require(
+                    False,
+                    f"{prefix}.dir",
+                    self.dir,
+                    f"{allowed}; {(err.strerror or type(err).__name__).lower()}",
+                )
+            _require(not is_file, f"{prefix}.dir", self.dir, f"{allowed}; this one is a file")
 
 
 @dataclass
