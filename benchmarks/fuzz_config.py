@@ -619,8 +619,12 @@ def run_in_process(cases: Sequence[Case], timeout_s: float = 60.0) -> list[Outco
             user_conf = Path(tmp) / f"case{num}"
             case.write_files(user_conf)
             user_conf.mkdir(exist_ok=True)
+            # a case's relative paths (cache.dir=abc, ../../x) land in the case's own folder,
+            # not in the checkout the tests run from
+            workdir = Path(tmp) / f"work{num}" / "a" / "b"
+            workdir.mkdir(parents=True)
             try:
-                with _time_limit(timeout_s):
+                with _time_limit(timeout_s), contextlib.chdir(workdir):
                     kind, detail = _classify(
                         case, case.overrides(user_conf), compose, check_stage, check_paper_cells
                     )
