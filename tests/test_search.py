@@ -187,7 +187,10 @@ def search(cwd: Path, *overrides: str, check: bool = True) -> subprocess.Complet
 def load_study(cwd: Path, name: str = "tmaze-esn"):
     import optuna
 
-    return optuna.load_study(study_name=name, storage=f"sqlite:///{cwd / 'mlruns' / 'optuna.db'}")
+    from tmaze.search import open_storage
+
+    url = f"sqlite:///{cwd / 'mlruns' / 'optuna.db'}"
+    return optuna.load_study(study_name=name, storage=open_storage(url))
 
 
 def finished(study) -> list:
@@ -519,3 +522,27 @@ def test_recover_interrupted_fails_and_requeues_only_dead_trials(tmp_path: Path)
     assert study.trials[trials[0].number].user_attrs["tmaze.interrupted"] is True
     again = study.ask(space)  # the enqueued retry comes first, with the same value
     assert again.params == trials[0].params
+
+
+def test_processes_opening_a_new_study_database_together_all_get_it(tmp_path: Path) -> None:
+    """A search and its trials' reporters may create the same new database at one moment."""
+    import threading
+
+    from tmaze.search import open_storage
+
+    url = f"sqlite:///{tmp_path / 'optuna.db'}"
+    start, errors = threading.Barrier(8), []
+
+    def open_it() -> None:
+        start.wait()
+        try:
+            open_storage(url).get_all_studies()
+        except Exception as err:  # any failure is the finding
+            errors.append(repr(err))
+
+    threads = [threading.Thread(target=open_it) for _ in range(8)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=120)
+    assert errors == []

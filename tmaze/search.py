@@ -28,6 +28,7 @@ import math
 import os
 import socket
 import sys
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -645,9 +646,20 @@ def open_storage(url: str) -> Any:
     """The study's database; SQLite waits up to 60 s for a lock (trials of parallel jobs
     report to it while the sweeper asks and tells)."""
     import optuna
+    from sqlalchemy.exc import IntegrityError, OperationalError
 
     kwargs = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {}
-    return optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
+    for attempt in range(5):
+        try:
+            return optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
+        except (IntegrityError, OperationalError) as err:
+            # another process is creating the same new database's tables at this moment
+            # (two searches or a trial's reporter starting together): they exist once it ends
+            racing = isinstance(err, IntegrityError) or "already exists" in str(err)
+            if not racing or attempt == 4:
+                raise
+            time.sleep(0.2 * (attempt + 1))
+    raise AssertionError("unreachable")
 
 
 def redact(url: str) -> str:
