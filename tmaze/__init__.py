@@ -8,6 +8,13 @@ simulator is imported when ``gymnasium.make(ENV_ID, ...)`` builds one
 ENV_ID = "tmaze/TMaze-v0"
 """The gymnasium id of the single-robot T-maze (:class:`tmaze.sim.gym_env.TMazeEnv`)."""
 
+DEFAULT_EPISODE_STEPS = 58
+"""[steps] the registration's ``max_episode_steps``: the episode length (``env.warmup_steps +
+env.horizon``, 20 + 38) of the env ``gymnasium.make(ENV_ID)`` builds by default (env A), so
+its ``TimeLimit`` ends the episode exactly where the env does. A test checks it against the
+config. Other envs are longer (B 66, ``long`` 76): give ``gymnasium.make`` their
+``max_episode_steps`` (``TMazeEnv.max_episode_steps``)."""
+
 
 def register_gymnasium_env() -> None:
     """Register :data:`ENV_ID` with gymnasium (idempotent; a no-op without gymnasium)."""
@@ -16,7 +23,11 @@ def register_gymnasium_env() -> None:
     except ImportError:  # e.g. a logged model's copy of this package in a lean environment
         return
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="tmaze.sim.gym_env:make_env")
+        gymnasium.register(
+            id=ENV_ID,
+            entry_point="tmaze.sim.gym_env:make_env",
+            max_episode_steps=DEFAULT_EPISODE_STEPS,
+        )
 
 
 register_gymnasium_env()

@@ -5,8 +5,15 @@ same physics, sensors and noise model as the evaluator; nothing here is simulate
 ``import tmaze`` registers it as ``tmaze/TMaze-v0``::
 
     import gymnasium, tmaze
+    env = gymnasium.make("tmaze/TMaze-v0", render_mode="rgb_array")   # env A, sensors7
     env = gymnasium.make("tmaze/TMaze-v0", env_name="B", robot_name="sensors3",
-                         render_mode="rgb_array")
+                         max_episode_steps=66, render_mode="human")
+
+The registration's ``max_episode_steps`` (:data:`tmaze.DEFAULT_EPISODE_STEPS`, 58) is the
+episode length of the default env A, so ``gymnasium.make`` wraps it in a ``TimeLimit`` that
+ends where the env itself does. Another env or horizon runs ``TMazeEnv.max_episode_steps``
+steps (66 in B, 76 in ``long``): pass that as ``max_episode_steps`` (a smaller value cuts
+episodes before they are scored; ``-1`` drops the wrapper, the env still ends itself).
 """
 
 from __future__ import annotations
@@ -18,15 +25,22 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from tmaze import ENV_ID, register_gymnasium_env
+from tmaze import DEFAULT_EPISODE_STEPS, ENV_ID, register_gymnasium_env
 from tmaze.config import EnvConfig, RobotConfig
 from tmaze.sim.batch import BatchSim
-from tmaze.sim.geometry import OUTCOME_NAMES, MazeGeometry
+from tmaze.sim.geometry import OUTCOME_NAMES
+from tmaze.sim.render import FRAME_WIDTH, FrameRenderer, HumanWindow, render_frame
 
-__all__ = ["ENV_ID", "TMazeEnv", "load_configs", "make_env", "register", "render_frame"]
-
-FRAME_WIDTH = 480
-"""[px] width of a rendered frame; the height follows the maze's aspect ratio."""
+__all__ = [
+    "DEFAULT_EPISODE_STEPS",
+    "ENV_ID",
+    "FRAME_WIDTH",
+    "TMazeEnv",
+    "load_configs",
+    "make_env",
+    "register",
+    "render_frame",
+]
 
 
 def load_configs(
@@ -110,7 +124,9 @@ class TMazeEnv(gymnasium.Env):
 
     Episode end
     -----------
-    *Truncated* after ``env.warmup_steps + env.horizon`` steps (58 in env A, 66 in env B).
+    *Truncated* after ``env.warmup_steps + env.horizon`` steps (58 in env A, 66 in env B),
+    :attr:`max_episode_steps`; ``gymnasium.make`` adds a ``TimeLimit`` of the registration's
+    58 (env A's) or of its ``max_episode_steps`` argument (see the module docstring).
     *Terminated* never: the paper scores the position at the end of the fixed horizon, and a
     robot at the goal may still be judged only then. Collisions step the robot back and never
     end the episode.
@@ -133,12 +149,18 @@ class TMazeEnv(gymnasium.Env):
     robot : RobotConfig
     sensor_noise : float, optional
         σ of the sensor noise; defaults to ``robot.sensor_noise``.
-    render_mode : {None, "rgb_array"}
-        ``"rgb_array"``: :meth:`render` returns the maze, the sign and the robot as an
-        (H, W, 3) uint8 image (:func:`render_frame`).
+    render_mode : {None, "rgb_array", "human"}
+        ``"rgb_array"``: :meth:`render` returns the current frame, an (H, W, 3) uint8 image of
+        the maze, the sign, the goal arm, the path driven so far this episode, the sensor
+        rays and the robot (:class:`tmaze.sim.render.FrameRenderer`, colours in
+        :mod:`tmaze.sim.render`). ``"human"``: the same frames in a matplotlib window,
+        refreshed by every :meth:`reset` and :meth:`step` at ``metadata["render_fps"]``;
+        where no window can open (no display, a non-interactive backend) the constructor
+        raises a one-line ``RuntimeError`` saying so. Rendering never changes the episode:
+        observations, rewards and infos are the same in every mode.
     """
 
-    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012 - gymnasium's convention
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}  # noqa: RUF012 - gymnasium's convention
 
     def __init__(
         self,
@@ -148,7 +170,10 @@ class TMazeEnv(gymnasium.Env):
         render_mode: str | None = None,
     ) -> None:
         if render_mode not in (None, *self.metadata["render_modes"]):
-            raise ValueError(f"render_mode {render_mode!r} not supported; allowed: None, rgb_array")
+            allowed = ", ".join(["None", *self.metadata["render_modes"]])
+            raise ValueError(f"render_mode {render_mode!r} not supported; allowed: {allowed}")
+        # before the simulator is built: no window, no env (a one-line error)
+        self._window = HumanWindow(self.metadata["render_fps"]) if render_mode == "human" else None
         self.render_mode = render_mode
         self.sim = BatchSim(env, robot, sensor_noise=sensor_noise)
         self.observation_space = spaces.Box(0.0, 1.0, shape=(robot.n_inputs,), dtype=np.float64)
@@ -158,6 +183,8 @@ class TMazeEnv(gymnasium.Env):
             dtype=np.float64,
         )
         self.max_episode_steps = self.sim.n_steps
+        self._renderer: FrameRenderer | None = None
+        self._path: list[np.ndarray] = []  # [d.u.] positions this episode, when rendering
 
     @classmethod
     def from_names(
@@ -221,21 +248,42 @@ class TMazeEnv(gymnasium.Env):
             if side not in (0, 1):
                 raise ValueError(f"options['sign_side'] must be 0 (left) or 1 (right), got {side}")
         obs = self.sim.reset(np.array([side]), [np.random.default_rng(robot_seed)])
+        if self.render_mode is not None:
+            self._path = [self.sim.poses[0, :2].copy()]
+        if self.render_mode == "human":
+            self.render()
         return obs[0], self._info()
 
     def render(self) -> np.ndarray | None:
-        """The current frame as an (H, W, 3) uint8 image (``render_mode="rgb_array"``)."""
+        """The current frame.
+
+        Returns
+        -------
+        ndarray of uint8, shape (H, W, 3), or None
+            ``render_mode="rgb_array"``: the frame (row 0 is the top of the maze). ``"human"``:
+            None, the frame is shown in the window. ``None``: None.
+        """
         if self.render_mode is None:
             return None
         if self.sim.tape is None:
             raise RuntimeError("call reset() before render()")
-        return render_frame(
-            self.sim.geometry,
-            self.robot_config.radius,
+        if self._renderer is None:
+            self._renderer = FrameRenderer(self.sim.geometry, self.robot_config, FRAME_WIDTH)
+        frame = self._renderer.frame(
             self.sim.poses[0],
             int(self.sim.sign_side[0]),
             sign_lit=self.sim.sign_lit,
+            path=np.array(self._path),
         )
+        if self._window is not None:
+            self._window.show(frame)
+            return None
+        return frame
+
+    def close(self) -> None:
+        """Close the ``human`` window, if one is open (idempotent)."""
+        if self._window is not None:
+            self._window.close()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance one step.
@@ -254,6 +302,8 @@ class TMazeEnv(gymnasium.Env):
         command = np.asarray(action, dtype=np.float64).reshape(1, 2)
         obs, collided = self.sim.step(command)
         info = self._info(bool(collided[0]))
+        if self.render_mode is not None:
+            self._path.append(self.sim.poses[0, :2].copy())
         truncated = self.sim.t >= self.sim.n_steps
         reward = 0.0
         if truncated:
@@ -262,6 +312,8 @@ class TMazeEnv(gymnasium.Env):
             info["outcome"] = OUTCOME_NAMES[outcome]
             info["is_success"] = success
             reward = 1.0 if success else 0.0
+        if self.render_mode == "human":
+            self.render()
         return obs[0], reward, False, bool(truncated), info
 
 
@@ -274,76 +326,11 @@ def make_env(
 ) -> TMazeEnv:
     """The entry point of ``gymnasium.make("tmaze/TMaze-v0", ...)``: :meth:`TMazeEnv.from_names`.
 
-    The env truncates itself, so no ``TimeLimit`` wrapper is needed.
+    ``gymnasium.make`` wraps the env in a ``TimeLimit`` of the registration's
+    ``max_episode_steps`` (env A's 58) unless given its own; see the module docstring.
     """
     return TMazeEnv.from_names(env_name, robot_name, sensor_noise, overrides, render_mode)
 
 
 register = register_gymnasium_env
 """Register ``tmaze/TMaze-v0`` (``import tmaze`` already did)."""
-
-
-def render_frame(
-    geometry: MazeGeometry,
-    radius: float,
-    pose: np.ndarray,
-    sign_side: int,
-    width: int = FRAME_WIDTH,
-    sign_lit: bool = True,
-) -> np.ndarray:
-    """The maze seen from above: free space, walls (blue), the sign (red, when lit) and the
-    robot.
-
-    Parameters
-    ----------
-    geometry : MazeGeometry
-    radius : float
-        [d.u.] robot body radius.
-    pose : ndarray, shape (3,)
-        x [d.u.], y [d.u.], heading [deg].
-    sign_side : int
-        0 left, 1 right.
-    width : int
-        [px] image width.
-    sign_lit : bool
-        Whether the light sign is on (unlit, it is drawn as the wall it is set in).
-
-    Returns
-    -------
-    ndarray of uint8, shape (H, W, 3)
-        Row 0 is the top of the maze (largest y).
-    """
-    e = geometry.env
-    margin = 10.0  # [d.u.]
-    x0, x1 = e.arm_left_end_x - margin, e.arm_right_end_x + margin
-    y0, y1 = -margin, e.junction_y + e.arm_width + margin
-    scale = width / (x1 - x0)  # [px per d.u.]
-    height = max(1, round((y1 - y0) * scale))
-    xs = x0 + (np.arange(width) + 0.5) / scale
-    ys = y1 - (np.arange(height) + 0.5) / scale
-    grid = np.stack(np.meshgrid(xs, ys), axis=-1)  # (H, W, 2) world coordinates
-    image = np.full((height, width, 3), 60, dtype=np.uint8)
-    image[geometry.inside(grid)] = (245, 245, 245)
-
-    def paint(points: np.ndarray, colour: tuple[int, int, int], thickness: int) -> None:
-        cols = ((points[:, 0] - x0) * scale).astype(int)
-        rows = ((y1 - points[:, 1]) * scale).astype(int)
-        for dr in range(-thickness, thickness + 1):
-            for dc in range(-thickness, thickness + 1):
-                r, c = rows + dr, cols + dc
-                ok = (r >= 0) & (r < height) & (c >= 0) & (c < width)
-                image[r[ok], c[ok]] = colour
-
-    for k in range(geometry.n_segments):
-        a, b = geometry.starts[k], geometry.ends[k]
-        n = max(2, int(np.hypot(*(b - a)) * scale * 2))
-        line = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
-        sign = sign_lit and bool(geometry.is_sign[sign_side, k])
-        paint(line, (220, 30, 30) if sign else (40, 70, 200), 2 if sign else 1)
-    x, y, heading = (float(v) for v in pose)
-    body = np.hypot(grid[..., 0] - x, grid[..., 1] - y) <= radius
-    image[body] = (20, 20, 20)
-    ahead = np.linspace(0.0, 1.6 * radius, 32)[:, None]
-    direction = np.array([np.cos(np.radians(heading)), np.sin(np.radians(heading))])
-    paint(np.array([x, y]) + ahead * direction, (250, 200, 0), 1)
-    return image
