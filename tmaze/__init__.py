@@ -20,3 +20,16 @@ def register_gymnasium_env() -> None:
 
 
 register_gymnasium_env()
+
+
+#: Names of :mod:`tmaze.api` importable from the package itself (``from tmaze import compose``),
+#: loaded on first use so that ``import tmaze`` stays cheap.
+_API_NAMES = ("StageResult", "compose", "load_controller", "model_config", "run_stage")
+
+
+def __getattr__(name: str):  # PEP 562: the library API, imported lazily
+    if name in _API_NAMES:
+        from tmaze import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'tmaze' has no attribute {name!r}")

@@ -913,6 +913,8 @@ def stage_main(
             finally:
                 os.environ.pop("HYDRA_FULL_ERROR", None)
 
+        # what Hydra runs with the composed config: tmaze.api runs it in-process (Hydra.run)
+        main.hydra_task = checked  # type: ignore[attr-defined]
         return main
 
     return decorate
