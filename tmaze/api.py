@@ -478,7 +478,14 @@ def _as_mapping(model: Any) -> dict[str, Any]:
     from tmaze.models.graph import validate_model
 
     data = OmegaConf.to_container(model, resolve=True) if isinstance(model, DictConfig) else model
-    config = json.loads(json.dumps(dict(data)))  # plain data, a copy
+    try:
+        config = json.loads(json.dumps(dict(data)))  # plain data, a copy
+    except (TypeError, ValueError) as err:
+        raise ConfigError(
+            "model",
+            f"a mapping that is not plain data ({err})",
+            "plain data (numbers, strings, booleans, null, lists and mappings of them)",
+        ) from None
     if config.get("name") is None:
         config["name"] = _default_name(config)
     validate_model(config)
@@ -629,11 +636,22 @@ def _check_stage_name(stage: str) -> None:
         raise ConfigError("stage", f"got {shown(stage)}", ", ".join(STAGES))
 
 
-def _bad_input(err: BaseException) -> BaseException:
+@contextlib.contextmanager
+def _bad_input_as_config_error() -> Iterator[None]:
+    """Hydra's and OmegaConf's errors of a bad input (a missing group option, an override of
+    a key that does not exist) as the one-line :class:`ConfigError` a stage prints for them
+    (:func:`tmaze.app.as_config_error`); every other error as it is."""
     from tmaze.app import as_config_error
 
-    found = as_config_error(err) if isinstance(err, Exception) else None
-    return found if found is not None else err
+    try:
+        yield
+    except ConfigError:
+        raise
+    except Exception as err:
+        bad = as_config_error(err)
+        if bad is None:
+            raise
+        raise bad from err
 
 
 #: How many stages this process has launched through this module.
@@ -680,27 +698,23 @@ def compose(stage: str = "paper", overrides: Sequence[str] = (), model: Any = No
     from tmaze.app import check_hydra, check_paper_cells, check_stage
 
     _check_stage_name(stage)
-    try:
-        with _model_source(model, overrides) as (args, folder), _hydra(stage, folder) as hydra:
-            from hydra.types import RunMode
+    with (
+        _model_source(model, overrides) as (args, folder),
+        _hydra(stage, folder) as hydra,
+        _bad_input_as_config_error(),
+    ):
+        from hydra.types import RunMode
 
-            _launch_checks(stage, args)
-            cfg = hydra.compose_config(stage, args, run_mode=RunMode.RUN)
-            check_hydra(cfg.hydra, chdir_back=False)
-            choices = dict(cfg.hydra.runtime.choices)
-            task = [str(o) for o in cfg.hydra.overrides.task]
-            with open_dict(cfg):
-                del cfg["hydra"]
-            precheck = check_paper_cells if stage == "paper" else None
-            check_stage(cfg, stage, choices, task, precheck)
-            return cfg
-    except ConfigError:
-        raise
-    except Exception as err:
-        bad = _bad_input(err)
-        if bad is err:
-            raise
-        raise bad from err
+        _launch_checks(stage, args)
+        cfg = hydra.compose_config(stage, args, run_mode=RunMode.RUN)
+        check_hydra(cfg.hydra, chdir_back=False)
+        choices = dict(cfg.hydra.runtime.choices)
+        task = [str(o) for o in cfg.hydra.overrides.task]
+        with open_dict(cfg):
+            del cfg["hydra"]
+        precheck = check_paper_cells if stage == "paper" else None
+        check_stage(cfg, stage, choices, task, precheck)
+        return cfg
 
 
 def run_stage(stage: str, overrides: Sequence[str] = (), model: Any = None) -> StageResult:
@@ -747,22 +761,15 @@ def run_stage(stage: str, overrides: Sequence[str] = (), model: Any = None) -> S
         _model_source(model, overrides) as (args, folder),
         _hydra(stage, folder) as hydra,
         threadpool_limits(limits=1),
+        _bad_input_as_config_error(),
     ):
         try:
             _launch_checks(stage, args)
             ret = hydra.run(config_name=stage, task_function=task, overrides=args)
         except SystemExit as stop:  # the stage printed its one line; raise what it reported
-            cause = stop.__context__
-            if isinstance(cause, Exception):
-                raise _bad_input(cause) from None
+            if isinstance(stop.__context__, Exception):
+                raise stop.__context__ from None
             raise
-        except ConfigError:
-            raise
-        except Exception as err:
-            bad = _bad_input(err)
-            if bad is err:
-                raise
-            raise bad from err
     from tmaze.tracking import read_run_record
 
     out = Path(str(ret.hydra_cfg.hydra.runtime.output_dir))
