@@ -129,7 +129,7 @@ def model_config(
     """
     from tmaze.models.graph import module_allowlist, validate_model
 
-    modules = module_allowlist(list(allowed_modules), "allowed_modules")
+    modules = module_allowlist(list(allowed_modules), "model")
     nodes, edges = _graph_of(model)
     names = _node_names(nodes, edges)
     shipped = _shipped_keys()
