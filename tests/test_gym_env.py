@@ -17,6 +17,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.utils.passive_env_checker import env_render_passive_checker
 
+import tmaze
 from tmaze.sim.batch import BatchSim
 from tmaze.sim.geometry import OUTCOME_NAMES
 from tmaze.sim.gym_env import DEFAULT_EPISODE_STEPS, ENV_ID, TMazeEnv
@@ -274,14 +275,25 @@ def test_time_limit_truncates_at_max_episode_steps() -> None:
     assert "outcome" not in out["info"][-1] and env.unwrapped.sim.t == 25
 
 
+def test_each_env_id_limits_episodes_to_its_own_envs_length() -> None:
+    assert tmaze.ENV_IDS[ENV_ID] == ("A", DEFAULT_EPISODE_STEPS)
+    for env_id, (env_name, steps) in tmaze.ENV_IDS.items():
+        assert gymnasium.spec(env_id).max_episode_steps == steps
+        assert TMazeEnv.from_names(env_name).max_episode_steps == steps, env_id
+        env = gymnasium.make(env_id, robot_name="sensors3")
+        assert env.unwrapped.max_episode_steps == steps  # the id built its own env
+        out = run(env, 0, np.tile([0.0, 17.0], (120, 1)))
+        assert len(out["rew"]) == steps and "outcome" in out["info"][-1], env_id
+
+
 def test_a_longer_env_gets_its_whole_episode_with_its_own_max_episode_steps() -> None:
     b = TMazeEnv.from_names("B", "sensors3")
     assert b.max_episode_steps == 66
     env = gymnasium.make(ENV_ID, env_name="B", robot_name="sensors3", max_episode_steps=66)
     out = run(env, 0, np.tile([0.0, 17.0], (100, 1)))
     assert len(out["rew"]) == 66 and "outcome" in out["info"][-1]
-    # without it, the registration's (env A's) 58 steps cut B's episode before it is scored,
-    # as documented
+    # without it, TMaze-v0's (env A's) 58 steps cut B's episode before it is scored, as
+    # documented: B has an id of its own for that
     short = run(gymnasium.make(ENV_ID, env_name="B"), 0, np.tile([0.0, 17.0], (100, 1)))
     assert len(short["rew"]) == 58 and "outcome" not in short["info"][-1]
     # -1 drops the wrapper; the env still ends itself

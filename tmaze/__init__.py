@@ -12,22 +12,33 @@ DEFAULT_EPISODE_STEPS = 58
 """[steps] the registration's ``max_episode_steps``: the episode length (``env.warmup_steps +
 env.horizon``, 20 + 38) of the env ``gymnasium.make(ENV_ID)`` builds by default (env A), so
 its ``TimeLimit`` ends the episode exactly where the env does. A test checks it against the
-config. Other envs are longer (B 66, ``long`` 76): give ``gymnasium.make`` their
-``max_episode_steps`` (``TMazeEnv.max_episode_steps``)."""
+config."""
+
+ENV_IDS: dict[str, tuple[str, int]] = {
+    ENV_ID: ("A", DEFAULT_EPISODE_STEPS),
+    "tmaze/TMaze-B-v0": ("B", 66),
+    "tmaze/TMaze-long-v0": ("long", 76),
+}
+"""Every registered id → (``env_name`` it builds, its ``max_episode_steps`` [steps]). One id per
+env, as gymnasium registers variants, so each ``TimeLimit`` ends where that env does (a
+registration holds one limit; ``TMaze-v0`` with ``env_name="B"`` would cut B at A's 58 steps).
+A test checks each length against its env's config."""
 
 
 def register_gymnasium_env() -> None:
-    """Register :data:`ENV_ID` with gymnasium (idempotent; a no-op without gymnasium)."""
+    """Register every id of :data:`ENV_IDS` with gymnasium (idempotent; a no-op without it)."""
     try:
         import gymnasium
     except ImportError:  # e.g. a logged model's copy of this package in a lean environment
         return
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(
-            id=ENV_ID,
-            entry_point="tmaze.sim.gym_env:make_env",
-            max_episode_steps=DEFAULT_EPISODE_STEPS,
-        )
+    for env_id, (env_name, steps) in ENV_IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(
+                id=env_id,
+                entry_point="tmaze.sim.gym_env:make_env",
+                kwargs={"env_name": env_name},
+                max_episode_steps=steps,
+            )
 
 
 register_gymnasium_env()

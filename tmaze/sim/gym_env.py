@@ -6,14 +6,14 @@ same physics, sensors and noise model as the evaluator; nothing here is simulate
 
     import gymnasium, tmaze
     env = gymnasium.make("tmaze/TMaze-v0", render_mode="rgb_array")   # env A, sensors7
-    env = gymnasium.make("tmaze/TMaze-v0", env_name="B", robot_name="sensors3",
-                         max_episode_steps=66, render_mode="human")
+    env = gymnasium.make("tmaze/TMaze-B-v0", robot_name="sensors3", render_mode="human")
 
-The registration's ``max_episode_steps`` (:data:`tmaze.DEFAULT_EPISODE_STEPS`, 58) is the
-episode length of the default env A, so ``gymnasium.make`` wraps it in a ``TimeLimit`` that
-ends where the env itself does. Another env or horizon runs ``TMazeEnv.max_episode_steps``
-steps (66 in B, 76 in ``long``): pass that as ``max_episode_steps`` (a smaller value cuts
-episodes before they are scored; ``-1`` drops the wrapper, the env still ends itself).
+Each env has an id of its own (:data:`tmaze.ENV_IDS`: ``TMaze-v0`` is A, ``TMaze-B-v0`` B,
+``TMaze-long-v0`` ``long``) whose ``max_episode_steps`` is that env's episode length (58, 66,
+76), so ``gymnasium.make`` wraps it in a ``TimeLimit`` that ends where the env itself does.
+Another horizon (``overrides=["env.horizon=..."]``) runs ``TMazeEnv.max_episode_steps`` steps:
+pass that as ``max_episode_steps`` (a smaller value cuts episodes before they are scored;
+``-1`` drops the wrapper, the env still ends itself).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from tmaze import DEFAULT_EPISODE_STEPS, ENV_ID, register_gymnasium_env
+from tmaze import DEFAULT_EPISODE_STEPS, ENV_ID, ENV_IDS, register_gymnasium_env
 from tmaze.config import EnvConfig, RobotConfig
 from tmaze.sim.batch import BatchSim
 from tmaze.sim.geometry import OUTCOME_NAMES
@@ -34,6 +34,7 @@ from tmaze.sim.render import FRAME_WIDTH, FrameRenderer, HumanWindow, render_fra
 __all__ = [
     "DEFAULT_EPISODE_STEPS",
     "ENV_ID",
+    "ENV_IDS",
     "FRAME_WIDTH",
     "TMazeEnv",
     "load_configs",
@@ -324,13 +325,13 @@ def make_env(
     overrides: Sequence[str] = (),
     render_mode: str | None = None,
 ) -> TMazeEnv:
-    """The entry point of ``gymnasium.make("tmaze/TMaze-v0", ...)``: :meth:`TMazeEnv.from_names`.
+    """The entry point of ``gymnasium.make`` for every id of :data:`tmaze.ENV_IDS`.
 
-    ``gymnasium.make`` wraps the env in a ``TimeLimit`` of the registration's
-    ``max_episode_steps`` (env A's 58) unless given its own; see the module docstring.
+    :meth:`TMazeEnv.from_names`; ``gymnasium.make`` wraps the env in a ``TimeLimit`` of its id's
+    ``max_episode_steps`` unless given its own; see the module docstring.
     """
     return TMazeEnv.from_names(env_name, robot_name, sensor_noise, overrides, render_mode)
 
 
 register = register_gymnasium_env
-"""Register ``tmaze/TMaze-v0`` (``import tmaze`` already did)."""
+"""Register the ids of :data:`tmaze.ENV_IDS` (``import tmaze`` already did)."""
