@@ -22,6 +22,7 @@ from tmaze.serve.client import remote_tags
 from tmaze.stages import (
     CELL_OUTPUTS,
     CONTROLLERS_DIR,
+    TABLE_FILES,
     RemoteControllers,
     cell_name,
     connect_remote,
@@ -39,7 +40,7 @@ log = logging.getLogger(__name__)
     "evaluate",
     objective="success_overall",
     consumes={CONTROLLERS_DIR: load_controllers_input},
-    results=["tables.json", "tables.md"],
+    results=TABLE_FILES,
     prestart=connect_remote,  # a remote engine's server is checked before the run opens
 )
 def main(cfg: DictConfig, run: StageRun, out: Path, started: RemoteControllers) -> float:

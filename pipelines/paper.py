@@ -13,6 +13,7 @@ from tmaze.app import progress_enabled, stage_main
 from tmaze.protocol import cell_metrics
 from tmaze.search import trial_reporter
 from tmaze.stages import (
+    TABLE_FILES,
     ProtocolRun,
     cell_configs,
     cell_folder,
@@ -36,7 +37,7 @@ FIGURES = (
     "paper",
     objective="success_mean",
     covers=cell_configs,
-    results=["tables.json", "tables.md"],
+    results=TABLE_FILES,
     prestart=ProtocolRun,  # the pairs run while the MLflow run opens
 )
 def main(cfg: DictConfig, run: StageRun, out: Path, started: ProtocolRun) -> float:
@@ -65,7 +66,7 @@ def main(cfg: DictConfig, run: StageRun, out: Path, started: ProtocolRun) -> flo
             pruning.report(sum(so_far) / len(so_far), len(so_far), len(so_far) == len(run.cells))
 
     cells = started.collect(log_cell, progress_enabled())
-    for name in ("tables.json", "tables.md", *FIGURES):
+    for name in (*TABLE_FILES, *FIGURES):
         if (out / name).exists():
             run.log_artifacts(out / name)
     run.log_table(cells, "tables/success.json")

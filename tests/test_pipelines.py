@@ -113,7 +113,7 @@ def test_stages_chained_through_mlflow_equal_the_paper_cell(tmp_path):
     theirs = next(c for c in cells if (c["env"], c["sensors"], c["noise"]) == ("A", 7, 0.05))
     # a paper cell also summarises its controllers' training data ("demos"); an evaluate run
     # holds only the controllers, whose data the train run describes
-    assert "demos" not in mine and theirs.pop("demos")["n_demos"] == 2 * 6
+    assert "demos" not in mine and theirs.pop("demos")["demos_total"] == 2 * 6
     assert mine == theirs
 
     (demo,), (train,), (evaluate,) = (
@@ -179,6 +179,8 @@ def test_a_paper_run_logs_its_cells_and_one_model_per_pair(tmp_path):
         "n_samples",
     }
     c = client(tmp_path)
+    tables = {"tables.json", "tables.md", "tables.csv", "tables.tex"}
+    assert tables <= {a.path for a in c.list_artifacts(paper.info.run_id)}
     models = c.search_logged_models(experiment_ids=[paper.info.experiment_id])
     pairs = {(m.params["env.name"], m.params["robot.n_sensors"]): m for m in models}
     assert len(models) == len(pairs) == 4  # one model per pair, not one per reservoir
@@ -203,7 +205,7 @@ def test_a_paper_run_logs_its_cells_and_one_model_per_pair(tmp_path):
             f"{env} sensors{sensors} noise{float(params['evaluator.sensor_noise']):g}"
         )
         names = {a.path for a in c.list_artifacts(cell.info.run_id)}
-        assert {"tables.json", "tables.md", "episodes.npz", "final_positions.png"} <= names
+        assert tables | {"episodes.npz", "final_positions.png"} <= names
         assert {"success_left", "success_right", "success_overall", "nrmse_turn"} <= set(
             cell.data.metrics
         )

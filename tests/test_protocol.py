@@ -46,9 +46,12 @@ def test_a_fixed_seed_gives_identical_tables_with_their_difficulty(tmp_path):
     assert json.dumps(first) != json.dumps(other)
     for cell in first["cells"]:
         assert set(cell["difficulty"]) == set(DIFFICULTY_KEYS)
-        assert cell["demos"]["n_demos"] == 2 * 6  # both controllers' demonstrations
+        # the counts say what they count: each controller's dataset, and all of them pooled
+        assert cell["demos"]["demos_per_reservoir"] == 6  # demonstrator.n_demos
+        assert cell["demos"]["demos_total"] == 2 * 6  # both controllers' demonstrations
+        assert "n_demos" not in cell["demos"]
         assert cell["demos"]["difficulty.cue_drive_rate"] > 0.9
-    assert "**Task difficulty**" in md and "A, 3 sensors, demos" in md
+    assert "**Task difficulty**" in md and "A, 3 sensors, demos (12: 6 per reservoir)" in md
 
 
 def test_validation_episodes_are_not_test_episodes():

@@ -8,6 +8,8 @@ are fixed margins rather than constrained layout (which lays out every axis twic
 
 from __future__ import annotations
 
+import csv
+import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -273,35 +275,233 @@ def plot_final_positions(
     return _save(fig, path)
 
 
+#: The paper's numbers of its tables, by test sensor noise (Table I: 1 %, Table II: 5 %).
+TABLE_NUMBERS = {0.01: "I", 0.05: "II"}
+
+#: The sides of a table entry (the paper's columns) and of a cell's pooled row.
+ENTRY_SIDES = ("left", "right")
+ALL_SIDES = "all"
+
+#: Columns of :func:`table_entries` rows (``tables.csv``), in order: the entry, its success
+#: fraction with 95 % Wilson interval and number of runs, the paper's value (empty outside
+#: its cells), and, on a cell's ``all`` row, its success by how the cue was received
+#: (:data:`tmaze.difficulty.CUE_GROUPS`: ``n_cue_<group>`` runs, ``success_cue_<group>``).
+SPLIT_COLUMNS = tuple(f"{what}_cue_{g}" for g in CUE_GROUPS for what in ("n", "success"))
+ENTRY_COLUMNS = (
+    "env",
+    "sensors",
+    "noise",
+    "side",
+    "success",
+    "ci_low",
+    "ci_high",
+    "n_runs",
+    "paper",
+    *SPLIT_COLUMNS,
+)
+
+
+def table_number(noise: float) -> str:
+    """The paper's table number of a test sensor noise (``I``, ``II``), else ``(<noise>)``."""
+    return TABLE_NUMBERS.get(round(noise, 4), f"({noise:g})")
+
+
+def _cell_order(cell: dict) -> tuple:
+    return cell["env"], cell["sensors"], cell["noise"]
+
+
+def table_entries(cells: Sequence[dict]) -> list[dict]:
+    """Every table entry of ``cells`` (``tables.json``'s cells) as one flat row: the one
+    source of the Markdown, CSV and LaTeX tables.
+
+    Returns
+    -------
+    list of dict
+        Keys :data:`ENTRY_COLUMNS`; per cell (ordered by env, sensors, noise) a row per goal
+        side (``left``, ``right``: the paper's entries) and one ``all`` row (the cell's runs
+        pooled). Values are the cell's own (not rounded); ``paper`` is None outside the
+        paper's cells and on ``all`` rows; the ``*_cue_*`` columns, which ``tables.json``
+        holds per cell and not per side, are filled on ``all`` rows only (None elsewhere,
+        and where a cell has no such statistic).
+    """
+    rows = []
+    for cell in sorted(cells, key=_cell_order):
+        base = {"env": cell["env"], "sensors": cell["sensors"], "noise": cell["noise"]}
+        none = dict.fromkeys(SPLIT_COLUMNS)
+        for side in ENTRY_SIDES:
+            low, high = cell[f"{side}_ci"]
+            rows.append(
+                {
+                    **base,
+                    **none,
+                    "side": side,
+                    "success": cell[side],
+                    "ci_low": low,
+                    "ci_high": high,
+                    "n_runs": cell[f"n_{side}"],
+                    "paper": cell.get(f"paper_{side}"),
+                }
+            )
+        low, high = cell["overall_ci"]
+        split = {k: cell.get("difficulty", {}).get(k) for k in SPLIT_COLUMNS}
+        rows.append(
+            {
+                **base,
+                "side": ALL_SIDES,
+                "success": cell["overall"],
+                "ci_low": low,
+                "ci_high": high,
+                "n_runs": cell["n_left"] + cell["n_right"],
+                "paper": None,
+                **split,
+            }
+        )
+    return rows
+
+
+def percent(fraction: float) -> str:
+    """A success fraction as the tables print it: whole percent, e.g. ``72%``."""
+    return f"{fraction:.0%}"
+
+
+def _entry_texts(row: dict) -> tuple[str, str, str | None]:
+    """An entry's success, its interval and the paper's value as the tables print them:
+    ``("75%", "[30%, 95%]", "58%")`` (the paper's None outside its cells)."""
+    paper = row["paper"]
+    return (
+        percent(row["success"]),
+        f"[{percent(row['ci_low'])}, {percent(row['ci_high'])}]",
+        percent(paper) if paper is not None else None,
+    )
+
+
+def _table_grid(
+    cells: Sequence[dict], noise: float
+) -> tuple[list[int], list[tuple[str, list[tuple[str, str, str | None] | None]]]]:
+    """One of the paper's tables: its sensor counts (column groups) and, per env (rows), the
+    texts of its entries (:func:`_entry_texts`), sensors x (left, right); None where the
+    table has no such cell."""
+    rows = [
+        r
+        for r in table_entries(cells)
+        if r["side"] in ENTRY_SIDES and math.isclose(r["noise"], noise)
+    ]
+    sensors = sorted({r["sensors"] for r in rows})
+    entries: dict[tuple, dict] = {}
+    for r in rows:  # the first of cells that repeat one (env, sensors, noise)
+        entries.setdefault((r["env"], r["sensors"], r["side"]), r)
+    grid = []
+    for env in sorted({r["env"] for r in rows}):
+        keys = [(env, s, side) for s in sensors for side in ENTRY_SIDES]
+        grid.append((env, [_entry_texts(entries[k]) if k in entries else None for k in keys]))
+    return sensors, grid
+
+
 def table_markdown(cells: Sequence[dict], noise: float, number: str) -> str:
     """One of the paper's tables: rows env, columns sensors × goal side.
 
     Every entry shows our success rate, its 95 % Wilson interval and the paper's value.
     """
-    mine = [c for c in cells if math.isclose(c["noise"], noise)]
-    envs = sorted({c["env"] for c in mine})
-    sensors = sorted({c["sensors"] for c in mine})
+    sensors, grid = _table_grid(cells, noise)
     head = "| env | " + " | ".join(f"{s} sensors {g}" for s in sensors for g in ("L", "R")) + " |"
     rule = "|---|" + "---|" * (2 * len(sensors))
     lines = [
-        f"**Table {number}: % correct trajectories, {noise:.0%} sensor noise**",
+        f"**Table {number}: % correct trajectories, {percent(noise)} sensor noise**",
         "",
         head,
         rule,
     ]
-    for env in envs:
+    for env, texts in grid:
         row = [f"| {env} |"]
-        for s in sensors:
-            cell = next((c for c in mine if c["env"] == env and c["sensors"] == s), None)
-            for side in ("left", "right"):
-                if cell is None:
-                    row.append(" – |")
-                    continue
-                lo, hi = cell[f"{side}_ci"]
-                paper = cell.get(f"paper_{side}")
-                ref = f" (paper {paper:.0%})" if paper is not None else ""
-                row.append(f" **{cell[side]:.0%}** [{lo:.0%}, {hi:.0%}]{ref} |")
+        for entry in texts:
+            if entry is None:
+                row.append(" – |")
+                continue
+            success, interval, paper = entry
+            ref = f" (paper {paper})" if paper is not None else ""
+            row.append(f" **{success}** {interval}{ref} |")
         lines.append("".join(row))
+    return "\n".join(lines)
+
+
+def _csv_value(value: object) -> str:
+    """A value of :func:`table_entries` as ``tables.csv`` writes it: numbers as JSON writes
+    them (the shortest text that reads back to the same float, so the CSV holds exactly
+    ``tables.json``'s numbers; NaN as ``NaN``), None as an empty field."""
+    if value is None:
+        return ""
+    if isinstance(value, str):
+        return value
+    return json.dumps(value)
+
+
+def write_table_csv(cells: Sequence[dict], path: Path) -> Path:
+    """``tables.csv``: a header of :data:`ENTRY_COLUMNS`, then the rows of
+    :func:`table_entries` (comma-separated, ``\\n`` line ends)."""
+    with open(path, "w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle, lineterminator="\n")
+        writer.writerow(ENTRY_COLUMNS)
+        for row in table_entries(cells):
+            writer.writerow([_csv_value(row[k]) for k in ENTRY_COLUMNS])
+    return path
+
+
+#: LaTeX's special characters and what stands for each in text mode.
+_LATEX_SPECIAL = {
+    "\\": r"\textbackslash{}",
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+}
+
+
+def latex_escape(text: str) -> str:
+    """``text`` as LaTeX text-mode source that prints it (``50%`` -> ``50\\%``)."""
+    return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in str(text))
+
+
+def table_latex(cells: Sequence[dict], noise: float, number: str) -> str:
+    """One of the paper's tables as a booktabs ``table`` (``\\usepackage{booktabs}``), laid
+    out as the paper's: a column pair (Left, Right) per sensor count, a row per environment;
+    each entry our success, its 95 % Wilson interval and, in parentheses, the paper's."""
+    sensors, grid = _table_grid(cells, noise)
+    groups = " & ".join(
+        rf"\multicolumn{{2}}{{c}}{{{latex_escape(f'{s} sensors')}}}" for s in sensors
+    )
+    rules = " ".join(rf"\cmidrule(lr){{{2 + 2 * i}-{3 + 2 * i}}}" for i in range(len(sensors)))
+    caption = (
+        f"Percentage of correct trajectories for {percent(noise)} noise on sensors "
+        "(ours [95% Wilson interval] (paper))"
+    )
+    lines = [
+        r"\begin{table}[t]",
+        r"\centering",
+        rf"\caption{{{latex_escape(caption)}}}",
+        rf"\label{{tab:success-{latex_escape(number)}}}",
+        rf"\begin{{tabular}}{{l{'cc' * len(sensors)}}}",
+        r"\toprule",
+        rf" & {groups} \\",
+        rules,
+        " & " + " & ".join("Left & Right" for _ in sensors) + r" \\",
+        r"\midrule",
+    ]
+    for env, texts in grid:
+        row = [latex_escape(f"Environment {env}")]
+        for entry in texts:
+            if entry is None:
+                row.append("--")
+                continue
+            success, interval, paper = entry
+            ref = f" ({paper})" if paper is not None else ""
+            row.append(latex_escape(f"{success} {interval}{ref}"))
+        lines.append(" & ".join(row) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}", r"\end{table}"]
     return "\n".join(lines)
 
 
@@ -336,7 +536,7 @@ def difficulty_markdown(cells: Sequence[dict]) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     seen = set()
-    for cell in sorted(cells, key=lambda c: (c["env"], c["sensors"], c["noise"])):
+    for cell in sorted(cells, key=_cell_order):
         pair = (cell["env"], cell["sensors"])
         if pair not in seen and "demos" in cell:
             seen.add(pair)
@@ -345,7 +545,11 @@ def difficulty_markdown(cells: Sequence[dict]) -> str:
                 for k, v in cell["demos"].items()
                 if k.startswith("difficulty.")
             }
-            lines.append(_difficulty_row(f"{pair[0]}, {pair[1]} sensors, demos", demo))
+            label = f"{pair[0]}, {pair[1]} sensors, demos"
+            if "demos_total" in cell["demos"]:
+                per, total = cell["demos"]["demos_per_reservoir"], cell["demos"]["demos_total"]
+                label += f" ({total}: {per} per reservoir)"
+            lines.append(_difficulty_row(label, demo))
         if "difficulty" in cell:
             label = f"{pair[0]}, {pair[1]} sensors, test {cell['noise']:.0%}"
             lines.append(_difficulty_row(label, cell["difficulty"]))
@@ -368,7 +572,7 @@ def cue_split_markdown(cells: Sequence[dict]) -> str:
         "| cell | all | " + " | ".join(heads[g] for g in CUE_GROUPS) + " |",
         "|---|---|" + "---|" * len(CUE_GROUPS),
     ]
-    for cell in sorted(cells, key=lambda c: (c["env"], c["sensors"], c["noise"])):
+    for cell in sorted(cells, key=_cell_order):
         d = cell.get("difficulty", {})
         row = [f"| {cell['env']}, {cell['sensors']} sensors, {cell['noise']:.0%} |"]
         lo, hi = cell["overall_ci"]

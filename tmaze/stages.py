@@ -30,6 +30,7 @@ from tmaze.config import (
 from tmaze.demonstrator import Demonstrations, collect_demonstrations
 from tmaze.difficulty import CUE_GROUPS, cue_group
 from tmaze.evaluate import EpisodeResults
+from tmaze.machine import cpu_kind
 from tmaze.models.controller import Controller
 from tmaze.models.graph import user_allowlist
 from tmaze.models.store import load_controllers, save_controllers
@@ -48,8 +49,11 @@ from tmaze.report import (
     plot_episode,
     plot_final_positions,
     plot_trajectories,
+    table_latex,
     table_markdown,
+    table_number,
     wilson_interval,
+    write_table_csv,
 )
 from tmaze.sim.geometry import MazeGeometry
 from tmaze.tracking.provenance import CONTROLLERS, DEMOS
@@ -301,7 +305,11 @@ def evaluate(
     return cell, results
 
 
-CELL_OUTPUTS = ("tables.json", "tables.md", "episodes.npz", "episode.png", "final_positions.png")
+TABLE_FILES = ("tables.json", "tables.md", "tables.csv", "tables.tex")
+"""What :func:`write_tables` writes (a stage's result files: logged, and copied from a reused
+run)."""
+
+CELL_OUTPUTS = (*TABLE_FILES, "episodes.npz", "episode.png", "final_positions.png")
 """What :func:`write_cell_outputs` writes: an evaluate run's artifacts; a paper cell run's
 are the same but ``episode.png`` (the paper stage draws Figs. 4-5 instead)."""
 
@@ -309,7 +317,7 @@ are the same but ``episode.png`` (the paper stage draws Figs. 4-5 instead)."""
 def write_cell_outputs(
     cell: dict, results: EpisodeResults, cfg: DictConfig, out: Path, episode_figure: bool = True
 ) -> Path:
-    """One cell's outputs: ``tables.json`` / ``tables.md`` (the cell), ``episodes.npz`` and
+    """One cell's outputs: :data:`TABLE_FILES` (the cell), ``episodes.npz`` and
     the figures: final positions of every run and, if ``episode_figure``, episode 0 in the
     Fig. 4 layout (the paper stage's cells leave it out: Figs. 4-5 show its chosen episodes,
     and eight more trace figures would cost seconds).
@@ -346,17 +354,30 @@ def plot_cell_final_positions(
 
 
 def write_tables(cells: list[dict], out: Path) -> list[Path]:
-    """``tables.json`` (every cell) and ``tables.md`` (the paper's table per noise level, then
-    how hard each cell's world was)."""
+    """The tables of ``cells``, each file from the same numbers (:mod:`tmaze.report`):
+
+    - ``tables.json``: ``measured_on`` (the CPU kind of this process,
+      :func:`tmaze.machine.cpu_kind`: entries are exact on one kind, README
+      "Reproducibility") and ``cells`` (every cell's summary);
+    - ``tables.md``: the paper's table per noise level, the success split by how the cue was
+      received, then how hard each cell's world was;
+    - ``tables.csv``: one row per table entry (:func:`tmaze.report.table_entries`);
+    - ``tables.tex``: the paper's Tables I and II as booktabs tables.
+    """
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "tables.json", out / "tables.md"]
-    paths[0].write_text(json.dumps({"cells": cells}, indent=2))
+    paths = [out / name for name in TABLE_FILES]
+    paths[0].write_text(json.dumps({"measured_on": cpu_kind(), "cells": cells}, indent=2))
     noises = sorted({c["noise"] for c in cells})
-    numbers = {0.01: "I", 0.05: "II"}
-    md = [table_markdown(cells, s, numbers.get(round(s, 4), f"({s:g})")) for s in noises]
+    md = [table_markdown(cells, s, table_number(s)) for s in noises]
     md.append(cue_split_markdown(cells))
     md.append(difficulty_markdown(cells))
     paths[1].write_text("\n\n".join(md) + "\n")
+    write_table_csv(cells, paths[2])
+    tex = [
+        "% The paper's Tables I and II (tmaze.report.table_latex); needs \\usepackage{booktabs}",
+        *(f"% Table {table_number(s)}\n{table_latex(cells, s, table_number(s))}" for s in noises),
+    ]
+    paths[3].write_text("\n\n".join(tex) + "\n")
     return paths
 
 
@@ -782,10 +803,20 @@ def run_protocol(
 
 def demos_summary(cfg: DictConfig, trained: list[TrainedController]) -> dict[str, float]:
     """:meth:`Demonstrations.summary` of every controller's training data pooled: how long the
-    expert's runs are and how hard its world is (the cell's ``demos`` entry)."""
+    expert's runs are and how hard its world is (the cell's ``demos`` entry).
+
+    The counts say what they count: ``demos_per_reservoir`` (each controller's own dataset,
+    ``demonstrator.n_demos``) and ``demos_total`` (all of them, the episodes the statistics
+    pool: reservoirs x per reservoir).
+    """
     env = to_object(cfg.env, EnvConfig)
     pooled = Demonstrations.concat([t.demos for t in trained])
-    return pooled.summary(MazeGeometry.from_config(env), env.warmup_steps)
+    stats = pooled.summary(MazeGeometry.from_config(env), env.warmup_steps)
+    per = {int(t.demos.sign_side.shape[0]) for t in trained}
+    if len(per) != 1:  # one config trains every controller of a cell: never two counts
+        raise ValueError(f"controllers trained on {sorted(per)} demonstrations each")
+    counts = {"demos_per_reservoir": per.pop(), "demos_total": stats.pop("n_demos")}
+    return {**counts, **stats}
 
 
 def mean_success(cells: list[dict]) -> float:
