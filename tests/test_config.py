@@ -133,6 +133,25 @@ def demonstrate(cwd: Path, *args: str) -> subprocess.CompletedProcess:
         ("experiment=1", "experiment: got 1; allowed: null or one of best, paper"),
         ("env.sign_y_max=1000", "env.sign_y_min/sign_y_max: got"),
         ("env.arm_width=15", "env.arm_width: got 15.0; allowed: > the robot's"),
+        # a node the train stage cannot train is named for what it is, not as a graph error
+        (
+            "model.nodes.reservoir._target_=reservoirpy.nodes.IPReservoir",
+            "model.nodes.reservoir._target_: IPReservoir is trained unsupervised",
+        ),
+        # a misspelt class offers the closest ones
+        (
+            "model.nodes.reservoir._target_=reservoirpy.nodes.Reservor",
+            "model.nodes.reservoir._target_: 'reservoirpy.nodes.Reservor' is nothing, not a "
+            "Node class (closest: reservoirpy.nodes.Reservoir,",
+        ),
+        # a key added without '+': the keys there are, and Hydra's own hint
+        (
+            "model.nodes.reservoir.foo=1",
+            "model.nodes.reservoir.foo: Key 'foo' is not in struct; allowed: a key "
+            "model.nodes.reservoir has (_target_, units, sr, lr, input_scaling, "
+            "input_connectivity, rc_connectivity), or a new key added with '+' "
+            "(Hydra: To append to your config use +model.nodes.reservoir.foo=1)",
+        ),
     ],
 )
 def test_bad_override_is_one_line_exit_2_and_writes_nothing(tmp_path: Path, override, expect):

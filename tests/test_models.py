@@ -170,11 +170,11 @@ def test_delays_map_to_reservoirpy_edges() -> None:
         (lambda c: c.edges.append(["input", "reservoir"]), "model.edges[2]"),  # duplicate
         (lambda c: c.edges.pop(), "model.edges"),  # readout disconnected: two outputs
         (lambda c: c.edges.append(["readout", "reservoir"]), "model.edges"),  # undelayed cycle
-        (  # no trainable node
+        (  # no trainable node: the output is named, it has nothing to train
             lambda c: c.nodes.update(
                 {"readout": {"_target_": "reservoirpy.nodes.Reservoir", "units": 5}}
             ),
-            "model.edges",
+            "model.nodes.readout._target_",
         ),
         (  # a constructor argument the node does not take
             lambda c: c.nodes.readout.update({"units": 5}),

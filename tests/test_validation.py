@@ -396,3 +396,95 @@ def test_an_episode_of_many_sensors_plots_as_images(tmp_path: Path) -> None:
         "many sensors",
     )
     assert path.stat().st_size > 0
+
+
+def test_nodes_reservoirpy_trains_unsupervised_are_told_apart() -> None:
+    import reservoirpy.nodes as rn
+
+    from tmaze.models.graph import unsupervised
+
+    for cls in (rn.IPReservoir, rn.LocalPlasticityReservoir, rn.HAGReservoir):
+        assert unsupervised(cls), cls
+    for cls in (rn.Ridge, rn.LMS, rn.RLS, rn.ScikitLearnNode, rn.Reservoir, rn.NVAR):
+        assert not unsupervised(cls), cls
+
+
+def test_a_node_the_train_stage_cannot_train_is_named_as_such() -> None:
+    message = rejected("train", "model.nodes.reservoir._target_=reservoirpy.nodes.IPReservoir")
+    assert message.startswith(
+        "model.nodes.reservoir._target_: IPReservoir is trained unsupervised (reservoirpy fit "
+        "without targets), which the pipeline's train stage does not run; allowed: "
+    ), message
+    assert "Reservoir" in message.split("allowed: ")[1] and "model.edges" not in message
+    # a supervised trainable node before the readout: named too, not a graph-shape error
+    cfg = _model()
+    cfg["nodes"] = {"pre": {"_target_": "reservoirpy.nodes.Ridge"}, **cfg["nodes"]}
+    cfg["edges"] = [["input", "pre"], ["pre", "reservoir"], ["reservoir", "readout"]]
+    with pytest.raises(ConfigError) as err:
+        validate_model(cfg)
+    assert str(err.value).startswith(
+        "model.nodes.pre._target_: Ridge is trainable but not the readout (the output is "
+        "'readout'); the train stage fits only the readout; allowed: "
+    ), str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("node", "target", "closest"),
+    [
+        ("reservoir", "Reservor", "reservoirpy.nodes.Reservoir, "),
+        ("reservoir", "reservoirpy.nodes.Reservor", "reservoirpy.nodes.Reservoir, "),
+        ("reservoir", "reservoirpy.Reservoir", "reservoirpy.nodes.Reservoir)"),
+        # differing in case alone: that class only
+        ("reservoir", "reservoirpy.nodes.reservoir", "reservoirpy.nodes.Reservoir)"),
+        ("readout", "reservoirpy.nodes.Rdige", "reservoirpy.nodes.Ridge"),
+        ("reservoir", "reservoirpy.nodes.Xyzzy", None),  # nothing close: nothing offered
+    ],
+)
+def test_a_misspelt_node_class_gets_the_closest_allowed_names(
+    node: str, target: str, closest: str | None
+) -> None:
+    message = rejected("train", f"model.nodes.{node}._target_={target}")
+    assert message.startswith(f"model.nodes.{node}._target_: "), message
+    if closest is None:
+        assert "closest" not in message
+    else:
+        assert f"(closest: {closest}" in message.split("; allowed: ")[0], message
+
+
+@pytest.mark.parametrize(
+    ("override", "expected"),
+    [
+        (
+            "model.nodes.reservoir.foo=1",
+            "model.nodes.reservoir.foo: Key 'foo' is not in struct; allowed: a key "
+            "model.nodes.reservoir has (_target_, units, sr, lr, input_scaling, "
+            "input_connectivity, rc_connectivity), or a new key added with '+' "
+            "(Hydra: To append to your config use +model.nodes.reservoir.foo=1)",
+        ),
+        (  # the node is not there: the nodes there are
+            "model=deep_esn model.nodes.reservoir.units=30",
+            "model.nodes.reservoir: Key 'reservoir' is not in struct; allowed: a key "
+            "model.nodes has (reservoir1, reservoir2, readout), or a new key added with '+' "
+            "(Hydra: To append to your config use +model.nodes.reservoir.units=30)",
+        ),
+        (  # a schema's keys are fixed: Hydra's hint is shown, and said not to apply
+            "env.nope=3",
+            "env.nope: Key 'nope' not in 'EnvConfig'; allowed: one of name, ",
+        ),
+    ],
+)
+def test_a_key_added_without_plus_keeps_hydras_hint(override: str, expected: str) -> None:
+    from tmaze.app import as_config_error
+
+    with pytest.raises(Exception) as info:
+        compose_config("train", override.split())
+    message = str(as_config_error(info.value))
+    assert message.startswith(expected) and "\n" not in message, message
+    if override == "env.nope=3":
+        assert message.endswith(
+            "(Hydra's 'To append to your config use +env.nope=3' does not apply: the schema "
+            "fixes the keys)"
+        ), message
+        assert "+env.nope=3" in message
+        # and indeed: with '+' the schema refuses it by name
+        assert rejected("train", "+env.nope=3").startswith("env.nope: unknown key;")

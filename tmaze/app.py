@@ -129,20 +129,51 @@ def _group_options(group: str) -> list[str]:
     return [o for o in options if not o.endswith("_schema")]
 
 
-def _schema_allowed(err: Any) -> str:
+#: The most keys a "no such key" error lists (a free-form mapping may hold many).
+_MAX_KEYS_SHOWN = 16
+
+#: The line of Hydra's override error that says how to add a key that does not exist.
+_APPEND_HINT = "To append to your config use "
+
+
+def _append_hint(err: BaseException) -> str:
+    """Hydra's own hint in an override's error (``To append to your config use +x=1``), or
+    ``""`` where it gives none."""
+    for line in str(err).splitlines():
+        if line.strip().startswith(_APPEND_HINT):
+            return line.strip()
+    return ""
+
+
+def _schema_allowed(err: Any, hint: str = "") -> str:
     """What the schema allows where an OmegaConf error occurred: the field's type, or the
-    schema's keys when the key does not exist."""
+    schema's keys when the key does not exist; for a key missing from a free-form mapping
+    (a model's nodes and their arguments), the keys it has and Hydra's ``hint`` how to add
+    one (``To append to your config use +key=value``)."""
     import dataclasses
     import typing
 
+    from omegaconf import DictConfig
     from omegaconf.errors import ConfigAttributeError, ConfigKeyError
 
     schema = getattr(err, "object_type", None)
+    missing = isinstance(err, (ConfigAttributeError, ConfigKeyError))
     if not dataclasses.is_dataclass(schema):
-        return "a value of the schema's type"
+        parent = getattr(err, "parent_node", None)
+        if not (missing and hint):
+            return "a value of the schema's type"
+        keys = [str(k) for k in parent.keys()] if isinstance(parent, DictConfig) else []
+        more = ", ..." if len(keys) > _MAX_KEYS_SHOWN else ""
+        where = str(getattr(err, "full_key", "") or "").rpartition(".")[0] or "the config"
+        shown_keys = ", ".join(keys[:_MAX_KEYS_SHOWN]) + more
+        have = f"a key {where} has ({shown_keys}), or " if keys else ""
+        return f"{have}a new key added with '+' (Hydra: {hint})"
     hints = typing.get_type_hints(schema)
-    if isinstance(err, (ConfigAttributeError, ConfigKeyError)) or err.key not in hints:
-        return f"one of {', '.join(f.name for f in dataclasses.fields(schema))}"
+    if missing or err.key not in hints:
+        names = ", ".join(f.name for f in dataclasses.fields(schema))
+        if hint:  # Hydra's hint names the '+' form, which the schema refuses as well
+            return f"one of {names} (Hydra's '{hint}' does not apply: the schema fixes the keys)"
+        return f"one of {names}"
     kind = hints[err.key]
     names = {int: "an int", float: "a number", str: "a string", bool: "true or false"}
     return names.get(kind, f"a value of type {getattr(kind, '__name__', kind)}")
@@ -188,7 +219,8 @@ def as_config_error(err: BaseException) -> ConfigError | None:
     cause = err.__cause__ if isinstance(err, ConfigCompositionException) else err
     if isinstance(cause, OmegaConfBaseException):
         key = getattr(cause, "full_key", None) or "config"
-        return ConfigError(key, first(getattr(cause, "msg", None) or cause), _schema_allowed(cause))
+        problem = first(getattr(cause, "msg", None) or cause)
+        return ConfigError(key, problem, _schema_allowed(cause, _append_hint(err)))
     if isinstance(err, ConfigCompositionException):
         return ConfigError("config", first(err), "see the stage's --help")
     return _override_shape_error(err)

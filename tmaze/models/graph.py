@@ -31,10 +31,12 @@ model before any work.
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import inspect
 import math
 import re
+import sys
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -147,10 +149,12 @@ def node_class(target: Any, allowed_modules: tuple[str, ...], key: str) -> type[
     modules = (*NODE_MODULES, *allowed_modules)
     allowed = f"a reservoirpy Node class under {', '.join(modules)} (model.allowed_modules)"
     if not isinstance(target, str) or not _DOTTED.fullmatch(target) or "." not in target:
-        raise ConfigError(key, f"got {shown(target)}", allowed)
+        near = _close_classes(target, NODE_MODULES) if isinstance(target, str) else ""
+        raise ConfigError(key, f"got {shown(target)}{near}", allowed)
     module_name, _, class_name = target.rpartition(".")
     if not any(module_name == m or module_name.startswith(m + ".") for m in modules):
-        raise ConfigError(key, f"{shown(target)} is outside the allowed modules", allowed)
+        near = _close_classes(class_name, NODE_MODULES)
+        raise ConfigError(key, f"{shown(target)} is outside the allowed modules{near}", allowed)
     try:
         module = importlib.import_module(module_name)
     except ImportError as err:
@@ -158,8 +162,39 @@ def node_class(target: Any, allowed_modules: tuple[str, ...], key: str) -> type[
     cls = getattr(module, class_name, None)
     if not (inspect.isclass(cls) and issubclass(cls, Node)):
         what = "nothing" if cls is None else type(cls).__name__
-        raise ConfigError(key, f"{shown(target)} is {what}, not a Node class", allowed)
+        near = _close_classes(class_name, (module_name,))
+        raise ConfigError(key, f"{shown(target)} is {what}, not a Node class{near}", allowed)
     return cls
+
+
+def _node_classes(module_name: str) -> list[str]:
+    """The ``Node`` subclasses a module (already imported, or one of :data:`NODE_MODULES`)
+    offers by name; [] for any other (a suggestion never imports a module)."""
+    module = sys.modules.get(module_name)
+    if module is None and module_name in NODE_MODULES:
+        module = importlib.import_module(module_name)
+    if module is None:
+        return []
+    return sorted(
+        name
+        for name, obj in vars(module).items()
+        if not name.startswith("_") and inspect.isclass(obj) and issubclass(obj, Node)
+    )
+
+
+def _close_classes(name: str, module_names: tuple[str, ...]) -> str:
+    """`` (closest: a, b)`` with the node classes of ``module_names`` closest to ``name``
+    (its last dotted part; case ignored: only the class that differs in case alone, if one
+    does), or ``""`` when none is close."""
+    wanted = name.rpartition(".")[2].lower()
+    by_lower: dict[str, list[str]] = {}
+    for m in module_names:
+        for c in _node_classes(m):
+            by_lower.setdefault(c.lower(), []).append(f"{m}.{c}")
+    near = [wanted] if wanted in by_lower else []
+    near = near or difflib.get_close_matches(wanted, list(by_lower), n=3, cutoff=0.6)
+    names = [full for lower in near for full in by_lower[lower]]
+    return f" (closest: {', '.join(names)})" if names else ""
 
 
 def _parameters(cls: type) -> tuple[dict[str, inspect.Parameter], bool]:
@@ -377,6 +412,84 @@ def graph_spec(model_cfg: Any, prefix: str = "model") -> GraphSpec:
     return GraphSpec(str(name), classes, arguments, settings, trainable, edges)
 
 
+def unsupervised(cls: type) -> bool:
+    """Whether reservoirpy trains ``cls`` without a teacher signal.
+
+    reservoirpy 0.4 marks every node with a ``fit`` as a ``TrainableNode``; the ones it
+    trains unsupervised (``IPReservoir``'s intrinsic plasticity, ``LocalPlasticityReservoir``,
+    ``HAGReservoir``) declare ``fit(x, y: None = None, ...)``: the teacher argument typed
+    None. A supervised node (``Ridge``, ``LMS``, ``RLS``, ``ScikitLearnNode``) types it as
+    data.
+    """
+    if not issubclass(cls, TrainableNode):
+        return False
+    try:
+        y = inspect.signature(cls.fit).parameters.get("y")
+    except (TypeError, ValueError):
+        return False
+    return y is not None and y.annotation in (None, "None", type(None))
+
+
+#: What the train stage can train, for the errors of :func:`check_trainable`.
+TRAINABLE_ALLOWED = (
+    "untrained nodes (e.g. Reservoir, NVAR, ES2N) and exactly one supervised trainable node "
+    "(e.g. Ridge), the readout, as the graph's only output"
+)
+
+
+def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") -> None:
+    """The one check of what the pipeline's train stage can train: one readout, fitted
+    supervised (:func:`tmaze.train.fit_controller` fits only the graph's output node, by
+    least squares or its own ``fit`` on the expert's commands), and no other trainable node.
+
+    Parameters
+    ----------
+    spec : GraphSpec
+        The checked model config.
+    outputs : list of str
+        The graph's output nodes (without an outgoing undelayed edge).
+    prefix : str
+        Config key of the model.
+
+    Raises
+    ------
+    ConfigError
+        Naming the node: one trained unsupervised (``IPReservoir``: reservoirpy ``fit``
+        without targets, which the train stage does not run), a trainable node that is not
+        the readout, an output that is not trainable; or ``edges`` for more than one output.
+    """
+    if len(outputs) != 1:
+        raise ConfigError(
+            f"{prefix}.edges",
+            f"outputs (nodes without an outgoing undelayed edge) {outputs}",
+            "exactly one output, the readout",
+        )
+    (readout,) = outputs
+    for n, cls in spec.classes.items():
+        key = f"{prefix}.nodes.{n}._target_"
+        if unsupervised(cls):
+            raise ConfigError(
+                key,
+                f"{cls.__name__} is trained unsupervised (reservoirpy fit without targets), "
+                "which the pipeline's train stage does not run",
+                TRAINABLE_ALLOWED,
+            )
+        if spec.trainable[n] and n != readout:
+            raise ConfigError(
+                key,
+                f"{cls.__name__} is trainable but not the readout (the output is "
+                f"{shown(readout)}); the train stage fits only the readout",
+                TRAINABLE_ALLOWED,
+            )
+    if not spec.trainable[readout]:
+        cls = spec.classes[readout]
+        raise ConfigError(
+            f"{prefix}.nodes.{readout}._target_",
+            f"{cls.__name__} is the graph's output but has nothing to train",
+            TRAINABLE_ALLOWED,
+        )
+
+
 def _build(model_cfg: Any, seed: int, key: tuple, prefix: str) -> Model:
     from tmaze.rng import int_seed
 
@@ -408,14 +521,7 @@ def _build(model_cfg: Any, seed: int, key: tuple, prefix: str) -> Model:
             f"{prefix}.edges", problem, "a graph whose cycles all have a delay"
         ) from err
 
-    outs = [n.name for n in model.outputs]
-    trainable = [n.name for n in model.trainable_nodes]
-    if len(outs) != 1 or trainable != outs:
-        raise ConfigError(
-            f"{prefix}.edges",
-            f"outputs (nodes without an outgoing undelayed edge) {outs}, trainable nodes {trainable}",
-            "exactly one trainable node (the readout), which is the only output",
-        )
+    check_trainable(spec, [n.name for n in model.outputs], prefix)
     model.name = spec.name  # reservoirpy's Model has no name; batched/log messages use this one
     return model
 
@@ -466,7 +572,7 @@ def build_model(model_cfg: DictConfig | Mapping[str, Any], seed: int, key: tuple
         that is not a ``Node`` class under ``reservoirpy.nodes`` or ``allowed_modules``; an
         argument the class does not take, a missing one, a nested mapping or a value outside
         :data:`ARGUMENT_RULES`; an edge to an unknown node; a bad or duplicate edge or delay;
-        a cycle without delay; or a graph that does not have exactly one trainable node as
-        its one output.
+        a cycle without delay; or a graph that does not have exactly one supervised trainable
+        node as its one output (:func:`check_trainable`).
     """
     return _build(model_cfg, seed, key, "model")
