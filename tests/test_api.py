@@ -175,7 +175,9 @@ def test_a_class_outside_the_allowed_modules_is_refused_and_allowed_when_listed(
 
 def test_a_graph_the_pipeline_cannot_train_is_refused_by_the_graph_checks():
     message = refusal(Reservoir(10))  # no readout
-    assert message.startswith("model.edges: outputs (nodes without an outgoing undelayed edge)")
+    assert message.startswith(
+        "model.nodes.reservoir._target_: Reservoir is the graph's output but has nothing to train"
+    )
 
 
 # -- compose --------------------------------------------------------------------------------
