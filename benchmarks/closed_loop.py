@@ -219,8 +219,9 @@ def _paper_run(tree: Path, overrides: list[str], run_dir: Path) -> tuple[float, 
     return wall, cpu
 
 
-TABLES_COMMIT = "836f61c"
-"""The last commit that changed the tables on purpose (the driving world, issue 17): this
+TABLES_COMMIT = "a568e5c"
+"""The last commit that changed the tables on purpose (issue 22: the demonstration counts
+renamed, the CPU kind recorded; before it 836f61c, the driving world of issue 17): this
 tree must give its ``tables.json`` byte for byte. A change to the world that changes the
 tables moves this constant; a speed-up never does."""
 
