@@ -95,3 +95,44 @@ def test_safe_part_keeps_numbers_readable() -> None:
         "4",
         "ab_c",  # spaces dropped, other runs of characters one _
     ]
+
+
+def sweep_jobs(name: str) -> list[list[str]]:
+    """The task overrides of every job of ``conf/sweep/<name>.yaml``'s grid, as Hydra's
+    basic sweeper hands them to its jobs (``sweep=<name>`` first, then one value a key)."""
+    import itertools
+    from pathlib import Path
+
+    import yaml
+
+    import tmaze
+
+    path = Path(tmaze.__file__).parent / "conf" / "sweep" / f"{name}.yaml"
+    params = yaml.safe_load(path.read_text())["hydra"]["sweeper"]["params"]
+    axes = [
+        [f"{key}={v.strip()}" for v in str(values).split(",")] for key, values in params.items()
+    ]
+    return [[f"sweep={name}", *combo] for combo in itertools.product(*axes)]
+
+
+def test_the_reservoir_sweep_names_27_models_and_runs_apart() -> None:
+    """``sweep=reservoir`` keeps ``model.name: esn`` for all 27 jobs: their models and runs
+    are told apart by the swept values, read from the sweep's own YAML."""
+    jobs = sweep_jobs("reservoir")
+    assert len(jobs) == 27
+    labels = [model_label(CFG, job) for job in jobs]
+    assert len(set(labels)) == 27
+    assert labels[0] == "esn-units100-sr0p5-lr0p1"
+    assert "esn-units300-sr0p9-lr0p5" in labels
+    names = [run_name("evaluate", job) for job in jobs]
+    assert len(set(names)) == 27
+    assert "evaluate sweep=reservoir units=300 sr=0.9 lr=0.5" in names
+
+
+def test_long_labels_end_in_a_hash_that_keeps_them_apart() -> None:
+    """Two labels that share their first 60 characters differ by the hash of the whole."""
+    common = [f"model.nodes.reservoir.k{i}=0.5" for i in range(12)]
+    first = model_label(CFG, [*common, "model.nodes.reservoir.sr=0.9"])
+    second = model_label(CFG, [*common, "model.nodes.reservoir.sr=1.2"])
+    assert first != second and max(len(first), len(second)) <= LABEL_MAX
+    assert first.startswith("esn-k00p5-k10p5") and first[-8:-6] == "-h"

@@ -124,12 +124,14 @@ def model_label(cfg: DictConfig, overrides: Sequence[str] | None = None) -> str:
         ``key=value`` under a key that determines the controllers
         (:data:`~tmaze.tracking.provenance.CONTROLLERS`) by its shortest distinct key and its
         value (``sr0p9``: MLflow refuses ``.`` in model names). The ``env``, ``robot`` and
-        ``model`` choices are left out: the name says them already.
+        ``model`` choices are left out: the name says them already. A label longer than
+        that ends in ``-h`` and a short hash of the whole label instead, so labels that share
+        their first characters stay distinct.
     """
     from tmaze.tracking.names import (
         LABEL_GROUPS,
         LABEL_MAX,
-        clip_name,
+        clip_distinct,
         named_overrides,
         safe_part,
         short_keys,
@@ -152,7 +154,7 @@ def model_label(cfg: DictConfig, overrides: Sequence[str] | None = None) -> str:
         *choices,
         *(safe_part(shorts[k]) + safe_part(v) for k, v in leaves),
     ]
-    return clip_name("-".join(p for p in parts if p), LABEL_MAX, mark="_")
+    return clip_distinct("-".join(p for p in parts if p), LABEL_MAX)
 
 
 def model_name(cfg: DictConfig, run_id: str) -> str:

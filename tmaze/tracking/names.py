@@ -9,6 +9,7 @@ run's param ``hydra.overrides`` and tag ``tmaze.overrides``; names are for readi
 
 from __future__ import annotations
 
+import hashlib
 import re
 from collections.abc import Iterable, Sequence
 
@@ -82,6 +83,21 @@ def named_overrides(overrides: Iterable[str]) -> list[tuple[str, str]]:
 def clip_name(text: str, limit: int, mark: str = "~") -> str:
     """``text`` cut to ``limit`` characters, the cut marked with ``mark``."""
     return text if len(text) <= limit else text[: limit - len(mark)].rstrip() + mark
+
+
+def clip_distinct(text: str, limit: int, digits: int = 6) -> str:
+    """``text``, or when it is longer than ``limit`` its first characters and ``-h`` + a
+    short sha256 of the whole text, so two long names stay two names.
+
+    >>> clip_distinct("esn-units300", 60)
+    'esn-units300'
+    >>> len(clip_distinct("esn-" + "k0p5-" * 20, 30))
+    30
+    """
+    if len(text) <= limit:
+        return text
+    digest = "-h" + hashlib.sha256(text.encode()).hexdigest()[:digits]
+    return text[: limit - len(digest)].rstrip("-_") + digest
 
 
 def run_name(prefix: str, overrides: Sequence[str] | None, limit: int = RUN_NAME_MAX) -> str:
