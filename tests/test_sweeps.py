@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 pytestmark = pytest.mark.slow
@@ -237,7 +238,7 @@ def test_a_bad_job_under_joblib_refuses_the_sweep_then_the_good_jobs_run(tmp_pat
     assert parent.info.end_time is not None
 
     # a finished job's controller set is a model of its own, loadable without its code
-    from tmaze.tracking import load_model_controller
+    from tmaze.tracking import load_model_controller, sensor_columns
 
     client = store_client(tmp_path)
     good = kids["38"]
@@ -256,7 +257,8 @@ def test_a_bad_job_under_joblib_refuses_the_sweep_then_the_good_jobs_run(tmp_pat
         out = load_model_controller(f"models:/{model.model_id}", reservoir=r).run(u)
         assert out.shape == (30, 2) and np.all(np.isfinite(out))
         # reset at the start of every sequence: the same commands as the fresh controller
-        np.testing.assert_array_equal(pyfunc.predict(u, params={"reservoir": r}), out)
+        frame = pd.DataFrame(u, columns=sensor_columns(7))  # the signature's column names
+        np.testing.assert_array_equal(pyfunc.predict(frame, params={"reservoir": r}), out)
 
 
 def _children_of(pid: int) -> list[int]:

@@ -468,22 +468,67 @@ def test_a_logged_set_predicts_each_reservoir_through_mlflow(store: Path) -> Non
     """``mlflow.pyfunc`` runs the model's own code: ``params={"reservoir": i}`` chooses the
     controller, the signature's default is the best one."""
     import mlflow.pyfunc
+    import pandas as pd
 
     cfg = quick_cfg("protocol.reservoirs=3")
     trained = small_trained(cfg, n=3)
     with tracking.stage_run(cfg, "train", store) as run:
         logged = run.log_controllers(cfg, trained)
     pyfunc = mlflow.pyfunc.load_model(logged.uri)
-    (spec,) = pyfunc.metadata.get_params_schema().params
+    spec, clip = pyfunc.metadata.get_params_schema().params
     assert (spec.name, spec.default) == ("reservoir", logged.best)
+    assert (clip.name, clip.default) == ("clip", False)
     u = np.random.default_rng(3).random((12, 14))
+    frame = pd.DataFrame(u, columns=tracking.sensor_columns(7))  # the signature's columns
     for r, item in enumerate(trained):
         expected = item.controller.run(u)
-        np.testing.assert_array_equal(pyfunc.predict(u, params={"reservoir": r}), expected)
+        np.testing.assert_array_equal(pyfunc.predict(frame, params={"reservoir": r}), expected)
     best = trained[logged.best].controller.run(u)
-    np.testing.assert_array_equal(pyfunc.predict(u), best)
+    np.testing.assert_array_equal(pyfunc.predict(frame), best)
     with pytest.raises(ConfigError, match=r"^reservoir: got 7"):
-        pyfunc.predict(u, params={"reservoir": 7})
+        pyfunc.predict(frame, params={"reservoir": 7})
+
+
+def test_a_logged_set_names_its_columns_and_says_it_does_not_clip(store: Path) -> None:
+    """The signature names distance and colour per sensor in, turn and speed out; the
+    commands are the readout's unless ``clip`` is asked for, which clips them as the closed
+    loop does (:func:`tmaze.sim.robot.sanitize_commands`)."""
+    import mlflow.pyfunc
+    import pandas as pd
+    from mlflow.models import Model
+
+    from tmaze.sim.robot import sanitize_commands
+
+    cfg = quick_cfg("robot=sensors3")
+    trained = small_trained(cfg, n=1)
+    with tracking.stage_run(cfg, "train", store) as run:
+        logged = run.log_controllers(cfg, trained)
+    folder = client().get_logged_model(logged.model_id).artifact_location
+    mlmodel = Model.load(str(Path(folder.removeprefix("file://")) / "MLmodel"))
+    assert mlmodel.signature.inputs.input_names() == [
+        "dist_0", "dist_1", "dist_2", "colour_0", "colour_1", "colour_2"
+    ]  # fmt: skip
+    assert mlmodel.signature.outputs.input_names() == ["turn_deg", "speed_du"]
+    assert mlmodel.metadata["limits"] == {
+        "turn_deg": [-cfg.robot.max_turn_deg, cfg.robot.max_turn_deg],
+        "speed_du": [cfg.robot.min_speed, cfg.robot.max_speed],
+    }
+    assert mlmodel.metadata["clipped"].startswith("not by default")
+    description = client().get_logged_model(logged.model_id).tags["mlflow.note.content"]
+    assert "not clipped to the robot's limits unless" in description
+    pyfunc = mlflow.pyfunc.load_model(logged.uri)
+    # inputs far outside [0, 1] drive the readout past the actuator limits
+    u = pd.DataFrame(
+        np.random.default_rng(5).normal(0, 40, (50, 6)),
+        columns=mlmodel.signature.inputs.input_names(),
+    )
+    raw = trained[0].controller.run(u.to_numpy())
+    assert np.abs(raw[:, 0]).max() > cfg.robot.max_turn_deg  # the test means something
+    out = pyfunc.predict(u)
+    assert list(out.columns) == ["turn_deg", "speed_du"]
+    np.testing.assert_array_equal(out.to_numpy(), raw)
+    clipped = pyfunc.predict(u, params={"clip": True})
+    np.testing.assert_array_equal(clipped.to_numpy(), sanitize_commands(cfg.robot, raw))
 
 
 def test_models_of_another_input_width_keep_their_own_signature_and_identity(
@@ -506,15 +551,16 @@ def test_models_of_another_input_width_keep_their_own_signature_and_identity(
         folder = client().get_logged_model(entry.model_id).artifact_location
         model = Model.load(str(Path(folder.removeprefix("file://")) / "MLmodel"))
         assert model.model_id == entry.model_id and model.run_id == run.run_id
-        assert model.signature.inputs.inputs[0].shape == (-1, widths[robot])
-        assert model.signature.outputs.inputs[0].shape == (-1, 2)
+        assert len(model.signature.inputs.input_names()) == widths[robot]
+        assert model.signature.outputs.input_names() == ["turn_deg", "speed_du"]
         assert model.signature.params.params[0].default == entry.best
+        assert model.metadata["limits"]["turn_deg"][1] == 15.0
         artifact = model.flavors["python_function"]["artifacts"]["controller"]
         assert artifact["path"] == "artifacts/controller"
         loaded = tracking.load_model_controllers(entry.uri)
         assert [c.n_inputs for c in loaded.controllers] == [widths[robot]] * 2
         record = model.to_dict()
-        for key in (*IDENTITY, "signature", "model_size_bytes"):
+        for key in (*IDENTITY, "signature", "model_size_bytes", "metadata"):
             record.pop(key, None)
         record["flavors"]["python_function"]["artifacts"]["controller"].pop("uri")
         described[entry.model_id] = record
@@ -545,7 +591,9 @@ def test_a_logged_controller_loads_where_tmaze_is_not_installed(store: Path) -> 
             pass
         import numpy as np, mlflow.pyfunc
         model = mlflow.pyfunc.load_model({folder!r})
-        np.save("out.npy", model.predict(np.load("u.npy")))
+        import pandas as pd
+        names = model.metadata.get_input_schema().input_names()
+        np.save("out.npy", model.predict(pd.DataFrame(np.load("u.npy"), columns=names)))
         import tmaze
         assert tmaze.__file__.startswith({folder!r}), tmaze.__file__
         """

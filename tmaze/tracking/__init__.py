@@ -29,6 +29,7 @@ from tmaze.tracking.models import (
     load_model_controller,
     load_model_controllers,
     log_controllers,
+    sensor_columns,
 )
 from tmaze.tracking.provenance import (
     CONTROLLERS,
@@ -89,5 +90,6 @@ __all__ = [
     "redact_credentials",
     "resolve_inputs",
     "resolve_uri",
+    "sensor_columns",
     "stage_run",
 ]

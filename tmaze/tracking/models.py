@@ -14,8 +14,11 @@ Controller ``i`` of the set is reservoir ``i``. The model carries exactly its ow
 - tags ``tmaze.sha256.controller`` (the manifest digest our loaders verify),
   ``tmaze.reservoirs`` (how many) and ``tmaze.best_reservoir`` (the lowest training
   ``nrmse_turn``: what loading and ``predict`` choose unless told otherwise);
-- a tensor signature ``(-1, n_inputs) float64 -> (-1, 2) float64`` with the inference param
-  ``reservoir`` (default: the best), pinned requirements and the project's code (and that of
+- a signature of named float64 columns, ``dist_0..dist_{n-1}``, ``colour_0..colour_{n-1}``
+  (one a sensor's reading) -> ``turn_deg``, ``speed_du``, with the inference params
+  ``reservoir`` (default: the best) and ``clip`` (default False: the commands as the readout
+  computes them, which may exceed the robot's limits; True: clipped to them as the closed
+  loop does), the limits and units in the MLmodel's ``metadata``; pinned requirements and the project's code (and that of
   custom nodes) as ``code_paths``, so it loads in a fresh environment.
 
 The models are written with MLflow's public LoggedModel API (create, save the pyfunc flavor,
@@ -191,7 +194,10 @@ def describe_controllers(
         f"index as step. Trained by run {run_id}. Load one with "
         f'`tmaze.tracking.load_model_controller("models:/" + model_id, reservoir=i)` (runs no '
         f"code from the store; default the best) or `mlflow.pyfunc.load_model` and "
-        f'`predict(u, params={{"reservoir": i}})`.'
+        f'`predict(u, params={{"reservoir": i}})`. Inputs dist_0..dist_{cfg.robot.n_sensors - 1}, '
+        f"colour_0..colour_{cfg.robot.n_sensors - 1}; outputs turn_deg [deg per step], speed_du "
+        f"[d.u. per step], not clipped to the robot's limits unless "
+        f'`params={{"{CLIP_PARAM}": True}}` (as the closed loop clips them).'
     )
 
 
@@ -301,17 +307,64 @@ def code_paths(model_cfg: DictConfig | Mapping[str, Any]) -> list[str]:
     return paths
 
 
-def _signature(n_inputs: int, best: int) -> Any:
-    """``(-1, n_inputs) float64 -> (-1, 2) float64``, with the inference param ``reservoir``
-    (an int, default ``best``)."""
-    import numpy as np
+CLIP_PARAM = "clip"
+"""The inference param of a logged set's ``predict`` that clips the commands to the robot's
+limits (= pyfunc_controller.CLIP_PARAM); default False: the readout's own commands."""
+OUTPUT_COLUMNS = ("turn_deg", "speed_du")
+"""A logged set's output columns: turn [deg per step], speed [d.u. per step]."""
+
+
+def sensor_columns(n_sensors: int) -> list[str]:
+    """A logged set's input columns, in the simulator's order: the ``n_sensors`` distance
+    readings, then their colour readings (:func:`tmaze.sim.sensors.read_sensors`).
+
+    >>> sensor_columns(3)
+    ['dist_0', 'dist_1', 'dist_2', 'colour_0', 'colour_1', 'colour_2']
+    """
+    return [f"dist_{i}" for i in range(n_sensors)] + [f"colour_{i}" for i in range(n_sensors)]
+
+
+def command_limits(cfg: DictConfig) -> dict[str, list[float]]:
+    """The actuator limits of ``cfg.robot`` the closed loop clips commands to
+    (:func:`tmaze.sim.robot.sanitize_commands`): ``turn_deg`` [-max, max] [deg per step],
+    ``speed_du`` [min, max] [d.u. per step]."""
+    robot = cfg.robot
+    return {
+        "turn_deg": [-float(robot.max_turn_deg), float(robot.max_turn_deg)],
+        "speed_du": [float(robot.min_speed), float(robot.max_speed)],
+    }
+
+
+def signature_notes(cfg: DictConfig) -> dict[str, Any]:
+    """What a logged set's signature means, for its MLmodel ``metadata``: the columns' units,
+    the limits and whether ``predict`` clips to them (it does only with ``clip=True``)."""
+    n = int(cfg.robot.n_sensors)
+    limits = command_limits(cfg)
+    return {
+        "inputs": f"one episode's sensor readings, (T, {2 * n}): dist_0..dist_{n - 1} "
+        f"(distance, 0 = touching .. 1 = sensor range or farther) then colour_0..colour_{n - 1} "
+        "(normalised hue of what each sensor sees), sensor 0 the leftmost",
+        "outputs": "turn_deg [deg per step, counter-clockwise positive], speed_du [d.u. per step]",
+        "clipped": f"not by default: the readout's commands as computed (they may exceed the "
+        f"limits); params {{'{CLIP_PARAM}': true}} clips them to the limits as the closed "
+        f"loop does (turn within ±{limits['turn_deg'][1]:g} deg, speed within "
+        f"[{limits['speed_du'][0]:g}, {limits['speed_du'][1]:g}] d.u., NaN -> 0)",
+        "limits": limits,
+    }
+
+
+def _signature(n_sensors: int, best: int) -> Any:
+    """Named float64 columns :func:`sensor_columns` -> :data:`OUTPUT_COLUMNS`, with the
+    inference params ``reservoir`` (an int, default ``best``) and ``clip`` (default False)."""
     from mlflow.models import ModelSignature
-    from mlflow.types import ParamSchema, ParamSpec, Schema, TensorSpec
+    from mlflow.types import ColSpec, ParamSchema, ParamSpec, Schema
 
     return ModelSignature(
-        inputs=Schema([TensorSpec(np.dtype(np.float64), (-1, n_inputs))]),
-        outputs=Schema([TensorSpec(np.dtype(np.float64), (-1, 2))]),
-        params=ParamSchema([ParamSpec(RESERVOIR_PARAM, "long", best)]),
+        inputs=Schema([ColSpec("double", name) for name in sensor_columns(n_sensors)]),
+        outputs=Schema([ColSpec("double", name) for name in OUTPUT_COLUMNS]),
+        params=ParamSchema(
+            [ParamSpec(RESERVOIR_PARAM, "long", best), ParamSpec(CLIP_PARAM, "boolean", False)]
+        ),
     )
 
 
@@ -398,8 +451,8 @@ class _ModelTemplate:
 
     def write(self, local: Path, folder: Path, identity: Any, signature: Any) -> None:
         """The model folder of the controllers product ``folder`` at ``local``, with the
-        identity (model id, run, artifact location, time) of the ``Model`` ``identity`` and
-        its own ``signature``."""
+        identity (model id, run, artifact location, time) and ``metadata`` of the ``Model``
+        ``identity`` and its own ``signature``."""
         import shutil
 
         from mlflow.models import Model
@@ -408,7 +461,14 @@ class _ModelTemplate:
         shutil.copytree(self.path, local)
         shutil.copytree(folder, local / self.artifact)
         model = Model.load(str(self.path / "MLmodel"))
-        for key in ("artifact_path", "run_id", "model_uuid", "model_id", "utc_time_created"):
+        for key in (
+            "artifact_path",
+            "run_id",
+            "model_uuid",
+            "model_id",
+            "utc_time_created",
+            "metadata",
+        ):
             setattr(model, key, getattr(identity, key))
         model.signature = signature
         model.flavors["python_function"]["artifacts"][MODEL_ARTIFACT]["uri"] = str(folder)
@@ -447,6 +507,11 @@ def _log_set(
     training = [dict(item.metrics) for item in trained]
     best = best_index([float(m[BEST_BY]) for m in training])
     n_inputs = trained[0].controller.n_inputs
+    n_sensors = int(cfg.robot.n_sensors)
+    if n_inputs != 2 * n_sensors:  # the columns name distance and colour of each sensor
+        raise ValueError(
+            f"controllers take {n_inputs} inputs; {n_sensors} sensors give {2 * n_sensors}"
+        )
     name = model_name(cfg, run_id)
     with tempfile.TemporaryDirectory(prefix="tmaze-model-") as tmp:
         folder = Path(tmp) / MODEL_ARTIFACT
@@ -459,6 +524,7 @@ def _log_set(
                 "sensors": int(cfg.robot.n_sensors),
                 "seed": int(cfg.seed),
                 "training": training,
+                "limits": command_limits(cfg),
             },
         )
         model = client.create_logged_model(
@@ -480,8 +546,9 @@ def _log_set(
             run_id=run_id,
             model_uuid=model.model_id,
             model_id=model.model_id,
+            metadata=signature_notes(cfg),
         )
-        signature = _signature(n_inputs, best)
+        signature = _signature(n_sensors, best)
         template = _TEMPLATES.get(template_key)
         if template is not None:
             template.write(local, folder, mlflow_model, signature)

@@ -6,11 +6,19 @@ set); the model's artifacts hold only data: the controllers product ``controller
 and rebuilt by the graph builder -- nothing is unpickled. Controller ``i`` of the set is
 reservoir ``i``.
 
-``predict`` takes one sensor sequence (T, n_inputs) -- a float array or a DataFrame with
-n_inputs columns -- and returns the (T, 2) commands [turn deg, speed d.u.] of one reservoir:
-``params={"reservoir": i}``, by default the set's best (the lowest training ``nrmse_turn``,
-recorded in the product and as the default of the signature's ``reservoir`` param). The
-reservoir is reset at the start of every call, so each call is one episode from x(0) = 0.
+``predict`` takes one sensor sequence (T, 2n) -- a DataFrame with the signature's columns
+``dist_0..dist_{n-1}``, ``colour_0..colour_{n-1}`` or a float array in that order -- and
+returns the (T, 2) commands of one reservoir as columns ``turn_deg`` [deg per step] and
+``speed_du`` [d.u. per step]: ``params={"reservoir": i}``, by default the set's best (the
+lowest training ``nrmse_turn``, recorded in the product and as the default of the
+signature's ``reservoir`` param). The reservoir is reset at the start of every call, so each
+call is one episode from x(0) = 0.
+
+The commands are **not clipped** by default: they are the readout's, as
+``Controller.run`` returns them, and may exceed the actuator limits (a turn of 20 deg where
+the robot turns at most 15). ``params={"clip": True}`` clips them to the limits recorded
+with the set (metadata ``limits`` of its manifest), as the closed loop does
+(:func:`tmaze.sim.robot.sanitize_commands`: NaN -> 0, then each command into its range).
 
 Custom node classes load only from the modules the *user* lists in the environment variable
 ``TMAZE_ALLOWED_MODULES`` (comma-separated, as ``model.allowed_modules``): the logged model
@@ -21,6 +29,7 @@ The project's own loaders never go through this file: they download the artifact
 :func:`tmaze.tracking.models.load_model_controller`).
 """
 
+import json
 import os
 
 import mlflow
@@ -29,6 +38,8 @@ from mlflow.pyfunc import PythonModel
 
 ARTIFACT = "controller"
 RESERVOIR_PARAM = "reservoir"
+CLIP_PARAM = "clip"
+OUTPUT_COLUMNS = ("turn_deg", "speed_du")
 #: The user's allowlist of custom node modules for this loader (comma-separated).
 ALLOWED_MODULES_ENV = "TMAZE_ALLOWED_MODULES"
 
@@ -44,19 +55,39 @@ class ControllerModel(PythonModel):
         from tmaze.models.store import load_controller_set
 
         allowed = [m.strip() for m in os.environ.get(ALLOWED_MODULES_ENV, "").split(",")]
-        self.controllers = load_controller_set(
-            context.artifacts[ARTIFACT], allowed_modules=[m for m in allowed if m]
-        )
+        folder = context.artifacts[ARTIFACT]
+        self.controllers = load_controller_set(folder, allowed_modules=[m for m in allowed if m])
+        # the manifest was verified by load_controller_set; a set logged before limits were
+        # recorded has none (and cannot clip)
+        with open(os.path.join(folder, "manifest.json")) as handle:
+            limits = json.load(handle).get("metadata", {}).get("limits")
+        self.limits = None
+        if isinstance(limits, dict) and all(
+            isinstance(limits.get(k), list) and len(limits[k]) == 2 for k in OUTPUT_COLUMNS
+        ):
+            self.limits = np.array([limits[k] for k in OUTPUT_COLUMNS], dtype=np.float64).T
 
     def predict(self, context, model_input, params=None):  # MLflow's signature
-        reservoir = (params or {}).get(RESERVOIR_PARAM)
+        import pandas as pd
+
+        params = params or {}
+        reservoir = params.get(RESERVOIR_PARAM)
         controller = self.controllers.controllers[self.controllers.select(reservoir)]
         if hasattr(model_input, "to_numpy"):
             model_input = model_input.to_numpy(dtype=np.float64)
         u = np.asarray(model_input, dtype=np.float64)
         if u.ndim == 1:
             u = u[None, :]
-        return np.asarray(controller.run(u), dtype=np.float64)
+        commands = np.asarray(controller.run(u), dtype=np.float64)
+        if params.get(CLIP_PARAM, False):
+            if self.limits is None:
+                raise ValueError(
+                    f"{CLIP_PARAM}: this controller set records no actuator limits (logged "
+                    "by an older tmaze); clip its commands with tmaze.sim.robot.sanitize_commands"
+                )
+            # = tmaze.sim.robot.sanitize_commands (this file runs without the simulator)
+            commands = np.clip(np.where(np.isnan(commands), 0.0, commands), *self.limits)
+        return pd.DataFrame(commands, columns=list(OUTPUT_COLUMNS))
 
 
 mlflow.models.set_model(ControllerModel())
