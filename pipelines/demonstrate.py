@@ -18,7 +18,7 @@ def main(cfg: DictConfig, run: StageRun, out: Path) -> float:
     summary = demonstrate(cfg, out, progress=progress_enabled())
     folder = out / DATASET_DIR
     run.log_product(DATASET_DIR, folder, manifest_sha256(folder))
-    run.log_metrics(summary)
+    run.log_results(summary)  # headline metrics; difficulty.* in difficulty.json
     for name in ("summary.json", "demos_trajectories.png", "demo_episode.png"):
         run.log_artifacts(out / name)
     run.describe(f"{describe('demonstrate', cfg)} Success {summary['success_rate']:.0%}.")

@@ -53,11 +53,12 @@ def main(cfg: DictConfig, run: StageRun, out: Path, started: RemoteControllers) 
         log.info("no matching train run: training the controllers here")
         trained = train_controllers(cfg, progress=progress)
         controllers = [t.controller for t in trained]
-        run.log_controllers(cfg, trained)
+        logged = run.log_controllers(cfg, trained)
+        run.log_made_inputs(cfg, [logged] if logged is not None else [])  # the Dataset column
         run.log_metrics(training_means([t.metrics for t in trained]))
     cell, _ = evaluate(cfg, controllers, out, progress=progress)
     started.cancel()
-    run.log_metrics(cell_metrics(cell))
+    run.log_results(cell_metrics(cell))  # headline metrics; the rest in difficulty.json
     run.log_table([cell], "tables/success.json")
     for name in CELL_OUTPUTS:
         run.log_artifacts(out / name)

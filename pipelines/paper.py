@@ -22,7 +22,7 @@ from tmaze.stages import (
     paper_metrics,
     training_means,
 )
-from tmaze.tracking import StageRun
+from tmaze.tracking import LoggedControllers, StageRun
 
 FIGURES = (
     "fig4_episode_A.png",
@@ -40,7 +40,7 @@ FIGURES = (
     prestart=ProtocolRun,  # the pairs run while the MLflow run opens
 )
 def main(cfg: DictConfig, run: StageRun, out: Path, started: ProtocolRun) -> float:
-    models: dict[tuple, str] = {}  # the model id of each pair's logged controller set
+    models: dict[tuple, LoggedControllers] = {}  # each pair's logged controller set
     nrmse = []
     pruning = trial_reporter()  # in an Optuna search with a pruner (docs/search.md)
     so_far: list[float] = []
@@ -50,12 +50,14 @@ def main(cfg: DictConfig, run: StageRun, out: Path, started: ProtocolRun) -> flo
         if fresh:  # each pair's set once, on the stage run, by the cell that trained it
             logged = run.log_controllers(cell_cfg, trained)
             if logged is not None:
-                models[pair] = logged.model_id
+                models[pair] = logged
             nrmse.extend(t.metrics for t in trained)
+            # the pair's demonstrations and controllers, made here: the run's Dataset column
+            run.log_made_inputs(cell_cfg, [models[pair]] if pair in models else [], False)
         text = describe("cell", cell_cfg) + f" Success {cell['left']:.0%} / {cell['right']:.0%}."
         with run.nested(cell_name(cell), cell_cfg, text) as child:
-            child.log_model_inputs([models[pair]] if pair in models else [])
-            child.log_metrics(
+            child.log_made_inputs(cell_cfg, [models[pair]] if pair in models else [])
+            child.log_results(
                 {**cell_metrics(cell), **training_means([t.metrics for t in trained])}
             )
             child.log_table([cell], "tables/success.json")

@@ -25,6 +25,7 @@ from tmaze import tracking
 from tmaze.config import ConfigError
 from tmaze.products import ProductError
 from tmaze.tracking import provenance
+from tmaze.tracking.records import headline_params
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -323,7 +324,7 @@ def test_tracking_off_is_a_no_op(store: Path) -> None:
     assert sorted(p.name for p in (store / "mlruns").iterdir()) == ["mlflow.db"]  # untouched
 
 
-def test_nested_cell_runs_carry_their_whole_config(store: Path) -> None:
+def test_nested_cell_runs_carry_their_headline_config(store: Path) -> None:
     cfg = make_cfg(stage="paper")
     cells = [make_cfg("env=A", stage="paper"), make_cfg("env=B", "robot=sensors3", stage="paper")]
     with pytest.raises(RuntimeError):
@@ -339,7 +340,19 @@ def test_nested_cell_runs_carry_their_whole_config(store: Path) -> None:
     assert set(by_id) == {cell.run_id, bad.run_id}
     good = by_id[cell.run_id]
     assert good.info.status == "FINISHED"
-    assert good.data.params == tracking.flatten_config(cells[0])
+    whole = tracking.flatten_config(cells[0])
+    # what the cell is (env, sensors, noise, graph, trainer, protocol) as columns, at most 40
+    assert good.data.params == headline_params(whole, None) and len(good.data.params) <= 40
+    assert {
+        "env.name",
+        "robot.n_sensors",
+        "evaluator.sensor_noise",
+        "model.nodes.reservoir.sr",
+    } <= set(good.data.params)
+    assert "robot.radius" in whole and "robot.radius" not in good.data.params
+    # the whole config is its config.yaml
+    text = tracking.download_artifact(cell.run_id, "config.yaml").read_text()
+    assert OmegaConf.create(text).robot.radius == cells[0].robot.radius
     assert good.data.params["env.name"] == "A" and good.data.tags["tmaze.kind"] == "cell"
     assert good.data.tags["mlflow.note.content"] == "cell A"
     assert by_id[bad.run_id].data.params["robot.n_sensors"] == "3"
@@ -351,6 +364,100 @@ def test_nested_cell_runs_carry_their_whole_config(store: Path) -> None:
     assert params["env.corridor_scale"] == "[1.0, 2.0]" and params["seed"] == "0"
     # cells are not stage runs: they never satisfy a look-up for the stage
     assert tracking.provenance.find_runs([run.experiment_id], {"tmaze.kind": "stage"}) == []
+
+
+def test_headline_params_keep_every_overridden_key() -> None:
+    """An overridden key is a column even outside the headline keys; ``tracking.*`` is not."""
+    whole = tracking.flatten_config(make_cfg(stage="paper"))
+    kept = headline_params(whole, ["robot.radius=0.5", "tracking.uri=sqlite:///x.db", "env=B"])
+    assert "robot.radius" in kept and "tracking.uri" not in kept
+    assert {k for k in kept if k.startswith("env.")} == set(
+        k for k in whole if k.startswith("env.")
+    )  # env=B chose the whole env group: all of it is what the run overrode
+
+
+def test_results_split_into_headline_metrics_and_one_table(store: Path) -> None:
+    """A cell's numbers: the headline ones are metrics, the rest one row of difficulty.json
+    under the same keys."""
+    cell = {
+        "left": 0.5, "right": 1.0, "overall": 0.75, "neither": 0.0, "collision_rate": 0.25,
+        "left_ci": (0.1, 0.9), "right_ci": (0.5, 1.0), "overall_ci": (0.4, 0.9),
+        "time_gap_mean": 6.0,
+        "difficulty": {"gap_mean": 6.0, "collision_before_goal_rate": 0.1, "cue_warmup_rate": 0.0},
+        "demos": {"success_rate": 1.0, "difficulty.gap_mean": 5.5},
+    }  # fmt: skip
+    from tmaze.protocol import cell_metrics
+
+    every = cell_metrics(cell)
+    with tracking.stage_run(make_cfg(stage="evaluate"), "evaluate", store) as run:
+        run.log_results(every)
+    metrics = client().get_run(run.run_id).data.metrics
+    assert set(metrics) == {
+        "success_left", "success_right", "success_overall", "success_overall_ci_low",
+        "success_overall_ci_high", "neither", "collision_rate", "time_gap_mean",
+        "difficulty.collision_before_goal_rate",
+    }  # fmt: skip
+    table = client().load_table(run.experiment_id, "difficulty.json", [run.run_id])
+    detail = {k: v for k, v in table.iloc[0].items() if k != "run_id"}
+    assert detail == {k: v for k, v in every.items() if k not in metrics}
+    assert detail["demos.difficulty.gap_mean"] == 5.5 and detail["success_left_ci_low"] == 0.1
+
+
+@pytest.mark.slow
+def test_a_paper_run_and_its_cells_read_right(tmp_path: Path) -> None:
+    """A real ``debug=quick`` paper run tracked to a temporary store: each cell shows at
+    most 40 params and 15 metrics, keeps the rest in difficulty.json (equal to its
+    tables.json cell), and has its demonstrations and controllers as dataset inputs and its
+    pair's model as model input; the paper run lists the datasets of its four pairs."""
+    import json
+
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipelines.paper", "debug=quick", f"hydra.run.dir={tmp_path / 'out'}"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600,
+        env={**env, "TQDM_DISABLE": "1", "MLFLOW_TRACKING_URI": uri},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert 'switch the UI to "Model training"' in proc.stdout
+    mlflow_client = MlflowClient(uri)
+    experiment = mlflow_client.get_experiment_by_name("tmaze").experiment_id
+    runs = mlflow_client.search_runs([experiment])
+    (paper,) = [r for r in runs if r.data.tags["tmaze.kind"] == "stage"]
+    cells = [r for r in runs if r.data.tags["tmaze.kind"] == "cell"]
+    assert len(cells) == 8
+    tables = json.loads((tmp_path / "out" / "tables.json").read_text())["cells"]
+    for cell in cells:
+        run = mlflow_client.get_run(cell.info.run_id)
+        assert len(run.data.params) <= 40 and len(run.data.metrics) <= 15, cell.info.run_name
+        env_name, sensors = run.data.params["env.name"], run.data.params["robot.n_sensors"]
+        inputs = {d.dataset.name: [t.value for t in d.tags] for d in run.inputs.dataset_inputs}
+        assert inputs == {
+            f"demos-{env_name}-s{sensors}": ["training"],
+            f"controllers-{env_name}-s{sensors}": ["evaluation"],
+        }
+        (model,) = run.inputs.model_inputs
+        assert mlflow_client.get_logged_model(model.model_id).name.startswith(
+            f"{env_name}-s{sensors}-esn-quick-"
+        )
+        table = mlflow_client.load_table(experiment, "difficulty.json", [cell.info.run_id])
+        noise = float(run.data.params["evaluator.sensor_noise"])
+        (entry,) = [
+            c for c in tables
+            if (c["env"], str(c["sensors"]), c["noise"]) == (env_name, sensors, noise)
+        ]  # fmt: skip
+        assert table["difficulty.gap_sd"][0] == pytest.approx(
+            entry["difficulty"]["gap_sd"], nan_ok=True
+        )
+        assert table["demos.success_rate"][0] == entry["demos"]["success_rate"]
+    names = sorted(
+        d.dataset.name for d in mlflow_client.get_run(paper.info.run_id).inputs.dataset_inputs
+    )
+    assert names == sorted(
+        f"{p}-{e}-s{n}" for p in ("controllers", "demos") for e in "AB" for n in (3, 7)
+    )
 
 
 # --------------------------------------------------------------------------------------------

@@ -35,7 +35,7 @@ from tmaze.config import ConfigError, register_configs, shown, validate, validat
 from tmaze.errors import NAME_MAX_LENGTH
 from tmaze.parallel import WorkerError
 from tmaze.tracking.runs import Terminated, sigterm_raises
-from tmaze.tracking.store import is_disk_full
+from tmaze.tracking.store import UI_MODE_HINT, is_disk_full
 
 
 def _conf_dir() -> Path:
@@ -487,6 +487,7 @@ def report(stage: str, out: Path, run: Any, result: str) -> str:
         lines.append(f"store:      {store.display_uri}")
         lines.append(f"open:       {store.ui_command()}   ->  {store.run_url(run.run_id)}")
         lines.append(f"all runs:   {store.view_url()}")
+        lines.append(f"UI mode:    {UI_MODE_HINT}")
     return "\n".join(lines)
 
 

@@ -689,3 +689,42 @@ def lineage_dataset(product: str, folder: Path, run_id: str | None) -> Any:
         source = LocalArtifactDatasetSource(location)
     name = f"{product}-{meta.get('env', '')}-s{meta.get('sensors', '')}"
     return MetaDataset(source=source, name=name, digest=manifest_sha256(folder)[:16])
+
+
+def made_dataset(
+    cfg: DictConfig, product: Product, run_id: str | None, models: Sequence[Any] = ()
+) -> Any:
+    """An MLflow dataset naming a product a run made for itself, in this process (the
+    ``paper`` stage's demonstrations and controllers, an ``evaluate`` run that trained its
+    own controllers): the Dataset column of a run that read no demonstrate or train run.
+
+    Parameters
+    ----------
+    cfg : DictConfig
+        The config the product was made with (a cell's).
+    product : Product
+        :data:`DEMOS` or :data:`CONTROLLERS`.
+    run_id : str or None
+        The run that made it.
+    models : sequence of tmaze.tracking.models.LoggedControllers
+        Where the controllers were logged (their source is then the first one's
+        ``models:/`` URI); none: the run's.
+
+    Returns
+    -------
+    mlflow.data.meta_dataset.MetaDataset
+        Named ``<product>-<env>-s<sensors>`` like the chain's datasets; digest the product
+        hash (:func:`product_hash`, 16 digits: what determines it, the made demonstrations
+        counted as ``none`` upstream); source a code source naming the run, its stage
+        function and (for controllers) the logged models.
+    """
+    from mlflow.data.code_dataset_source import CodeDatasetSource
+    from mlflow.data.meta_dataset import MetaDataset
+
+    upstream = dict.fromkeys(product.inputs)
+    tags = {"mlflow.source.name": f"made in run {run_id}", "tmaze.product": product.name}
+    if models:
+        tags["tmaze.models"] = " ".join(f"models:/{m.model_id}" for m in models)
+    name = f"{product.name}-{cfg.env.name}-s{cfg.robot.n_sensors}"
+    digest = product_hash(cfg, product, upstream)[:16]
+    return MetaDataset(source=CodeDatasetSource(tags), name=name, digest=digest)

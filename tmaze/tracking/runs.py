@@ -68,6 +68,7 @@ from tmaze.tracking.provenance import (
     run_origin,
     signing_key,
 )
+from tmaze.tracking.records import DETAIL_TABLE, detail_row, headline_params, split_metrics
 from tmaze.tracking.store import NOTE_TAG, Store, StoreError, configure, redact_credentials
 
 log = logging.getLogger(__name__)
@@ -371,6 +372,19 @@ class StageRun:
         for i in range(0, len(items), METRICS_PER_BATCH):
             client.log_batch(self.run_id, metrics=items[i : i + METRICS_PER_BATCH])
 
+    def log_results(self, metrics: Mapping[str, float]) -> None:
+        """Log a cell's (or a dataset's) numbers: the headline ones as metrics, every other
+        one (per-side intervals, ``difficulty.*``, ``demos.*``) in the run's one table
+        artifact ``difficulty.json`` under the same keys (:mod:`tmaze.tracking.records`).
+        Call it once per run: a second call replaces the table."""
+        if not self._writable("log_results"):
+            return
+        headline, detail = split_metrics(metrics)
+        self.log_metrics(headline)
+        rows = detail_row(detail)
+        if rows:
+            self.log_table(rows, DETAIL_TABLE)
+
     def log_params(self, params: Mapping[str, Any]) -> None:
         """Log extra params (nested mappings flattened to dotted keys)."""
         if self._writable("log_params"):
@@ -491,6 +505,41 @@ class StageRun:
             self._model_steps[key] = max(self._model_steps.get(key, 0), len(trained) - 1)
         return logged
 
+    def log_made_inputs(
+        self, cfg: DictConfig, models: Sequence[Any] = (), link_models: bool = True
+    ) -> None:
+        """Record what a run made for itself and used as its inputs (the UI's Dataset
+        column): the demonstrations and controllers of ``cfg``'s (env, sensors) pair, made
+        in this process rather than read from a demonstrate or train run, and the logged
+        models that hold those controllers.
+
+        Parameters
+        ----------
+        cfg : DictConfig
+            The cell's composed config.
+        models : sequence of tmaze.tracking.models.LoggedControllers
+            The logged controller sets the run used (none: not logged, e.g. from the cache).
+        link_models : bool, default True
+            Also record ``models`` as the run's model inputs (False for the run that logged
+            them as its outputs: the paper run; its cells test them).
+
+        The datasets are :func:`~tmaze.tracking.provenance.made_dataset`s: named as the
+        chain's (``demos-A-s7``, contexts ``training`` and ``evaluation``), with the product
+        hash of what determines them as digest -- equal for equal configs, the identity a
+        train or evaluate run looks products up by.
+        """
+        if not self._writable("log_made_inputs"):
+            return
+        from tmaze.tracking.provenance import CONTROLLERS, DEMOS, made_dataset
+
+        datasets = [
+            (made_dataset(cfg, DEMOS, self.run_id), DEMOS.used_for),
+            (made_dataset(cfg, CONTROLLERS, self.run_id, models), CONTROLLERS.used_for),
+        ]
+        self.log_datasets(datasets)
+        if link_models:
+            self.log_model_inputs([m.model_id for m in models])
+
     def log_model_inputs(self, model_ids: Sequence[str]) -> None:
         """Record logged models as inputs of the run (e.g. the controllers a cell tested)."""
         if not self._writable("log_model_inputs") or not model_ids:
@@ -536,9 +585,11 @@ class StageRun:
     ) -> Iterator[StageRun]:
         """A child run of this run, e.g. one table cell of the ``paper`` stage.
 
-        The child carries the cell's whole config as params -- the same keys as an evaluate
-        run of that cell, so the two compare column by column -- and as ``config.yaml``. It
-        ends FINISHED / FAILED / KILLED like the stage run and is never reused.
+        The child carries its headline params (:func:`~tmaze.tracking.records.headline_params`:
+        what the cell is and every overridden key, under the same keys as an evaluate run of
+        that cell, so the two compare column by column) and its whole config as
+        ``config.yaml``. It ends FINISHED / FAILED / KILLED like the stage run and is never
+        reused.
 
         Parameters
         ----------
@@ -566,7 +617,12 @@ class StageRun:
         run_id = _create_run(self.store.experiment_id, name, tags, parent=self.run_id)
         child = StageRun(run_id, store=self.store, _live=True)
         with _run_scope(run_id):
-            log_params(run_id, flatten_config(cfg))
+            # the columns that say what the cell is; config.yaml holds the whole config
+            overrides = hydra_overrides()
+            params = headline_params(flatten_config(cfg), overrides)
+            if overrides:
+                params["hydra.overrides"] = clip(" ".join(overrides), MAX_PARAM_VALUE)
+            log_params(run_id, params)
             if isinstance(cfg, DictConfig):
                 from mlflow.tracking import MlflowClient
 

@@ -82,6 +82,18 @@ SUCCESS_COLUMNS = (
 )
 
 
+UI_MODE = "workflowType=machine_learning"
+"""The query that opens MLflow 3's UI in its "Model training" mode, where runs, their
+params, metrics and datasets are listed; without it the UI opens in "GenAI apps & agents"
+mode, which shows traces, not these runs (read from the UI bundle of MLflow 3.18: the
+``workflowType`` search param, ``genai`` or ``machine_learning``)."""
+UI_MODE_HINT = (
+    'the links open the UI in "Model training" mode; if it shows "GenAI apps & agents", '
+    'switch the UI to "Model training" (the switch at the top of the side bar)'
+)
+"""What a stage prints under its links."""
+
+
 def view_state(columns: Sequence[str], search: str = "", order_by: str = "") -> str:
     """A saved runs-table view (JSON, as the UI's Share button stores it)."""
     state: dict[str, Any] = {
@@ -179,12 +191,14 @@ class Store:
         return f"{root.rstrip('/')}/#/experiments/{self.experiment_id}"
 
     def run_url(self, run_id: str, base: str = "http://127.0.0.1:5000") -> str:
-        """URL of a run's page in the UI (``base`` is the ``mlflow ui`` address)."""
-        return f"{self._ui(base)}/runs/{run_id}"
+        """URL of a run's page in the UI (``base`` is the ``mlflow ui`` address), in its
+        "Model training" mode (:data:`UI_MODE`)."""
+        return f"{self._ui(base)}/runs/{run_id}?{UI_MODE}"
 
     def view_url(self, view: str = DEFAULT_VIEW, base: str = "http://127.0.0.1:5000") -> str:
-        """URL of the runs table in a saved view (:data:`DEFAULT_VIEW`, a sweep's)."""
-        return f"{self._ui(base)}/runs?viewStateShareKey={view}"
+        """URL of the runs table in a saved view (:data:`DEFAULT_VIEW`, a sweep's), in the
+        UI's "Model training" mode (:data:`UI_MODE`)."""
+        return f"{self._ui(base)}/runs?viewStateShareKey={view}&{UI_MODE}"
 
 
 # --------------------------------------------------------------------------------------------

@@ -62,6 +62,7 @@ from tmaze.tracking.store import (
     CELL_COLUMNS,
     NOTE_TAG,
     SUCCESS_COLUMNS,
+    UI_MODE_HINT,
     VIEW_TAG,
     StoreError,
     configure,
@@ -562,6 +563,7 @@ class MLflowSweepCallback(Callback):
             lines.append(f"open: {store.ui_command()}  ->  {store.view_url(self.view_name)}")
             # the saved view's charts (parallel coordinates, scatters) open in chart mode
             lines.append(f"charts: {store.view_url(self.view_name)}&compareRunsMode=CHART")
+            lines.append(f"UI mode: {UI_MODE_HINT}")
         print("\n".join(lines), flush=True)
 
 
