@@ -153,10 +153,12 @@ def candidate_jobs(parent: Any) -> list[tuple[list[str], str]]:
     """``(candidate overrides, run id)`` of every completed job of a sweep (reused jobs too:
     their run is the finished one they found); a job that did not complete is named on
     stderr and left out."""
-    from tmaze.tracking.sweep import jobs_from_tags
+    from mlflow.tracking import MlflowClient
+
+    from tmaze.tracking.results import sweep_jobs
 
     out = []
-    for job in jobs_from_tags(parent.data.tags):
+    for job in sweep_jobs(MlflowClient(), parent):
         overrides = (job.get("overrides") or job.get("started", "")).split()
         if job.get("status") != "COMPLETED" or not job.get("run_id"):
             print(

@@ -133,3 +133,20 @@ def test_importances_need_two_varied_trials() -> None:
     flat = optuna.create_study()
     flat.optimize(lambda t: 0.0 * t.suggest_float("a", 0, 1), n_trials=3)
     assert not importance_plot(flat, Path("/nonexistent/never.png"))
+
+
+def test_the_job_fields_are_columns_of_the_csv_not_swept_keys(tmp_path: Path) -> None:
+    """What the parent's per-job tags said (overrides, Hydra's status, the error) is kept in
+    the summary, not taken for a swept key."""
+    rows = grid([0.25, None, 0.5, 0.75])
+    for r in rows:
+        r.update(overrides=f"{SR}={r[SR]} {LR}={r[LR]}", job_status="COMPLETED", error="")
+    rows[1].update(job_status="FAILED", error="RuntimeError: boom")
+    assert results.swept_keys(rows) == [SR, LR]
+    results.write_summary(rows, tmp_path)
+    with (tmp_path / "sweep_summary.csv").open() as fh:
+        read = list(csv.DictReader(fh))
+    assert read[1]["error"] == "RuntimeError: boom" and read[1]["job_status"] == "FAILED"
+    assert read[0]["overrides"] == f"{SR}=0.5 {LR}=0.3"
+    md = (tmp_path / "sweep_summary.md").read_text().splitlines()
+    assert "error" not in md[0]  # the reading table stays short

@@ -1112,6 +1112,24 @@ def test_sweep_callback_records_jobs_and_fails_with_the_reasons(store: Path) -> 
     assert png.startswith(b"\x89PNG")
     assert data.data.tags["tmaze.best_job"] == "0"
     assert data.data.tags["tmaze.best_run_id"] == table["run_id"][0]
+    # the per-job tags the jobs reported through are gone: the summary holds them
+    assert not [k for k in data.data.tags if k.startswith("job.")]
+    assert list(table["overrides"]) == [
+        "env=A robot=sensors3",
+        "env=B robot=sensors7",
+        "env=B robot=sensors3",
+    ]
+    assert list(table["job_status"]) == ["COMPLETED", "FAILED", ""]
+    assert table["error"][1] == "RuntimeError: job exploded"
+    from tmaze.tracking.results import sweep_jobs
+
+    jobs = sweep_jobs(client(), data)
+    assert [(j["num"], j["status"], j["overrides"]) for j in jobs] == [
+        ("0", "COMPLETED", "env=A robot=sensors3"),
+        ("1", "FAILED", "env=B robot=sensors7"),
+        ("2", "", "env=B robot=sensors3"),
+    ]
+    assert jobs[0]["run_id"] == table["run_id"][0] and jobs[0]["reused"] == "false"
 
 
 def test_a_sweep_whose_jobs_never_start_fails(store: Path) -> None:

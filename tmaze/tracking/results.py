@@ -34,6 +34,11 @@ STATUS_OF_JOB = {"COMPLETED": "FINISHED", "FAILED": "FAILED", "PRUNED": "PRUNED"
 """A row's status from the Hydra job's when its MLflow run cannot say (no run)."""
 FIXED = ("job", "trial", "success", "ci_low", "ci_high", "status", "reused", "run_id")
 """The row fields that are not swept keys; ``objective`` names the success metric."""
+JOB_FIELDS = ("overrides", "job_status", "error")
+"""What the parent's ``job.<n>.*`` tags said of a job, kept in its row (the tags are
+removed once the summary holds them): all its overrides, Hydra's status (COMPLETED,
+FAILED, PRUNED; empty: it never reported) and the error it raised."""
+SUMMARY_JSON = "sweep_summary.json"
 
 
 def _number(text: Any) -> float | None:
@@ -103,15 +108,56 @@ def job_rows(
             status=status,
             reused=job.get("reused", "false") == "true",
             run_id=run_id,
+            overrides=job.get("overrides") or job.get("started", ""),
+            job_status=job.get("status", ""),
+            error=job.get("error", ""),
             metrics=metrics,
         )
         rows.append(row)
     return rows
 
 
+def sweep_jobs(client: Any, parent: Any) -> list[dict[str, str]]:
+    """The jobs of a sweep parent run, as :func:`~tmaze.tracking.sweep.jobs_from_tags`
+    gives them: from its ``job.<n>.*`` tags while it runs (or when it could not write its
+    summary), else from its ``sweep_summary.json``.
+
+    Parameters
+    ----------
+    client : mlflow.tracking.MlflowClient
+    parent : mlflow.entities.Run
+
+    Returns
+    -------
+    list of dict
+        ``num``, ``overrides``, ``status`` (Hydra's), ``run_id``, ``reused`` (``true`` /
+        ``false``) and ``error`` of each job, by job number.
+    """
+    from tmaze.tracking.sweep import jobs_from_tags
+
+    jobs = jobs_from_tags(parent.data.tags)
+    if jobs:
+        return jobs
+    with contextlib.suppress(Exception):  # no summary: a sweep that recorded no job
+        table = client.load_table(parent.info.experiment_id, SUMMARY_JSON, [parent.info.run_id])
+        return [
+            {
+                "num": str(int(r["job"])),
+                "overrides": str(r.get("overrides") or ""),
+                "status": str(r.get("job_status") or ""),
+                "run_id": str(r.get("run_id") or ""),
+                "reused": "true" if bool(r.get("reused")) else "false",
+                "error": str(r.get("error") or ""),
+            }
+            for r in table.to_dict("records")
+        ]
+    return []
+
+
 def swept_keys(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     """The swept-key columns of :func:`job_rows`."""
-    return [k for k in rows[0] if k not in (*FIXED, "objective", "metrics")] if rows else []
+    fixed = (*FIXED, *JOB_FIELDS, "objective", "metrics")
+    return [k for k in rows[0] if k not in fixed] if rows else []
 
 
 def _shown(value: Any, digits: int = 4) -> str:
@@ -160,7 +206,7 @@ def write_summary(rows: Sequence[Mapping[str, Any]], folder: Path) -> list[Path]
     csv_path, md_path = folder / SUMMARY_CSV, folder / SUMMARY_MD
     keys = swept_keys(rows)
     columns = ["job", "trial", *keys, "objective", "success", "ci_low", "ci_high", "status"]
-    columns += ["reused", "run_id"]
+    columns += ["reused", "run_id", *(c for c in JOB_FIELDS if c in rows[0])]
     with csv_path.open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(columns)  # exact values: repr of floats, full keys and run ids

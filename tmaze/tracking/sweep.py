@@ -478,6 +478,11 @@ class MLflowSweepCallback(Callback):
             rows = results.job_rows(client, jobs, self.swept)
             if rows:
                 self._log_results(client, rows, run.data.tags)
+                # the summary holds what the job.<n>.* tags said: 3+ tags a job would flood
+                # the parent's tags (81 for 27 jobs)
+                for key in run.data.tags:
+                    if re.fullmatch(r"job\.\d+\.\w+", key):
+                        client.delete_tag(parent, key)
             client.log_batch(parent, metrics=_count_metrics(jobs))
             self._save_view(client, run.info.experiment_id, rows)
             client.set_tag(
@@ -500,7 +505,7 @@ class MLflowSweepCallback(Callback):
 
         parent = str(self.parent_run_id)
         table = [{**{k: v for k, v in r.items() if k != "metrics"}, **r["metrics"]} for r in rows]
-        client.log_table(parent, pd.DataFrame(table), "sweep_summary.json")
+        client.log_table(parent, pd.DataFrame(table), results.SUMMARY_JSON)
         with tempfile.TemporaryDirectory(prefix="tmaze-sweep-") as tmp:
             folder = Path(self.sweep_dir or tmp)
             if not folder.is_dir():  # the sweeper made no folder (no job was launched)
