@@ -460,6 +460,35 @@ def test_a_paper_run_and_its_cells_read_right(tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.slow
+def test_an_evaluate_run_that_trains_lists_what_it_made(tmp_path: Path) -> None:
+    """``evaluate`` with no train run to test trains its own controllers: its Dataset column
+    names those demonstrations and controllers, its model input the set it logged, and its
+    cell's detail is difficulty.json."""
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipelines.evaluate", "debug=quick", "robot=sensors3",
+         f"hydra.run.dir={tmp_path / 'out'}"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600,
+        env={**env, "TQDM_DISABLE": "1", "MLFLOW_TRACKING_URI": uri},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    mlflow_client = MlflowClient(uri)
+    experiment = mlflow_client.get_experiment_by_name("tmaze").experiment_id
+    (found,) = mlflow_client.search_runs([experiment])
+    run = mlflow_client.get_run(found.info.run_id)
+    inputs = {d.dataset.name: [t.value for t in d.tags] for d in run.inputs.dataset_inputs}
+    assert inputs == {"demos-A-s3": ["training"], "controllers-A-s3": ["evaluation"]}
+    (model,) = run.inputs.model_inputs
+    assert mlflow_client.get_logged_model(model.model_id).source_run_id == run.info.run_id
+    assert len(run.data.metrics) <= 15 and "difficulty.gap_mean" not in run.data.metrics
+    table = mlflow_client.load_table(experiment, "difficulty.json", [run.info.run_id])
+    assert "difficulty.gap_mean" in table.columns
+
+
 # --------------------------------------------------------------------------------------------
 # Controllers as models
 
