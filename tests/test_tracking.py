@@ -25,6 +25,7 @@ from tmaze import tracking
 from tmaze.config import ConfigError
 from tmaze.products import ProductError
 from tmaze.tracking import provenance
+from tmaze.tracking.records import headline_params
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -323,7 +324,7 @@ def test_tracking_off_is_a_no_op(store: Path) -> None:
     assert sorted(p.name for p in (store / "mlruns").iterdir()) == ["mlflow.db"]  # untouched
 
 
-def test_nested_cell_runs_carry_their_whole_config(store: Path) -> None:
+def test_nested_cell_runs_carry_their_headline_config(store: Path) -> None:
     cfg = make_cfg(stage="paper")
     cells = [make_cfg("env=A", stage="paper"), make_cfg("env=B", "robot=sensors3", stage="paper")]
     with pytest.raises(RuntimeError):
@@ -339,7 +340,19 @@ def test_nested_cell_runs_carry_their_whole_config(store: Path) -> None:
     assert set(by_id) == {cell.run_id, bad.run_id}
     good = by_id[cell.run_id]
     assert good.info.status == "FINISHED"
-    assert good.data.params == tracking.flatten_config(cells[0])
+    whole = tracking.flatten_config(cells[0])
+    # what the cell is (env, sensors, noise, graph, trainer, protocol) as columns, at most 40
+    assert good.data.params == headline_params(whole, None) and len(good.data.params) <= 40
+    assert {
+        "env.name",
+        "robot.n_sensors",
+        "evaluator.sensor_noise",
+        "model.nodes.reservoir.sr",
+    } <= set(good.data.params)
+    assert "robot.radius" in whole and "robot.radius" not in good.data.params
+    # the whole config is its config.yaml
+    text = tracking.download_artifact(cell.run_id, "config.yaml").read_text()
+    assert OmegaConf.create(text).robot.radius == cells[0].robot.radius
     assert good.data.params["env.name"] == "A" and good.data.tags["tmaze.kind"] == "cell"
     assert good.data.tags["mlflow.note.content"] == "cell A"
     assert by_id[bad.run_id].data.params["robot.n_sensors"] == "3"
@@ -351,6 +364,129 @@ def test_nested_cell_runs_carry_their_whole_config(store: Path) -> None:
     assert params["env.corridor_scale"] == "[1.0, 2.0]" and params["seed"] == "0"
     # cells are not stage runs: they never satisfy a look-up for the stage
     assert tracking.provenance.find_runs([run.experiment_id], {"tmaze.kind": "stage"}) == []
+
+
+def test_headline_params_keep_every_overridden_key() -> None:
+    """An overridden key is a column even outside the headline keys; ``tracking.*`` is not."""
+    whole = tracking.flatten_config(make_cfg(stage="paper"))
+    kept = headline_params(whole, ["robot.radius=0.5", "tracking.uri=sqlite:///x.db", "env=B"])
+    assert "robot.radius" in kept and "tracking.uri" not in kept
+    assert {k for k in kept if k.startswith("env.")} == set(
+        k for k in whole if k.startswith("env.")
+    )  # env=B chose the whole env group: all of it is what the run overrode
+
+
+def test_results_split_into_headline_metrics_and_one_table(store: Path) -> None:
+    """A cell's numbers: the headline ones are metrics, the rest one row of difficulty.json
+    under the same keys."""
+    cell = {
+        "left": 0.5, "right": 1.0, "overall": 0.75, "neither": 0.0, "collision_rate": 0.25,
+        "left_ci": (0.1, 0.9), "right_ci": (0.5, 1.0), "overall_ci": (0.4, 0.9),
+        "time_gap_mean": 6.0,
+        "difficulty": {"gap_mean": 6.0, "collision_before_goal_rate": 0.1, "cue_warmup_rate": 0.0},
+        "demos": {"success_rate": 1.0, "difficulty.gap_mean": 5.5},
+    }  # fmt: skip
+    from tmaze.protocol import cell_metrics
+
+    every = cell_metrics(cell)
+    with tracking.stage_run(make_cfg(stage="evaluate"), "evaluate", store) as run:
+        run.log_results(every)
+    metrics = client().get_run(run.run_id).data.metrics
+    assert set(metrics) == {
+        "success_left", "success_right", "success_overall", "success_overall_ci_low",
+        "success_overall_ci_high", "neither", "collision_rate", "time_gap_mean",
+        "difficulty.collision_before_goal_rate",
+    }  # fmt: skip
+    table = client().load_table(run.experiment_id, "difficulty.json", [run.run_id])
+    detail = {k: v for k, v in table.iloc[0].items() if k != "run_id"}
+    assert detail == {k: v for k, v in every.items() if k not in metrics}
+    assert detail["demos.difficulty.gap_mean"] == 5.5 and detail["success_left_ci_low"] == 0.1
+
+
+@pytest.mark.slow
+def test_a_paper_run_and_its_cells_read_right(tmp_path: Path) -> None:
+    """A real ``debug=quick`` paper run tracked to a temporary store: each cell shows at
+    most 40 params and 15 metrics, keeps the rest in difficulty.json (equal to its
+    tables.json cell), and has its demonstrations and controllers as dataset inputs and its
+    pair's model as model input; the paper run lists the datasets of its four pairs."""
+    import json
+
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipelines.paper", "debug=quick", f"hydra.run.dir={tmp_path / 'out'}"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600,
+        env={**env, "TQDM_DISABLE": "1", "MLFLOW_TRACKING_URI": uri},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert 'switch the UI to "Model training"' in proc.stdout
+    mlflow_client = MlflowClient(uri)
+    experiment = mlflow_client.get_experiment_by_name("tmaze").experiment_id
+    runs = mlflow_client.search_runs([experiment])
+    (paper,) = [r for r in runs if r.data.tags["tmaze.kind"] == "stage"]
+    cells = [r for r in runs if r.data.tags["tmaze.kind"] == "cell"]
+    assert len(cells) == 8
+    tables = json.loads((tmp_path / "out" / "tables.json").read_text())["cells"]
+    for cell in cells:
+        run = mlflow_client.get_run(cell.info.run_id)
+        assert len(run.data.params) <= 40 and len(run.data.metrics) <= 15, cell.info.run_name
+        env_name, sensors = run.data.params["env.name"], run.data.params["robot.n_sensors"]
+        inputs = {d.dataset.name: [t.value for t in d.tags] for d in run.inputs.dataset_inputs}
+        assert inputs == {
+            f"demos-{env_name}-s{sensors}": ["training"],
+            f"controllers-{env_name}-s{sensors}": ["evaluation"],
+        }
+        (model,) = run.inputs.model_inputs
+        assert mlflow_client.get_logged_model(model.model_id).name.startswith(
+            f"{env_name}-s{sensors}-esn-quick-"
+        )
+        table = mlflow_client.load_table(experiment, "difficulty.json", [cell.info.run_id])
+        noise = float(run.data.params["evaluator.sensor_noise"])
+        (entry,) = [
+            c for c in tables
+            if (c["env"], str(c["sensors"]), c["noise"]) == (env_name, sensors, noise)
+        ]  # fmt: skip
+        assert table["difficulty.gap_sd"][0] == pytest.approx(
+            entry["difficulty"]["gap_sd"], nan_ok=True
+        )
+        assert table["demos.success_rate"][0] == entry["demos"]["success_rate"]
+    names = sorted(
+        d.dataset.name for d in mlflow_client.get_run(paper.info.run_id).inputs.dataset_inputs
+    )
+    assert names == sorted(
+        f"{p}-{e}-s{n}" for p in ("controllers", "demos") for e in "AB" for n in (3, 7)
+    )
+
+
+@pytest.mark.slow
+def test_an_evaluate_run_that_trains_lists_what_it_made(tmp_path: Path) -> None:
+    """``evaluate`` with no train run to test trains its own controllers: its Dataset column
+    names those demonstrations and controllers, its model input the set it logged, and its
+    cell's detail is difficulty.json."""
+    from mlflow.tracking import MlflowClient
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipelines.evaluate", "debug=quick", "robot=sensors3",
+         f"hydra.run.dir={tmp_path / 'out'}"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=600,
+        env={**env, "TQDM_DISABLE": "1", "MLFLOW_TRACKING_URI": uri},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    mlflow_client = MlflowClient(uri)
+    experiment = mlflow_client.get_experiment_by_name("tmaze").experiment_id
+    (found,) = mlflow_client.search_runs([experiment])
+    run = mlflow_client.get_run(found.info.run_id)
+    inputs = {d.dataset.name: [t.value for t in d.tags] for d in run.inputs.dataset_inputs}
+    assert inputs == {"demos-A-s3": ["training"], "controllers-A-s3": ["evaluation"]}
+    (model,) = run.inputs.model_inputs
+    assert mlflow_client.get_logged_model(model.model_id).source_run_id == run.info.run_id
+    assert len(run.data.metrics) <= 15 and "difficulty.gap_mean" not in run.data.metrics
+    table = mlflow_client.load_table(experiment, "difficulty.json", [run.info.run_id])
+    assert "difficulty.gap_mean" in table.columns
 
 
 # --------------------------------------------------------------------------------------------
@@ -468,22 +604,67 @@ def test_a_logged_set_predicts_each_reservoir_through_mlflow(store: Path) -> Non
     """``mlflow.pyfunc`` runs the model's own code: ``params={"reservoir": i}`` chooses the
     controller, the signature's default is the best one."""
     import mlflow.pyfunc
+    import pandas as pd
 
     cfg = quick_cfg("protocol.reservoirs=3")
     trained = small_trained(cfg, n=3)
     with tracking.stage_run(cfg, "train", store) as run:
         logged = run.log_controllers(cfg, trained)
     pyfunc = mlflow.pyfunc.load_model(logged.uri)
-    (spec,) = pyfunc.metadata.get_params_schema().params
+    spec, clip = pyfunc.metadata.get_params_schema().params
     assert (spec.name, spec.default) == ("reservoir", logged.best)
+    assert (clip.name, clip.default) == ("clip", False)
     u = np.random.default_rng(3).random((12, 14))
+    frame = pd.DataFrame(u, columns=tracking.sensor_columns(7))  # the signature's columns
     for r, item in enumerate(trained):
         expected = item.controller.run(u)
-        np.testing.assert_array_equal(pyfunc.predict(u, params={"reservoir": r}), expected)
+        np.testing.assert_array_equal(pyfunc.predict(frame, params={"reservoir": r}), expected)
     best = trained[logged.best].controller.run(u)
-    np.testing.assert_array_equal(pyfunc.predict(u), best)
+    np.testing.assert_array_equal(pyfunc.predict(frame), best)
     with pytest.raises(ConfigError, match=r"^reservoir: got 7"):
-        pyfunc.predict(u, params={"reservoir": 7})
+        pyfunc.predict(frame, params={"reservoir": 7})
+
+
+def test_a_logged_set_names_its_columns_and_says_it_does_not_clip(store: Path) -> None:
+    """The signature names distance and colour per sensor in, turn and speed out; the
+    commands are the readout's unless ``clip`` is asked for, which clips them as the closed
+    loop does (:func:`tmaze.sim.robot.sanitize_commands`)."""
+    import mlflow.pyfunc
+    import pandas as pd
+    from mlflow.models import Model
+
+    from tmaze.sim.robot import sanitize_commands
+
+    cfg = quick_cfg("robot=sensors3")
+    trained = small_trained(cfg, n=1)
+    with tracking.stage_run(cfg, "train", store) as run:
+        logged = run.log_controllers(cfg, trained)
+    folder = client().get_logged_model(logged.model_id).artifact_location
+    mlmodel = Model.load(str(Path(folder.removeprefix("file://")) / "MLmodel"))
+    assert mlmodel.signature.inputs.input_names() == [
+        "dist_0", "dist_1", "dist_2", "colour_0", "colour_1", "colour_2"
+    ]  # fmt: skip
+    assert mlmodel.signature.outputs.input_names() == ["turn_deg", "speed_du"]
+    assert mlmodel.metadata["limits"] == {
+        "turn_deg": [-cfg.robot.max_turn_deg, cfg.robot.max_turn_deg],
+        "speed_du": [cfg.robot.min_speed, cfg.robot.max_speed],
+    }
+    assert mlmodel.metadata["clipped"].startswith("not by default")
+    description = client().get_logged_model(logged.model_id).tags["mlflow.note.content"]
+    assert "not clipped to the robot's limits unless" in description
+    pyfunc = mlflow.pyfunc.load_model(logged.uri)
+    # inputs far outside [0, 1] drive the readout past the actuator limits
+    u = pd.DataFrame(
+        np.random.default_rng(5).normal(0, 40, (50, 6)),
+        columns=mlmodel.signature.inputs.input_names(),
+    )
+    raw = trained[0].controller.run(u.to_numpy())
+    assert np.abs(raw[:, 0]).max() > cfg.robot.max_turn_deg  # the test means something
+    out = pyfunc.predict(u)
+    assert list(out.columns) == ["turn_deg", "speed_du"]
+    np.testing.assert_array_equal(out.to_numpy(), raw)
+    clipped = pyfunc.predict(u, params={"clip": True})
+    np.testing.assert_array_equal(clipped.to_numpy(), sanitize_commands(cfg.robot, raw))
 
 
 def test_models_of_another_input_width_keep_their_own_signature_and_identity(
@@ -506,15 +687,16 @@ def test_models_of_another_input_width_keep_their_own_signature_and_identity(
         folder = client().get_logged_model(entry.model_id).artifact_location
         model = Model.load(str(Path(folder.removeprefix("file://")) / "MLmodel"))
         assert model.model_id == entry.model_id and model.run_id == run.run_id
-        assert model.signature.inputs.inputs[0].shape == (-1, widths[robot])
-        assert model.signature.outputs.inputs[0].shape == (-1, 2)
+        assert len(model.signature.inputs.input_names()) == widths[robot]
+        assert model.signature.outputs.input_names() == ["turn_deg", "speed_du"]
         assert model.signature.params.params[0].default == entry.best
+        assert model.metadata["limits"]["turn_deg"][1] == 15.0
         artifact = model.flavors["python_function"]["artifacts"]["controller"]
         assert artifact["path"] == "artifacts/controller"
         loaded = tracking.load_model_controllers(entry.uri)
         assert [c.n_inputs for c in loaded.controllers] == [widths[robot]] * 2
         record = model.to_dict()
-        for key in (*IDENTITY, "signature", "model_size_bytes"):
+        for key in (*IDENTITY, "signature", "model_size_bytes", "metadata"):
             record.pop(key, None)
         record["flavors"]["python_function"]["artifacts"]["controller"].pop("uri")
         described[entry.model_id] = record
@@ -545,7 +727,9 @@ def test_a_logged_controller_loads_where_tmaze_is_not_installed(store: Path) -> 
             pass
         import numpy as np, mlflow.pyfunc
         model = mlflow.pyfunc.load_model({folder!r})
-        np.save("out.npy", model.predict(np.load("u.npy")))
+        import pandas as pd
+        names = model.metadata.get_input_schema().input_names()
+        np.save("out.npy", model.predict(pd.DataFrame(np.load("u.npy"), columns=names)))
         import tmaze
         assert tmaze.__file__.startswith({folder!r}), tmaze.__file__
         """
@@ -957,6 +1141,24 @@ def test_sweep_callback_records_jobs_and_fails_with_the_reasons(store: Path) -> 
     assert png.startswith(b"\x89PNG")
     assert data.data.tags["tmaze.best_job"] == "0"
     assert data.data.tags["tmaze.best_run_id"] == table["run_id"][0]
+    # the per-job tags the jobs reported through are gone: the summary holds them
+    assert not [k for k in data.data.tags if k.startswith("job.")]
+    assert list(table["overrides"]) == [
+        "env=A robot=sensors3",
+        "env=B robot=sensors7",
+        "env=B robot=sensors3",
+    ]
+    assert list(table["job_status"]) == ["COMPLETED", "FAILED", ""]
+    assert table["error"][1] == "RuntimeError: job exploded"
+    from tmaze.tracking.results import sweep_jobs
+
+    jobs = sweep_jobs(client(), data)
+    assert [(j["num"], j["status"], j["overrides"]) for j in jobs] == [
+        ("0", "COMPLETED", "env=A robot=sensors3"),
+        ("1", "FAILED", "env=B robot=sensors7"),
+        ("2", "", "env=B robot=sensors3"),
+    ]
+    assert jobs[0]["run_id"] == table["run_id"][0] and jobs[0]["reused"] == "false"
 
 
 def test_a_sweep_whose_jobs_never_start_fails(store: Path) -> None:
