@@ -51,7 +51,10 @@ _API_NAMES = ("StageResult", "compose", "load_controller", "model_config", "run_
 
 def __getattr__(name: str):  # PEP 562: the library API, imported lazily
     if name in _API_NAMES:
-        from tmaze import api
+        # by name, not an import statement: a logged model carries the modules its loader
+        # imports (tmaze.tracking.models.project_code follows import statements), and the
+        # API (stages, simulator) is no part of it
+        import importlib
 
-        return getattr(api, name)
+        return getattr(importlib.import_module("tmaze.api"), name)
     raise AttributeError(f"module 'tmaze' has no attribute {name!r}")
