@@ -1008,7 +1008,9 @@ def validate(cfg: DictConfig) -> None:
             to_object(cfg.demonstrator, DemonstratorConfig).validate_robot(robot, "demonstrator")
     if cfg.get("model") is not None:
         from tmaze.models.graph import validate_model
+        from tmaze.tracking.provenance import model_user_code
 
+        model_user_code(cfg)  # a module of model.allowed_modules that cannot be read: now
         validate_model(cfg.model)
     _check_output_scale(cfg)
     _check_inputs(cfg)

@@ -56,7 +56,7 @@ from tmaze.report import (
     write_table_csv,
 )
 from tmaze.sim.geometry import MazeGeometry
-from tmaze.tracking.provenance import CONTROLLERS, DEMOS
+from tmaze.tracking.provenance import CONTROLLERS, DEMOS, user_code_metadata
 
 
 def demonstrate(cfg: DictConfig, out: Path, progress: bool = True) -> dict[str, float]:
@@ -284,6 +284,7 @@ def train(
             "sensors": int(cfg.robot.n_sensors),
             "seed": int(cfg.seed),
             "training": per_controller,
+            **user_code_metadata(cfg),  # the code of the model's own nodes, if any
         },
     )
     (out / "metrics.json").write_text(

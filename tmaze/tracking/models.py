@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import json
 import logging
 import tempfile
 import time
@@ -49,7 +50,13 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from tmaze.tracking.provenance import CONTROLLERS, TAG_SHA256, flatten_config
+from tmaze.tracking.provenance import (
+    CONTROLLERS,
+    TAG_SHA256,
+    flatten_config,
+    user_code_metadata,
+    user_code_tags,
+)
 from tmaze.tracking.store import NOTE_TAG
 
 log = logging.getLogger(__name__)
@@ -503,7 +510,9 @@ def _log_set(
 
     requirements = _pip_requirements()
     paths = code_paths(cfg.model)
-    template_key = (tuple(paths), tuple(requirements))
+    user_code = user_code_metadata(cfg)
+    # the template holds a copy of the custom nodes' code: an edited node needs a new one
+    template_key = (tuple(paths), tuple(requirements), json.dumps(user_code, sort_keys=True))
     training = [dict(item.metrics) for item in trained]
     best = best_index([float(m[BEST_BY]) for m in training])
     n_inputs = trained[0].controller.n_inputs
@@ -525,6 +534,7 @@ def _log_set(
                 "seed": int(cfg.seed),
                 "training": training,
                 "limits": command_limits(cfg),
+                **user_code,
             },
         )
         model = client.create_logged_model(
@@ -537,6 +547,7 @@ def _log_set(
                 TAG_RESERVOIRS: str(len(trained)),
                 TAG_BEST: str(best),
                 NOTE_TAG: describe_controllers(cfg, training, best, run_id),
+                **user_code_tags(cfg),
             },
             model_type=MODEL_TYPE,
         )
@@ -546,7 +557,7 @@ def _log_set(
             run_id=run_id,
             model_uuid=model.model_id,
             model_id=model.model_id,
-            metadata=signature_notes(cfg),
+            metadata={**signature_notes(cfg), **user_code},
         )
         signature = _signature(n_sensors, best)
         template = _TEMPLATES.get(template_key)

@@ -67,6 +67,7 @@ from tmaze.tracking.provenance import (
     resolve_inputs,
     run_origin,
     signing_key,
+    user_code_tags,
 )
 from tmaze.tracking.records import DETAIL_TABLE, detail_row, headline_params, split_metrics
 from tmaze.tracking.store import NOTE_TAG, Store, StoreError, configure, redact_credentials
@@ -611,6 +612,7 @@ class StageRun:
         }
         if isinstance(cfg, DictConfig):
             tags[TAG_CONFIG_HASH] = config_hash(cfg)
+            tags.update(user_code_tags(cfg))
         if description:
             tags[NOTE_TAG] = description
         assert self.store is not None
@@ -776,7 +778,7 @@ def stage_run(
             log.info("inputs.%s: %s", name, found_input.origin)
     identities = {name: identity(u) for name, u in upstream.items()}
     digest = config_hash(cfg, extra=identities or None)
-    tags_base = base_tags()
+    tags_base = {**base_tags(), **user_code_tags(cfg)}  # the code of the model's own nodes
     cells = list(covers) if covers is not None else None
 
     if store is not None and not cfg.get("force", False):
