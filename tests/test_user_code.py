@@ -185,3 +185,39 @@ def test_the_source_is_hashed_without_importing_it(tmp_path: Path) -> None:
         assert not marker.exists() and "tmaze_userpkg" not in sys.modules
     finally:
         sys.path.remove(str(tmp_path))
+
+
+@pytest.mark.slow
+def test_an_edited_node_reruns_the_evaluate_stage(tmp_path: Path) -> None:
+    """The issue's measurement: the same ``pipelines.evaluate`` of a model with a node of
+    one's own, rerun after editing that node, recomputes (it printed "reused" before)."""
+    import os
+    import subprocess
+
+    (tmp_path / "mynodes.py").write_text(NODE_SOURCE)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "TMAZE_"))}
+    env |= {
+        "TQDM_DISABLE": "1",
+        "PYTHONPATH": str(tmp_path),
+        "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}",
+    }
+
+    def evaluate(out: str) -> str:
+        proc = subprocess.run(
+            [sys.executable, "-m", "pipelines.evaluate", "debug=quick", "robot=sensors3",
+             "+model.nodes.gain._target_=mynodes.Gain",
+             "model.edges=[[input,gain],[gain,reservoir],[reservoir,readout]]",
+             "+model.allowed_modules=[mynodes]", f"hydra.run.dir={tmp_path / out}"],
+            cwd=tmp_path, capture_output=True, text=True, timeout=600, env=env,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return next(line for line in proc.stdout.splitlines() if line.startswith("MLflow run:"))
+
+    first = evaluate("first")
+    assert "(new)" in first
+    again = evaluate("again")
+    assert again.split()[2] == first.split()[2] and "reused" in again
+    path = tmp_path / "mynodes.py"
+    path.write_text(path.read_text().replace("1.0 * x", "0.0 * x"))
+    edited = evaluate("edited")
+    assert "(new)" in edited and edited.split()[2] != first.split()[2]
