@@ -1010,7 +1010,7 @@ def validate(cfg: DictConfig) -> None:
         from tmaze.models.graph import validate_model
         from tmaze.tracking.provenance import model_user_code
 
-        model_user_code(cfg)  # a module of model.allowed_modules that cannot be read: now
+        model_user_code(cfg)  # a module of model.allowed_modules it cannot read fails here
         validate_model(cfg.model)
     _check_output_scale(cfg)
     _check_inputs(cfg)
