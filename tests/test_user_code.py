@@ -2,7 +2,7 @@
 
 A node module lives outside the git checkout, so the code version does not cover it; its
 source enters the config hash and the controllers' product hash instead
-(:func:`tmaze.tracking.provenance.user_code`). Real runs against a temporary SQLite store.
+(:func:`tmaze.models.user_code.user_code`). Real runs against a temporary SQLite store.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ from omegaconf import DictConfig, OmegaConf
 from tests.test_tracking import all_runs, client, empty_store, quick_cfg, store  # noqa: F401
 from tmaze import tracking
 from tmaze.config import ConfigError, validate
+from tmaze.models.user_code import user_code
 from tmaze.products import manifest_sha256
-from tmaze.tracking.provenance import user_code
 
 MODULE = "tmaze_usernodes"
 

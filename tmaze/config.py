@@ -1008,7 +1008,7 @@ def validate(cfg: DictConfig) -> None:
             to_object(cfg.demonstrator, DemonstratorConfig).validate_robot(robot, "demonstrator")
     if cfg.get("model") is not None:
         from tmaze.models.graph import validate_model
-        from tmaze.tracking.provenance import model_user_code
+        from tmaze.models.user_code import model_user_code
 
         model_user_code(cfg)  # a module of model.allowed_modules it cannot read fails here
         validate_model(cfg.model)
