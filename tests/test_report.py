@@ -286,7 +286,8 @@ def test_tables_json_records_the_cpu_kind_it_was_measured_on(tmp_path: Path) -> 
 
     write_tables(_table_cells()[:2], tmp_path)
     machine = json.loads((tmp_path / "tables.json").read_text())["measured_on"]
-    assert set(machine) == {"cpu", "architecture", "numpy_simd", "blas", "sparse_kernel"}
+    # not the compiled kernel's build: the tables are the same with it and without it
+    assert set(machine) == {"cpu", "architecture", "numpy_simd", "blas"}
     assert machine["architecture"] == platform.machine()
     cpuinfo = Path("/proc/cpuinfo")
     if cpuinfo.exists():  # Linux: the model name and SIMD flags the kernel reports
@@ -299,7 +300,6 @@ def test_tables_json_records_the_cpu_kind_it_was_measured_on(tmp_path: Path) -> 
             assert ("AVX2" in machine["numpy_simd"]) == ("avx2" in flags)
     blas = {lib[0] for lib in machine["blas"]}
     assert blas and blas <= {"openblas", "mkl", "blis", "flexiblas"}
-    assert machine["sparse_kernel"] in ("avx512f", "avx2", "generic", "scipy")
 
 
 def test_the_same_cells_give_byte_identical_table_files(tmp_path: Path) -> None:

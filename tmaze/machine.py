@@ -5,7 +5,9 @@ The stages are bit-identical run to run on one machine, but not across CPU kinds
 taken over wider lanes rounds its last bit differently. A closed-loop trajectory amplifies
 such a bit into another run outcome now and then, so a table entry may differ by a run or
 two between CPU kinds (README, "Reproducibility"). The compiled sparse kernel is not among
-the causes: it is built with ``-ffp-contract=off`` and adds in scipy's order on every path.
+the causes: it is built with ``-ffp-contract=off`` and adds in scipy's order on every path,
+so whether it is built is left out of the record too -- a checkout without it writes the
+same ``tables.json`` byte for byte (``benchmarks.closed_loop`` compares with such a one).
 """
 
 from __future__ import annotations
@@ -54,11 +56,8 @@ def cpu_kind() -> dict[str, Any]:
         the SIMD targets numpy dispatches to here (e.g. ``["AVX2", "FMA3", "X86_V3"]``, with
         ``AVX512F`` on an AVX-512 CPU); ``blas``: the BLAS libraries numpy and scipy load,
         each ``[internal_api, version, architecture]`` (OpenBLAS's kernel choice, e.g.
-        ``Haswell`` or ``SkylakeX``: :func:`tmaze.models.spectra.numerics`);
-        ``sparse_kernel``: the compiled kernel's path (:func:`tmaze.models.sparse.kernel_isa`,
-        the same sums on every path).
+        ``Haswell`` or ``SkylakeX``: :func:`tmaze.models.spectra.numerics`).
     """
-    from tmaze.models.sparse import kernel_isa
     from tmaze.models.spectra import numerics
 
     return {
@@ -66,5 +65,4 @@ def cpu_kind() -> dict[str, Any]:
         "architecture": platform.machine(),
         "numpy_simd": _numpy_simd(),
         "blas": numerics()["blas"],
-        "sparse_kernel": kernel_isa(),
     }
