@@ -219,9 +219,10 @@ def _paper_run(tree: Path, overrides: list[str], run_dir: Path) -> tuple[float, 
     return wall, cpu
 
 
-TABLES_COMMIT = "a568e5c"
+TABLES_COMMIT = "ba8bf45"
 """The last commit that changed the tables on purpose (issue 22: the demonstration counts
-renamed, the CPU kind recorded; before it 836f61c, the driving world of issue 17): this
+renamed, the CPU kind recorded -- a568e5c, then ba8bf45 left the kernel's build out of it;
+before them 836f61c, the driving world of issue 17): this
 tree must give its ``tables.json`` byte for byte. A change to the world that changes the
 tables moves this constant; a speed-up never does."""
 
