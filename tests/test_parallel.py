@@ -5,6 +5,8 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -104,3 +106,44 @@ def test_one_worker_runs_the_tasks_here_when_results_are_taken(tmp_path):
     assert not mark.exists()
     assert [i for i, _ in pool.results()] == [0]
     assert mark.exists()
+
+
+_ESCAPE_SCRIPT = """
+import atexit, os, sys, time
+from pathlib import Path
+from tmaze.parallel import TaskPool
+from tmaze.tracking.runs import sigterm_raises
+
+log, rounds = Path(sys.argv[1]), int(sys.argv[2])
+atexit.register(lambda: open(log, "a").write(f"{os.getpid()}\\n"))  # every interpreter exit
+
+def finish(marker):
+    time.sleep(2)
+    Path(marker).touch()
+
+for r in range(rounds):
+    with sigterm_raises():  # a stage's handler, active while its pool forks
+        pool = TaskPool(finish, [(f"{log}.{r}.{i}",) for i in range(2)], 2)
+        pool.cancel()  # SIGTERM to workers that may still be starting
+"""
+
+
+@pytest.mark.skipif("fork" not in multiprocessing.get_all_start_methods(), reason="no fork")
+def test_a_worker_terminated_while_starting_dies_and_never_runs_on(tmp_path):
+    # Forked while a stage's SIGTERM handler (which raises) is installed, a worker that got
+    # SIGTERM before installing its own handlers raised inside its copy of the parent: it
+    # went on to run its task (or, at a worse moment, ran on as the parent, exit handlers
+    # and all). Cancelled workers must die by the signal: no task finishes, and only the
+    # parent exits through the interpreter.
+    log = tmp_path / "exits.txt"
+    proc = subprocess.run(
+        [sys.executable, "-c", _ESCAPE_SCRIPT, str(log), "60"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    exits = log.read_text().split()
+    assert len(exits) == 1, f"{len(exits)} interpreter exits: {proc.stderr[-2000:]}"
+    finished = sorted(p.name for p in tmp_path.glob("exits.txt.*"))
+    assert finished == [], f"cancelled tasks that ran to the end: {finished}"

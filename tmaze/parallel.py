@@ -29,14 +29,34 @@ def available_workers(requested: int, tasks: int) -> int:
     return max(1, min(wanted, tasks))
 
 
+#: The signals a stage handles itself (SIGTERM raises, tmaze.tracking.runs.sigterm_raises),
+#: held blocked from before the workers are forked until each has installed its own handlers.
+_PARENT_SIGNALS = frozenset({signal.SIGINT, signal.SIGTERM})
+
+
 def _init_worker() -> None:
     # Ctrl-C and SIGTERM are the parent's to handle (it ends the MLflow run and terminates
     # the pool); a handler inherited through fork must not act in a worker.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if hasattr(signal, "pthread_sigmask"):  # delivered now, if one came in meanwhile: SIG_DFL
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _PARENT_SIGNALS)
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1)
+
+
+def _block(signals: frozenset[int]) -> set[int] | None:
+    """Block ``signals`` in this thread; the previous mask (None where there are no masks)."""
+    if not hasattr(signal, "pthread_sigmask"):
+        return None
+    return set(signal.pthread_sigmask(signal.SIG_BLOCK, signals))
+
+
+def _restore_mask(mask: set[int] | None) -> None:
+    """Put back the mask :func:`_block` returned (a signal that came meanwhile is delivered)."""
+    if mask is not None:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 class WorkerError(RuntimeError):
@@ -93,14 +113,25 @@ class TaskPool:
             # An executor, not a multiprocessing.Pool: a worker that dies (SIGKILL, out of
             # memory) breaks it and every pending result raises, where a Pool waits forever.
             method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-            self._pool = concurrent.futures.ProcessPoolExecutor(
-                workers,
-                mp_context=multiprocessing.get_context(method),
-                initializer=_init_worker,
-            )
-            self._pending = [
-                self._pool.submit(_call, (i, fn, a)) for i, a in enumerate(self._tasks)
-            ]
+            # A forked worker starts with this process's SIGTERM handler, a stage's, which
+            # raises. A SIGTERM that reached it before _init_worker (cancel() terminating a
+            # worker still starting) would raise inside the copy of this process, which then
+            # ran on as this process -- under pytest, a second session that deleted the
+            # first's temporary folders at its exit. The signals stay blocked across the
+            # forks (all made here: a fork pool launches its workers at the first submit)
+            # and each worker unblocks them once its own handlers are in place.
+            blocked = _block(_PARENT_SIGNALS)
+            try:
+                self._pool = concurrent.futures.ProcessPoolExecutor(
+                    workers,
+                    mp_context=multiprocessing.get_context(method),
+                    initializer=_init_worker,
+                )
+                self._pending = [
+                    self._pool.submit(_call, (i, fn, a)) for i, a in enumerate(self._tasks)
+                ]
+            finally:
+                _restore_mask(blocked)
 
     def results(self) -> Iterator[tuple[int, R]]:
         """Yield ``(i, fn(*tasks[i]))`` for every task, as each finishes.
