@@ -1179,11 +1179,19 @@ def test_a_sweep_whose_jobs_never_start_fails(store: Path) -> None:
 # Concurrency and servers
 
 
+#: How long one worker of the parallel test may take [s] (about 50 s for all 8 on two cores).
+_PARALLEL_WORKER_TIMEOUT_S = 400
+
+
 def _parallel_worker(args: tuple[str, int]) -> tuple[str, list[str]]:
     """One process of the parallel test: log a run with many params and metrics."""
+    import faulthandler
     import logging
 
     workdir, seed = args
+    # A worker stuck this long prints where it is and exits, so the pool breaks and the test
+    # fails with that stack instead of waiting for CI's time limit (one did, once, in CI).
+    faulthandler.dump_traceback_later(_PARALLEL_WORKER_TIMEOUT_S, exit=True)
     os.chdir(workdir)
     messages: list[str] = []
 
@@ -1197,6 +1205,7 @@ def _parallel_worker(args: tuple[str, int]) -> tuple[str, list[str]]:
         for step in range(10):
             run.log_metrics({f"m{i}": float(i * step) for i in range(30)}, step=step)
         run.log_table([{"seed": seed}], "t.json")
+    faulthandler.cancel_dump_traceback_later()
     return run.run_id, [m for m in messages if "locked" in m.lower()]
 
 
@@ -1204,13 +1213,18 @@ def _parallel_worker(args: tuple[str, int]) -> tuple[str, list[str]]:
 def test_eight_parallel_processes_lose_no_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    import concurrent.futures
     import multiprocessing
 
     # A fresh store: the eight processes are also the first to touch the database.
     monkeypatch.chdir(tmp_path)
-    ctx = multiprocessing.get_context("spawn")
-    with ctx.Pool(8) as pool:
-        results = pool.map(_parallel_worker, [(str(tmp_path), seed) for seed in range(8)])
+    # An executor, not multiprocessing.Pool: a worker that dies (or exits on its timeout)
+    # breaks it and the results raise, where a Pool waits forever for the lost task.
+    with concurrent.futures.ProcessPoolExecutor(
+        8, mp_context=multiprocessing.get_context("spawn")
+    ) as pool:
+        futures = [pool.submit(_parallel_worker, (str(tmp_path), seed)) for seed in range(8)]
+        results = [f.result(timeout=_PARALLEL_WORKER_TIMEOUT_S + 60) for f in futures]
     run_ids = {run_id for run_id, _ in results}
     assert len(run_ids) == 8
     assert [locked for _, locked in results] == [[]] * 8
