@@ -14,7 +14,6 @@ from reservoirpy.node import Node
 
 from tests.test_models import N_IN, initialised, model_config
 from tmaze.models.batched import (
-    NODE_CONTRACTS,
     BatchedPolicy,
     Engine,
     UnsupportedGraph,
@@ -24,6 +23,7 @@ from tmaze.models.batched import (
 )
 from tmaze.models.controller import Controller
 from tmaze.models.graph import build_model
+from tmaze.models.kernels import registered
 from tmaze.rng import generator
 from tmaze.train import fit_controller
 
@@ -299,21 +299,22 @@ def test_session_pool_rejects_bad_requests() -> None:
 # --- the contract with reservoirpy --------------------------------------------------------------
 
 
-def test_the_contract_table_names_what_is_read_of_each_node() -> None:
+def test_the_shipped_kernels_name_what_is_read_of_each_node() -> None:
     from reservoirpy.nodes import Input, Output, Reservoir, Ridge
 
-    assert set(NODE_CONTRACTS) == {Input, Output, Reservoir, Ridge}
-    for cls, contract in NODE_CONTRACTS.items():
-        assert contract.step is cls._step
-    assert NODE_CONTRACTS[Reservoir].reads == ("W", "Win", "bias", "lr", "activation")
-    assert NODE_CONTRACTS[Ridge].reads == ("Wout", "bias")
+    kernels = registered()
+    assert {Input, Output, Reservoir, Ridge} <= set(kernels)
+    for cls, kernel in kernels.items():
+        assert kernel.step is cls._step
+    assert kernels[Reservoir].reads == ("W", "Win", "bias", "lr", "activation")
+    assert kernels[Ridge].reads == ("Wout", "bias")
 
 
 def test_a_node_whose_step_is_not_reservoirpys_is_refused() -> None:
     controller = trained("esn", 0)
     reservoir = controller.model.named_nodes["reservoir"]
     reservoir._step = lambda state, x: state  # an instance-level override
-    with pytest.raises(UnsupportedGraph, match="_step is not reservoirpy's"):
+    with pytest.raises(UnsupportedGraph, match="an instance-level _step"):
         compile_sessions([controller])
 
 

@@ -149,7 +149,9 @@ def _feature_width(controllers: list[Controller], readouts: list) -> int | None:
             return None
     first = controllers[0]
     try:  # compiling the graph checks it; the weights are copied again for each batch
-        return Engine([first.model], [str(first.name)], with_readout=False).out_op.input_dim
+        engine = Engine([first.model], [str(first.name)], with_readout=False)
+        engine.verify([first.model])  # every kernel against the nodes' own _step
+        return engine.out_op.input_dim
     except UnsupportedGraph as err:
         logger.warning("%s", err)
         return None

@@ -5,17 +5,20 @@ reservoirpy steps one network on one input vector per Python call; a closed-loop
 module reads the weights out of the *real* reservoirpy nodes once and runs the same
 equations on a batch, robots grouped by the controller that drives them.
 
-What the engine replays is written down in :data:`NODE_CONTRACTS`: for each supported node
-type (exact types, since a subclass may override ``_step``), the reservoirpy ``_step`` it
-mirrors and the attributes it reads.  :func:`compile_batched` and :func:`compile_sessions`
-check every node against that table and then step each controller through reservoirpy's
-own ``Model.step`` and through the engine on a short probe sequence; anything unsupported
-or any disagreement raises :class:`UnsupportedGraph` (``compile_batched`` then returns None
-so callers use the reference path, ``Controller.step`` per robot).
+What the engine replays of each node is its kernel (:mod:`tmaze.models.kernels`): the
+reservoirpy ``_step`` it mirrors, the attributes it reads, its per-robot state and its step
+on each layout, declared next to the node class with
+:func:`tmaze.models.kernels.register`.  :func:`compile_batched` and :func:`compile_sessions`
+find every node's kernel and then step each controller through reservoirpy's own
+``Model.step`` and through the engine on a short probe sequence (:meth:`Engine.verify`);
+anything unsupported or any disagreement raises :class:`UnsupportedGraph`
+(``compile_batched`` then returns None so callers use the reference path,
+``Controller.step`` per robot).
 
-Supported: ``Input``, ``Output``, ``Reservoir`` (scipy-sparse or dense ``W``/``Win``, scalar
-or per-unit ``lr`` and ``bias``, the activations of ``reservoirpy.activationsfunc``) and
-``Ridge``, in any graph, with delayed edges replayed like reservoirpy's feedback buffers (a
+Shipped kernels: ``Input``, ``Output``, ``Reservoir`` (and every subclass keeping its
+``_step``: scipy-sparse or dense ``W``/``Win``, scalar or per-unit ``lr`` and ``bias``, an
+elementwise activation), ``Ridge``, and the adaptive-leak reservoir of
+:mod:`tmaze.models.nodes.adaptive`, in any graph, with delayed edges replayed like reservoirpy's feedback buffers (a
 node reads its source's output of ``delay`` steps ago, zeros before that).  The update is
 the arithmetic of ``Model._step``: inputs concatenated as model input, undelayed parents,
 delayed edges; ``f(W @ x + Win @ u + bias)``; then the leak ``(1 - lr) x + lr f``; the
@@ -44,6 +47,7 @@ sessions are all stepped every time, which runs in place without gathering.
 from __future__ import annotations
 
 import logging
+import traceback
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -54,10 +58,11 @@ import scipy.sparse
 from reservoirpy import Model
 from reservoirpy import activationsfunc as act
 from reservoirpy.node import Node, TrainableNode
-from reservoirpy.nodes import Input, Output, Reservoir, Ridge
 
 from tmaze.models.controller import Controller
-from tmaze.models.sparse import CsrOperator, sum_of_products
+from tmaze.models.kernels import Kernel, KernelError, NotTrained, Tolerance, kernel_for
+from tmaze.models.kernels.reservoir import ReservoirWeights  # noqa: F401 (re-exported)
+from tmaze.models.kernels.ridge import ReadoutWeights  # noqa: F401 (re-exported)
 from tmaze.rng import generator
 
 logger = logging.getLogger(__name__)
@@ -67,40 +72,6 @@ MODEL_INPUT = -1
 
 LAYOUTS = ("auto", "sparse", "dense")
 """Accepted ``layout`` arguments: ``auto`` picks ``sparse`` when every reservoir is sparse."""
-
-#: Activations applied elementwise over the units (softmax normalises the units axis, which
-#: is the last axis only in the dense layout).
-_ACTIVATIONS = (act.tanh, act.identity, act.relu, act.sigmoid, act.softplus, act.softmax)
-
-
-@dataclass(frozen=True)
-class NodeContract:
-    """What the engine takes from one reservoirpy node type.
-
-    Attributes
-    ----------
-    kind : str
-        ``input`` (passes its input through), ``reservoir`` or ``readout``.
-    step : callable
-        The reservoirpy ``_step`` whose arithmetic the engine replays; a node whose class
-        or instance resolves ``_step`` to anything else is not supported.
-    reads : tuple of str
-        The attributes the engine copies out of the node at compile time; nothing else of
-        the node is looked at.
-    """
-
-    kind: str
-    step: Callable[..., Any]
-    reads: tuple[str, ...]
-
-
-NODE_CONTRACTS: dict[type, NodeContract] = {
-    Input: NodeContract("input", Input._step, ()),
-    Output: NodeContract("input", Output._step, ()),
-    Reservoir: NodeContract("reservoir", Reservoir._step, ("W", "Win", "bias", "lr", "activation")),
-    Ridge: NodeContract("readout", Ridge._step, ("Wout", "bias")),
-}
-"""Supported node types (exact), keyed by class."""
 
 
 class UnsupportedGraph(ValueError):
@@ -158,12 +129,17 @@ class Op:
     name : str
         Node name, for messages.
     kind : str
-        ``input``, ``reservoir`` or ``readout`` (:data:`NODE_CONTRACTS`).
+        ``input``, ``reservoir`` or ``readout`` (:data:`tmaze.models.kernels.base.KINDS`).
     dim : int
         Output size.
     inputs : tuple of OpInput
+    kernel : Kernel
+        What runs the node (:func:`tmaze.models.kernels.kernel_for`).
+    state : tuple of (str, int)
+        The per-robot state it carries, ``(key of node.state, size)``, ``out`` first;
+        empty for stateless kinds.
     activation : callable or None
-        A reservoir's activation.
+        :meth:`Kernel.activation` (e.g. a reservoir's activation).
     """
 
     index: int
@@ -171,6 +147,8 @@ class Op:
     kind: str
     dim: int
     inputs: tuple[OpInput, ...]
+    kernel: Kernel
+    state: tuple[tuple[str, int], ...] = ()
     activation: Callable[..., Any] | None = None
 
     @property
@@ -182,38 +160,30 @@ def _node_label(node: Node, i: int) -> str:
     return node.name if node.name is not None else f"{type(node).__name__}#{i}"
 
 
-def _size(value: Any) -> int:
-    return int(np.size(value)) if not scipy.sparse.issparse(value) else -1
-
-
-def _check_node(node: Node, label: str, model_name: str, with_readout: bool) -> NodeContract:
-    """The node's :class:`NodeContract`, after checking the attributes it names."""
-    contract = NODE_CONTRACTS.get(type(node))
-    if contract is None:
-        raise UnsupportedGraph(model_name, label, f"type {type(node).__name__}")
-    if "_step" in vars(node) or type(node)._step is not contract.step:
-        raise UnsupportedGraph(model_name, label, "its _step is not reservoirpy's")
-    missing = [a for a in contract.reads if not hasattr(node, a)]
+def _check_node(node: Node, label: str, model_name: str, with_readout: bool) -> Kernel:
+    """The node's :class:`Kernel`, after checking the attributes it names."""
+    kernel = kernel_for(node)
+    if isinstance(kernel, str):
+        raise UnsupportedGraph(model_name, label, kernel)
+    missing = [a for a in kernel.reads if not hasattr(node, a)]
     if missing:
         raise UnsupportedGraph(model_name, label, f"no attribute {', '.join(missing)}")
-    n_in, n_out = node.input_dim, node.output_dim
-    if contract.kind == "reservoir":
-        for attr, shape in (("W", (n_out, n_out)), ("Win", (n_out, n_in))):
-            w = getattr(node, attr)
-            ok = scipy.sparse.issparse(w) or isinstance(w, np.ndarray)
-            if not ok or tuple(w.shape) != shape:
-                raise UnsupportedGraph(model_name, label, f"{attr} is not a {shape} matrix")
-        for attr in ("bias", "lr"):
-            if callable(getattr(node, attr)) or _size(getattr(node, attr)) not in (1, n_out):
-                raise UnsupportedGraph(model_name, label, f"{attr} is not a scalar or (units,)")
-        if node.activation not in _ACTIVATIONS:
-            raise UnsupportedGraph(model_name, label, "custom activation")
-    elif contract.kind == "readout" and with_readout:
-        if any(getattr(node, a) is None or callable(getattr(node, a)) for a in contract.reads):
-            raise ValueError(f"model {model_name}: readout {label} is not trained (no Wout)")
-        if np.shape(node.Wout) != (n_in, n_out) or _size(node.bias) != n_out:
-            raise UnsupportedGraph(model_name, label, "Wout/bias do not fit its dimensions")
-    return contract
+    try:
+        why = kernel.check(node, with_readout)
+    except NotTrained:
+        raise ValueError(f"model {model_name}: readout {label} is not trained (no Wout)") from None
+    if why is not None:
+        raise UnsupportedGraph(model_name, label, why)
+    if kernel.kind == "reservoir":
+        sizes = kernel.state_sizes(node)
+        have = {k: np.shape(v) for k, v in (getattr(node, "state", None) or {}).items()}
+        want = {k: (n,) for k, n in sizes.items()}
+        if next(iter(sizes), None) != "out" or have != want:
+            raise KernelError(
+                f"model {model_name}: kernel {kernel.name} of node {label} "
+                f"({type(node).__name__}) declares state {want}, the node carries {have}"
+            )
+    return kernel
 
 
 def _compile_graph(model: Model, model_name: str, with_readout: bool) -> tuple[list[Op], int]:
@@ -228,7 +198,7 @@ def _compile_graph(model: Model, model_name: str, with_readout: bool) -> tuple[l
     for node in model.execution_order:
         i = index[node]
         label = _node_label(node, i)
-        contract = _check_node(node, label, model_name, with_readout)
+        kernel = _check_node(node, label, model_name, with_readout)
         # Model._step's concatenation order: model input, undelayed parents, delayed edges
         pieces: list[OpInput] = []
         if node in model.inputs:
@@ -237,10 +207,21 @@ def _compile_graph(model: Model, model_name: str, with_readout: bool) -> tuple[l
         pieces += [OpInput(index[p], d, int(p.output_dim)) for p, d, c in delayed if c is node]
         if sum(p.width for p in pieces) != node.input_dim:
             raise UnsupportedGraph(model_name, label, "input size does not match its edges")
-        if contract.kind == "input" and len(pieces) != 1:
+        if kernel.kind == "input" and len(pieces) != 1:
             raise UnsupportedGraph(model_name, label, "Input/Output with several sources")
-        activation = node.activation if contract.kind == "reservoir" else None
-        ops.append(Op(i, label, contract.kind, int(node.output_dim), tuple(pieces), activation))
+        state = tuple(kernel.state_sizes(node).items()) if kernel.kind == "reservoir" else ()
+        ops.append(
+            Op(
+                i,
+                label,
+                kernel.kind,
+                int(node.output_dim),
+                tuple(pieces),
+                kernel,
+                state,
+                kernel.activation(node),
+            )
+        )
     if not with_readout:
         # Training features are the readout's inputs.  Anything that reads a trainable
         # node's output is teacher-forced by reservoirpy's fit, which needs the targets.
@@ -255,53 +236,8 @@ def _compile_graph(model: Model, model_name: str, with_readout: bool) -> tuple[l
 # --- weights and state ----------------------------------------------------------------------
 
 
-def _dense(w: object, dtype: np.dtype) -> np.ndarray:
-    """A weight (scipy sparse, ndarray or scalar) as a dense array of ``dtype``."""
-    if scipy.sparse.issparse(w):
-        w = w.toarray()
-    return np.asarray(w, dtype=dtype)
-
-
-def _per_unit(value: object, n: int, dtype: np.dtype) -> np.ndarray:
-    """A scalar or (n,) parameter as an (n,) array."""
-    return np.broadcast_to(_dense(value, dtype).reshape(-1), (n,))
-
-
-@dataclass
-class ReservoirWeights:
-    """One reservoir's parameters, per controller (stacked) or for one batch of groups.
-
-    Attributes
-    ----------
-    recurrent : list of CSR, CSR or ndarray
-        Sparse layout: ``W`` per controller (stacked form, CSR) or block-diagonal over the
-        batch's groups (a :class:`~tmaze.models.sparse.CsrOperator`).  Dense layout: ``[W.T; Win.T]``, shape (G, N + F_in, N).
-    inputs : list of CSR, CSR or None
-        Sparse layout: ``Win`` likewise; dense layout: None (inside ``recurrent``).
-    bias : ndarray
-        Shaped to broadcast over the layout's state array.
-    leak, keep : ndarray or None
-        ``lr`` and ``1 - lr`` shaped like ``bias``; None when ``lr == 1`` everywhere, where
-        reservoirpy's ``0 * x + 1 * f`` equals ``f``.
-    """
-
-    recurrent: Any
-    inputs: Any
-    bias: np.ndarray
-    leak: np.ndarray | None
-    keep: np.ndarray | None
-
-
-@dataclass
-class ReadoutWeights:
-    """A readout's ``Wout`` (G, F, out) and ``bias`` (G, 1, out), one entry per group."""
-
-    Wout: np.ndarray
-    bias: np.ndarray
-
-
-Weights = dict[int, ReservoirWeights | ReadoutWeights]
-"""Per-op weights of one batch of groups, keyed by :attr:`Op.index`."""
+Weights = dict[int, Any]
+"""Per-op weights of one batch of groups (:meth:`Kernel.select`), keyed by :attr:`Op.index`."""
 
 
 @dataclass
@@ -310,8 +246,9 @@ class BatchState:
 
     Attributes
     ----------
-    nodes : dict of int to ndarray
-        Each reservoir's state by op index, in the layout's (G, ., .) form.
+    nodes : dict of (int, str) to ndarray
+        Each stateful node's state by (op index, key of its ``node.state``), in the
+        layout's (G, ., .) form.
     rings : dict of (int, int) to ndarray
         Delay lines by (source op index, delay d), shape (d, *source's layout form); slot
         ``k`` holds the source's output of ``k + 1`` steps ago (a shift register, like
@@ -323,38 +260,12 @@ class BatchState:
     rings: dict[tuple[int, int], np.ndarray]
 
 
-def _block_diag(mats: Sequence[scipy.sparse.csr_array]) -> scipy.sparse.csr_array:
-    """Block-diagonal CSR of ``mats`` keeping each row's entries in their stored order
-    (``scipy.sparse.block_diag`` goes through COO and may reorder them)."""
-    if len(mats) == 1:
-        return mats[0]
-    cols = np.cumsum([0] + [m.shape[1] for m in mats])
-    nnz = np.cumsum([0] + [m.nnz for m in mats])
-    indptr = np.concatenate(
-        [mats[0].indptr[:1]] + [m.indptr[1:] + o for m, o in zip(mats, nnz[:-1], strict=True)]
-    )
-    indices = np.concatenate([m.indices + c for m, c in zip(mats, cols[:-1], strict=True)])
-    data = np.concatenate([m.data for m in mats])
-    shape = (sum(m.shape[0] for m in mats), int(cols[-1]))
-    if max(shape[1], int(nnz[-1])) < 2**31:  # 32-bit indices: less to read per entry
-        indices, indptr = indices.astype(np.int32), indptr.astype(np.int32)
-    return scipy.sparse.csr_array((data, indices, indptr), shape=shape)
-
-
-def _activate(activation: Callable[..., Any], pre: np.ndarray) -> np.ndarray:
-    if activation is act.tanh:
-        return np.tanh(pre, out=pre)
-    if activation is act.identity:
-        return pre
-    return np.asarray(activation(pre), dtype=pre.dtype)
-
-
 class Layout:
-    """How a batch is laid out in memory and how reservoirs and readouts are applied to it.
+    """How a batch is laid out in memory: where the robots and the features go.
 
     Every per-op array is ``(G, ., .)`` with the controller groups first; subclasses fix
-    where the robots and the features go.  :meth:`Engine.forward` is written against this
-    interface only.
+    where the robots and the features go.  :meth:`Engine.forward` and the kernels
+    (:mod:`tmaze.models.kernels`, which branch on :attr:`name`) are written against this.
     """
 
     name: str
@@ -369,22 +280,6 @@ class Layout:
 
     def to_rows(self, v: np.ndarray) -> np.ndarray:
         """This layout -> (G, R, dim) (a view when possible)."""
-        raise NotImplementedError
-
-    def stack_reservoir(self, nodes: Sequence[Reservoir], dtype: np.dtype) -> ReservoirWeights:
-        raise NotImplementedError
-
-    def select_reservoir(self, w: ReservoirWeights, groups: np.ndarray) -> ReservoirWeights:
-        raise NotImplementedError
-
-    def reservoir(
-        self, op: Op, w: ReservoirWeights, prev: np.ndarray, inputs: list[np.ndarray]
-    ) -> np.ndarray:
-        """x(t + 1) from x(t) = ``prev`` and the op's input pieces (layout form)."""
-        raise NotImplementedError
-
-    def readout(self, w: ReadoutWeights, features: np.ndarray) -> np.ndarray:
-        """``features @ Wout + bias`` from (G, R, F) C-ordered features, in layout form."""
         raise NotImplementedError
 
     def features(self, inputs: list[np.ndarray], out: np.ndarray | None = None) -> np.ndarray:
@@ -425,54 +320,6 @@ class SparseColumns(Layout):
     def to_rows(self, v: np.ndarray) -> np.ndarray:
         return v.transpose(0, 2, 1)
 
-    def stack_reservoir(self, nodes: Sequence[Reservoir], dtype: np.dtype) -> ReservoirWeights:
-        n = int(nodes[0].output_dim)
-        lr = np.stack([_per_unit(r.lr, n, dtype) for r in nodes])[:, :, None]
-        leaky = not np.all(lr == 1)
-        return ReservoirWeights(
-            recurrent=[scipy.sparse.csr_array(r.W, dtype=dtype) for r in nodes],
-            inputs=[scipy.sparse.csr_array(r.Win, dtype=dtype) for r in nodes],
-            bias=np.stack([_per_unit(r.bias, n, dtype) for r in nodes])[:, :, None],
-            leak=lr if leaky else None,
-            keep=(1 - lr) if leaky else None,
-        )
-
-    def select_reservoir(self, w: ReservoirWeights, groups: np.ndarray) -> ReservoirWeights:
-        def rows(v: np.ndarray | None) -> np.ndarray | None:  # (G, N, 1) -> (G * N, 1)
-            return None if v is None else v[groups].reshape(-1, 1)
-
-        return ReservoirWeights(
-            recurrent=CsrOperator(_block_diag([w.recurrent[g] for g in groups])),
-            inputs=CsrOperator(_block_diag([w.inputs[g] for g in groups])),
-            bias=rows(w.bias),
-            leak=rows(w.leak),
-            keep=rows(w.keep),
-        )
-
-    def reservoir(
-        self, op: Op, w: ReservoirWeights, prev: np.ndarray, inputs: list[np.ndarray]
-    ) -> np.ndarray:
-        n_groups, n, n_rows = prev.shape
-        u = inputs[0] if len(inputs) == 1 else np.concatenate(inputs, axis=1)
-        x = prev.reshape(n_groups * n, n_rows)
-        # reservoirpy's W @ x + Win @ u + bias, summed in its order, in one pass
-        pre = sum_of_products(
-            [(w.recurrent, x), (w.inputs, np.ascontiguousarray(u.reshape(-1, n_rows)))], w.bias
-        )
-        pre = _activate(op.activation, pre)
-        if w.leak is not None:
-            # reservoirpy: (1 - lr) * x + lr * f; same products, same (commutative) sum
-            pre *= w.leak
-            pre += w.keep * x
-        return pre.reshape(n_groups, n, n_rows)
-
-    def readout(self, w: ReadoutWeights, features: np.ndarray) -> np.ndarray:
-        # a stacked vector-matrix product: per robot the same BLAS call as reservoirpy's
-        # x @ Wout on a contiguous x (a strided x would be summed in another order)
-        y = np.matmul(features[:, :, None, :], w.Wout[:, None])[:, :, 0]
-        y += w.bias
-        return y.transpose(0, 2, 1)
-
 
 class DenseRows(Layout):
     """Robots x features: arrays (G, R, dim); each reservoir one stacked GEMM per step,
@@ -489,42 +336,6 @@ class DenseRows(Layout):
 
     def to_rows(self, v: np.ndarray) -> np.ndarray:
         return v
-
-    def stack_reservoir(self, nodes: Sequence[Reservoir], dtype: np.dtype) -> ReservoirWeights:
-        n = int(nodes[0].output_dim)
-        lr = np.stack([_per_unit(r.lr, n, dtype) for r in nodes])[:, None, :]
-        leaky = not np.all(lr == 1)
-        return ReservoirWeights(
-            recurrent=np.stack(
-                [np.concatenate([_dense(r.W, dtype).T, _dense(r.Win, dtype).T]) for r in nodes]
-            ),
-            inputs=None,
-            bias=np.stack([_per_unit(r.bias, n, dtype) for r in nodes])[:, None, :],
-            leak=lr if leaky else None,
-            keep=(1 - lr) if leaky else None,
-        )
-
-    def select_reservoir(self, w: ReservoirWeights, groups: np.ndarray) -> ReservoirWeights:
-        def take(v: np.ndarray | None) -> np.ndarray | None:
-            return None if v is None else v[groups]
-
-        return ReservoirWeights(take(w.recurrent), None, take(w.bias), take(w.leak), take(w.keep))
-
-    def reservoir(
-        self, op: Op, w: ReservoirWeights, prev: np.ndarray, inputs: list[np.ndarray]
-    ) -> np.ndarray:
-        pre = np.matmul(np.concatenate([prev, *inputs], axis=2), w.recurrent)
-        pre += w.bias
-        pre = _activate(op.activation, pre)
-        if w.leak is not None:
-            pre *= w.leak
-            pre += w.keep * prev
-        return pre
-
-    def readout(self, w: ReadoutWeights, features: np.ndarray) -> np.ndarray:
-        y = np.matmul(features, w.Wout)
-        y += w.bias
-        return y
 
 
 def _one_robot(ndim: int, axes: tuple[int, int], group: int, row: int) -> tuple[slice, ...]:
@@ -573,7 +384,8 @@ class Engine:
     Raises
     ------
     UnsupportedGraph
-        A node or graph outside :data:`NODE_CONTRACTS`.
+        A node without a kernel (:func:`tmaze.models.kernels.kernel_for`), or a graph the
+        engine does not replay.
     ValueError
         An uninitialised model, an untrained readout (``with_readout``), a bad ``layout``.
     """
@@ -608,34 +420,38 @@ class Engine:
         self._dims = {o.index: o.dim for o in ops}
         reservoirs = [m.nodes[o.index] for o in ops if o.kind == "reservoir" for m in models]
         self._sparse_weights = all(
-            scipy.sparse.issparse(r.W) and scipy.sparse.issparse(r.Win) for r in reservoirs
+            scipy.sparse.issparse(getattr(r, "W", None))
+            and scipy.sparse.issparse(getattr(r, "Win", None))
+            for r in reservoirs
         )
+        softmax = any(o.activation is act.softmax for o in ops)
         if layout == "auto":
-            sparse = bool(reservoirs) and self._sparse_weights
-            sparse = sparse and all(r.activation is not act.softmax for r in reservoirs)
+            sparse = bool(reservoirs) and self._sparse_weights and not softmax
             layout = "sparse" if sparse else "dense"
-        if layout == "sparse" and any(r.activation is act.softmax for r in reservoirs):
+        if layout == "sparse" and softmax:
             raise UnsupportedGraph(self.names[0], "*", "softmax needs the dense layout")
         self.layout: Layout = SparseColumns() if layout == "sparse" else DenseRows()
+        self._kernels = {o.index: o.kernel for o in ops}
         self._stacked: Weights = {}
         for op in ops:
-            nodes = [m.nodes[op.index] for m in models]
-            if op.kind == "reservoir":
-                self._stacked[op.index] = self.layout.stack_reservoir(nodes, self.dtype)
-            elif op.kind == "readout" and (with_readout or op.index != self.out_index):
-                self._stacked[op.index] = ReadoutWeights(
-                    Wout=np.stack([_dense(r.Wout, self.dtype) for r in nodes]),
-                    bias=np.stack([_per_unit(r.bias, op.dim, self.dtype) for r in nodes])[
-                        :, None, :
-                    ],
-                )
+            if op.kind == "readout" and not with_readout and op.index == self.out_index:
+                continue  # the readout being trained: its inputs are what is collected
+            w = op.kernel.stack(self.layout, [m.nodes[op.index] for m in models], self.dtype)
+            if w is not None:
+                self._stacked[op.index] = w
         self._selections: OrderedDict[tuple[int, ...], Weights] = OrderedDict()
 
     @property
     def exact(self) -> bool:
         """Whether outputs equal reservoirpy's ``Model.step`` bit for bit: the sparse layout
-        on sparse weights (reservoirpy's dense ``W @ x`` is a BLAS call), in float64."""
-        return self.layout.name == "sparse" and self._sparse_weights and self.dtype == np.float64
+        on sparse weights (reservoirpy's dense ``W @ x`` is a BLAS call), in float64, and
+        no kernel declaring a tolerance."""
+        return (
+            self.layout.name == "sparse"
+            and self._sparse_weights
+            and self.dtype == np.float64
+            and all(o.kernel.tolerance is None for o in self.ops)
+        )
 
     def weights(self, groups: np.ndarray) -> Weights:
         """Per-op weights for a batch of the controllers ``groups`` (sorted, unique)."""
@@ -644,12 +460,10 @@ class Engine:
             self._selections.move_to_end(key)
             return self._selections[key]
         groups = np.asarray(key, dtype=np.intp)
-        out: Weights = {}
-        for index, w in self._stacked.items():
-            if isinstance(w, ReservoirWeights):
-                out[index] = self.layout.select_reservoir(w, groups)
-            else:
-                out[index] = ReadoutWeights(w.Wout[groups], w.bias[groups])
+        out: Weights = {
+            index: self._kernels[index].select(self.layout, w, groups)
+            for index, w in self._stacked.items()
+        }
         self._selections[key] = out
         if len(self._selections) > self.CACHED_SELECTIONS:
             self._selections.popitem(last=False)
@@ -662,9 +476,9 @@ class Engine:
         zeros = self.layout.zeros
         return BatchState(
             nodes={
-                o.index: zeros(n_groups, o.dim, n_rows, self.dtype)
+                (o.index, key): zeros(n_groups, n, n_rows, self.dtype)
                 for o in self.ops
-                if o.kind == "reservoir"
+                for key, n in o.state
             },
             rings={
                 (s, d): np.stack([zeros(n_groups, self._dims[s], n_rows, self.dtype)] * d)
@@ -711,6 +525,7 @@ class Engine:
         x: np.ndarray,
         features_only: bool = False,
         features_out: np.ndarray | None = None,
+        probe: bool = False,
     ) -> np.ndarray:
         """Advance a batch by one step; ``state`` is updated in place.
 
@@ -726,6 +541,8 @@ class Engine:
             Stop at the output readout and return its input features instead (training).
         features_out : ndarray, shape (G, R, F), optional
             Where to write those features (last axis contiguous).
+        probe : bool
+            Check every kernel's returned state against its declaration (:meth:`verify`).
 
         Returns
         -------
@@ -746,15 +563,16 @@ class Engine:
         result = None
         for op in self.ops:
             inputs = [piece(p) for p in op.inputs]
-            if op.kind == "input":
-                outs[op.index] = inputs[0]
-            elif op.kind == "reservoir":
-                new = layout.reservoir(op, weights[op.index], state.nodes[op.index], inputs)
-                state.nodes[op.index] = outs[op.index] = new
-            elif features_only and op.index == self.out_index:
+            if features_only and op.kind == "readout" and op.index == self.out_index:
                 result = layout.features(inputs, features_out)
-            else:
-                outs[op.index] = layout.readout(weights[op.index], layout.features(inputs))
+                continue
+            prev = {key: state.nodes[(op.index, key)] for key, _ in op.state}
+            new = op.kernel.forward(layout, op, weights.get(op.index), prev, inputs)
+            if probe:
+                self._check_returned(op, new, prev, inputs)
+            for key, _ in op.state:
+                state.nodes[(op.index, key)] = new[key]
+            outs[op.index] = new["out"]
         # the one place the delay lines move: each shifts by one and takes this step's value
         for (src, d), ring in state.rings.items():
             if d > 1:
@@ -764,53 +582,164 @@ class Engine:
 
     # --- the contract check -------------------------------------------------------------------
 
+    def _check_returned(
+        self, op: Op, new: Any, prev: dict[str, np.ndarray], inputs: list[np.ndarray]
+    ) -> None:
+        """Raise :class:`KernelError` if ``op``'s kernel returned other than it declares."""
+        ref = inputs[0] if inputs else next(iter(prev.values()))
+        n_groups, n_rows = ref.shape[0], ref.shape[self.layout.robot_axis]
+        declared = dict(op.state) if op.state else {"out": op.dim}
+        for key, n in declared.items():
+            want = self.layout.zeros(n_groups, n, n_rows, self.dtype)
+            got = new.get(key) if isinstance(new, dict) else None
+            if (
+                not isinstance(got, np.ndarray)
+                or got.shape != want.shape
+                or got.dtype != want.dtype
+            ):
+                what = (
+                    f"{got.dtype}{got.shape}" if isinstance(got, np.ndarray) else type(got).__name__
+                )
+                raise KernelError(
+                    f"model {self.names[0]}: kernel {op.kernel.name} of node {op.name} returned "
+                    f"{key!r} as {what}, declared {want.dtype}{want.shape} on the probe"
+                )
+
     def verify(self, models: Sequence[Model]) -> None:
         """Step every model through reservoirpy's ``Model.step`` and through the engine on a
-        short probe sequence from x = 0 and compare (bit for bit when :attr:`exact`).
+        short probe sequence from x = 0 and compare every stateful node's state (every key
+        of its ``node.state``) and, with the readout, the output: bit for bit when
+        :attr:`exact`, else within the layout's rounding or the kernels' declared
+        :class:`~tmaze.models.kernels.base.Tolerance`.  Two robots per controller, with
+        different inputs, are stepped side by side, so a kernel that mixes robots shows.
 
         The models' states and feedback buffers are restored afterwards.
 
         Raises
         ------
         UnsupportedGraph
-            If any output differs by more than the layout's rounding.
+            If anything differs by more than that, naming the first node that does.
+        KernelError
+            A node's own ``_step`` raising on the probe, or a kernel returning a state of
+            another shape or dtype than it declares.
         """
         n_steps = 2 + max((d for _, d in self.rings), default=0)
-        probe = generator(0, "batched", "probe").random((n_steps, self.in_dim))
-        expected = np.stack([_reservoirpy_outputs(m, probe) for m in models], axis=1)
-        state = self.zeros(self.n_models, 1)
+        first = generator(0, "batched", "probe").random((n_steps, self.in_dim))
+        probe = np.stack([first, first[::-1]], axis=1)  # (T, 2 robots, in)
+        tracked = [(o, key) for o in self.ops for key, _ in o.state]
+        expected = [
+            _reservoirpy_probe(m, name, probe, tracked, self.out_index, self.with_readout)
+            for m, name in zip(models, self.names, strict=True)
+        ]
+        state = self.zeros(self.n_models, 2)
         weights = self.weights(np.arange(self.n_models))
-        got = np.stack(
-            [
-                self.forward(weights, state, np.broadcast_to(u, (self.n_models, 1, u.size)))[:, 0]
-                for u in probe
-            ]
-        ).astype(np.float64)
-        if self.exact:
-            agree = np.array_equal(got, expected, equal_nan=True)
-            err = 0.0 if agree else float(np.nanmax(np.abs(got - expected)))
-        else:
-            tol = (1e-9 if self.dtype == np.float64 else 1e-3) * (1 + np.nanmax(np.abs(expected)))
-            same_nan = np.array_equal(np.isnan(got), np.isnan(expected))
-            err = float(np.nanmax(np.abs(got - expected))) if same_nan else np.inf
-            agree = err <= tol
-        if not agree:
-            raise UnsupportedGraph(
-                self.names[0], "*", f"engine differs from Model.step by {err:.3g} on a probe"
-            )
+        got_out, got_state = [], {(o.index, k): [] for o, k in tracked}
+        for u in probe:
+            x = np.broadcast_to(u, (self.n_models, *u.shape))
+            y = self.forward(weights, state, x, features_only=not self.with_readout, probe=True)
+            got_out.append(np.asarray(y, dtype=np.float64))
+            for (index, key), series in got_state.items():
+                series.append(self.layout.to_rows(state.nodes[(index, key)]).astype(np.float64))
+        compared = [(o, key, np.stack(got_state[(o.index, key)], 1)) for o, key in tracked]
+        if self.with_readout:
+            compared.append((self.out_op, None, np.stack(got_out, 1)))
+        declared = [o.kernel.tolerance for o in self.ops if o.kernel.tolerance is not None]
+        for m, (name, (want_out, want_state)) in enumerate(zip(self.names, expected, strict=True)):
+            for op, key, got in compared:
+                want = want_out if key is None else want_state[(op.index, key)]
+                err = _disagreement(got[m], want, self.exact, self.dtype, declared)
+                if err is not None:
+                    node = models[m].nodes[op.index]
+                    what = "output" if key is None else f"state {key!r}"
+                    raise UnsupportedGraph(
+                        name,
+                        f"{op.name} ({type(node).__name__})",
+                        f"kernel {op.kernel.name}: {what} differs from Model.step by "
+                        f"{err:.3g} on a probe",
+                    )
 
 
-def _reservoirpy_outputs(model: Model, u: np.ndarray) -> np.ndarray:
-    """``model.step`` on each row of ``u`` from a reset, leaving the model as it was."""
+def _disagreement(
+    got: np.ndarray,
+    want: np.ndarray,
+    exact: bool,
+    dtype: np.dtype,
+    declared: Sequence[Tolerance],
+) -> float | None:
+    """None when ``got`` agrees with ``want``, else the measured error (inf: NaNs differ)."""
+    if got.shape != want.shape:
+        return np.inf
+    if exact:
+        if np.array_equal(got, want, equal_nan=True):
+            return None
+        return float(np.nanmax(np.abs(got - want)))
+    scale = float(np.nanmax(np.abs(want), initial=0.0))
+    tol = (1e-9 if dtype == np.float64 else 1e-3) * (1 + scale)
+    tol = max([tol, *(t.atol + t.rtol * scale for t in declared)])
+    if not np.array_equal(np.isnan(got), np.isnan(want)):
+        return np.inf
+    err = float(np.nanmax(np.abs(got - want), initial=0.0))
+    return None if err <= tol else err
+
+
+def _reservoirpy_probe(
+    model: Model,
+    name: str,
+    u: np.ndarray,
+    tracked: Sequence[tuple[Op, str]],
+    out_index: int,
+    with_readout: bool,
+) -> tuple[np.ndarray, dict[tuple[int, str], np.ndarray]]:
+    """``model.step`` on each row of ``u[:, r]`` from a reset, for each robot ``r``, leaving
+    the model as it was: the outputs (T, R, out) and the ``tracked`` node states (T, R, n).
+
+    Without the readout (training), a readout not fitted yet gets zero weights for the
+    probe (``Model.step`` must pass through it; its output is not compared)."""
     states = {node: node.state for node in model.nodes}
     buffers = model.feedback_buffers
+    readout = model.nodes[out_index]
+    saved = {a: getattr(readout, a, None) for a in ("Wout", "bias")}
+    if not with_readout and not isinstance(saved["Wout"], np.ndarray):
+        readout.Wout = np.zeros((readout.input_dim, readout.output_dim))
+        readout.bias = np.zeros((readout.output_dim,))
+    outputs, series = [], {(o.index, k): [] for o, k in tracked}
     try:
-        model.reset()
-        return np.stack([np.asarray(model.step(u_t), dtype=np.float64) for u_t in u])
+        for r in range(u.shape[1]):
+            model.reset()
+            rows, traces = [], {k: [] for k in series}
+            for u_t in u[:, r]:
+                rows.append(np.asarray(_model_step(model, name, u_t), dtype=np.float64))
+                for index, key in traces:
+                    traces[(index, key)].append(np.array(model.nodes[index].state[key], float))
+            outputs.append(np.stack(rows))
+            for k, v in traces.items():
+                series[k].append(np.stack(v))
     finally:
         for node, s in states.items():
             node.state = s
         model.feedback_buffers = buffers
+        for a, v in saved.items():
+            if hasattr(readout, a):
+                setattr(readout, a, v)
+    return np.stack(outputs, 1), {k: np.stack(v, 1) for k, v in series.items()}
+
+
+def _model_step(model: Model, name: str, u_t: np.ndarray) -> np.ndarray:
+    """``model.step(u_t)``; a node's ``_step`` raising becomes a one-line
+    :class:`KernelError` naming the node."""
+    try:
+        return model.step(u_t)
+    except Exception as err:
+        culprit = "a node"
+        for frame, _ in traceback.walk_tb(err.__traceback__):
+            node = frame.f_locals.get("self")
+            if frame.f_code.co_name == "_step" and node in model.nodes:
+                i = model.nodes.index(node)
+                culprit = f"node {_node_label(node, i)} ({type(node).__name__})"
+        why = " ".join(str(err).split())
+        raise KernelError(
+            f"model {name}: {culprit}'s _step raised {type(err).__name__} on the probe: {why}"
+        ) from err
 
 
 # --- sessions --------------------------------------------------------------------------------
@@ -1119,8 +1048,9 @@ def compile_sessions(
     Raises
     ------
     UnsupportedGraph
-        A node outside :data:`NODE_CONTRACTS`, or the engine disagreeing with
-        ``Model.step`` on the probe.
+        A node without a kernel, or the engine disagreeing with ``Model.step`` on the probe.
+    KernelError
+        A kernel returning other than it declares, a node's ``_step`` raising on the probe.
     ValueError
         No controllers, a model not initialised, a readout not trained.
     """
