@@ -263,10 +263,15 @@ def _target(cls: type, modules: tuple[str, ...], key: str) -> tuple[str, str | N
 
     if getattr(reservoirpy.nodes, cls.__name__, None) is cls:
         return f"reservoirpy.nodes.{cls.__name__}", None
+    from tmaze.models.graph import NODE_MODULES
+
     module = cls.__module__
     allowed = (
         "a class of reservoirpy.nodes or of a module in allowed_modules (model.allowed_modules)"
     )
+    shipped = any(module == m or module.startswith(m + ".") for m in NODE_MODULES)
+    if shipped and getattr(importlib.import_module(module), cls.__qualname__, None) is cls:
+        return f"{module}.{cls.__qualname__}", None  # tmaze's own nodes (model=adaptive_esn)
     if not any(module == m or module.startswith(m + ".") for m in modules):
         raise ConfigError(
             f"{key}._target_", f"class {module}.{cls.__qualname__} is not allowed", allowed

@@ -50,7 +50,7 @@ import logging
 import traceback
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -411,6 +411,15 @@ class Engine:
         for model, name in zip(models[1:], self.names[1:], strict=True):
             other, _ = _compile_graph(model, name, with_readout)
             if other != ops:
+                # one op applies one activation to every controller: they must share the
+                # function object (reservoirpy's, or a module-level function of one's own)
+                diff = next((b for a, b in zip(ops, other, strict=False) if a != b), None)
+                if diff is not None and replace(diff, activation=None) == replace(
+                    ops[other.index(diff)], activation=None
+                ):
+                    raise UnsupportedGraph(
+                        name, diff.name, f"its activation is not model {self.names[0]}'s object"
+                    )
                 raise UnsupportedGraph(name, "*", f"graph differs from model {self.names[0]}'s")
         self.ops = ops
         self.out_op = next(o for o in ops if o.index == self.out_index)

@@ -51,8 +51,9 @@ from tmaze.errors import NAME_ALLOWED, ConfigError, is_safe_name, shown
 #: Reserved source name for the sensor vector in ``edges``.
 INPUT = "input"
 
-#: Modules whose node classes every model config may use.
-NODE_MODULES = ("reservoirpy.nodes",)
+#: Modules whose node classes every model config may use (tmaze's own nodes: the adaptive
+#: reservoir of ``model=adaptive_esn``).
+NODE_MODULES = ("reservoirpy.nodes", "tmaze.models.nodes")
 
 #: Keys of a model config.
 MODEL_KEYS = ("name", "nodes", "edges", "allowed_modules")
@@ -110,6 +111,10 @@ ARGUMENT_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "learning_rate": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
     "alpha": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
     "forgetting": (_in_unit_interval, "a float in (0, 1]"),
+    "lr_min": (_in_unit_interval, "a float in (0, 1]"),
+    "lr_max": (_in_unit_interval, "a float in (0, 1]"),
+    "scale_rate": (_in_unit_interval, "a float in (0, 1]"),
+    "sensitivity": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
     "dtype": (lambda v: v == "float64", "float64 (the test precision is evaluator.dtype)"),
 }
 
