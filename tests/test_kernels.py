@@ -332,3 +332,49 @@ def test_adaptive_arguments_are_checked_before_anything_is_built() -> None:
     cfg.nodes.reservoir.lr_min = 1.5
     with pytest.raises(ConfigError, match="lr_min"):
         validate_model(cfg)
+
+
+PLUGIN_NODES = """
+from reservoirpy.nodes import Reservoir
+
+
+class Doubled(Reservoir):
+    def _step(self, state, x):
+        return {"out": 2.0 * super()._step(state, x)["out"]}
+"""
+
+PLUGIN_KERNELS = """
+from tmaze.models.kernels import register
+from tmaze.models.kernels.reservoir import ReservoirKernel
+
+from NODES import Doubled
+
+
+@register(Doubled)
+class DoubledKernel(ReservoirKernel):
+    step = Doubled._step
+
+    def forward(self, layout, op, w, state, inputs):
+        return {"out": 2.0 * super().forward(layout, op, w, state, inputs)["out"]}
+"""
+
+
+def test_a_kernel_is_found_through_a_package_entry_point(
+    module, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import tmaze.models.kernels.base as base
+
+    nodes = module(PLUGIN_NODES)
+    kernels = module(PLUGIN_KERNELS.replace("NODES", nodes))
+    # an installed distribution (a real .dist-info on sys.path) naming the kernel module
+    info = tmp_path / "tmaze_plugin-1.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: tmaze-plugin\nVersion: 1.0\n")
+    (info / "entry_points.txt").write_text(f"[{base.ENTRY_POINT_GROUP}]\nplugin = {kernels}\n")
+    monkeypatch.setattr(base, "_entry_points_loaded", False)  # look again, as a new process
+    cfg = config(nodes, "Doubled")
+    controllers = [trained_from(cfg, k) for k in range(3)]  # only the node module imported
+    fast_and_exact(controllers)
+    assert type(base.kernel_for(controllers[0].model.named_nodes["reservoir"])).__name__ == (
+        "DoubledKernel"
+    )
