@@ -489,6 +489,43 @@ def rerun_whole_process(args: argparse.Namespace) -> dict:
     return results
 
 
+def bench_models(compose, models: list[str], repeats: int, quick: bool) -> dict:
+    """``--compare-models``: the cell's batched float64 closed loop of each model (same cell,
+    same batch, same seeds), each checked to run on the batched engine."""
+    from tmaze.models.batched import compile_batched
+    from tmaze.protocol import evaluate_controllers, train_controllers
+
+    out: dict = {}
+    for name in models:
+        # (the quick cell's units=100 applies to every model's reservoir alike)
+        cfg = compose([*(QUICK_CELL if quick else CELL), f"model={name}"])
+        controllers = [t.controller for t in train_controllers(cfg, progress=False)]
+        policy = compile_batched(controllers)
+        if policy is None:
+            raise SystemExit(f"model {name} does not run on the batched engine")
+        cfg.evaluator.engine, cfg.evaluator.dtype = "batched", "float64"
+        fast, times = timed(
+            lambda cfg=cfg, cs=controllers: evaluate_controllers(cfg, cs, progress=False), repeats
+        )
+        steps = robot_steps(fast)
+        out[name] = {
+            "layout": policy.layout,
+            "episodes": len(fast.outcome),
+            "robot_steps": steps,
+            "seconds": times,
+            "robot_steps_per_s": steps / min(times),
+        }
+        print(
+            f"  {name:16s} {out[name]['robot_steps_per_s']:10.0f} robot-steps/s"
+            f" ({policy.layout} layout, {len(fast.outcome)} episodes, best of {repeats})"
+        )
+    first = out[models[0]]["robot_steps_per_s"]
+    for name in models[1:]:
+        out[name]["ratio_to_" + models[0]] = out[name]["robot_steps_per_s"] / first
+        print(f"  {name} / {models[0]}: {out[name]['ratio_to_' + models[0]]:.2f}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny smoke run (seconds)")
@@ -512,7 +549,28 @@ def main(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="run section 2 only and replace it in --output (the other sections are kept)",
     )
+    parser.add_argument(
+        "--compare-models",
+        default=None,
+        help="comma-separated model configs (e.g. esn,adaptive_esn): only the cell's batched "
+        "closed loop of each, and their ratio to the first; prints, writes nothing",
+    )
     args = parser.parse_args(argv)
+    if args.compare_models:
+        threadpool_limits(1)
+        from hydra import compose, initialize_config_dir
+
+        from tmaze.config import register_configs
+
+        register_configs()
+        with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+            print("cell: batched float64 closed loop per model, same seeds and batch")
+            return bench_models(
+                lambda o: compose(config_name="paper", overrides=o),
+                args.compare_models.split(","),
+                args.repeats or 3,
+                args.quick,
+            )
     if args.only_whole_process:
         return rerun_whole_process(args)
     repeats = args.repeats or (1 if args.quick else 3)
