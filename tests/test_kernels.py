@@ -378,3 +378,108 @@ def test_a_kernel_is_found_through_a_package_entry_point(
     assert type(base.kernel_for(controllers[0].model.named_nodes["reservoir"])).__name__ == (
         "DoubledKernel"
     )
+
+
+REORDERED = """
+from reservoirpy.nodes import Reservoir
+
+from tmaze.models.kernels import Tolerance, register
+from tmaze.models.kernels.reservoir import ReservoirKernel, activate
+
+
+class Blend(Reservoir):
+    '''reservoirpy's update, written as x + lr (f - x): the same value up to rounding.'''
+
+    def _step(self, state, x):
+        s = state["out"]
+        f = self.activation(self.W @ s + self.Win @ x + self.bias)
+        return {"out": s + self.lr * (f - s)}
+
+
+class BlendKernel(ReservoirKernel):
+    '''The shipped update order, (1 - lr) x + lr f: not Blend's bits.'''
+
+    def forward(self, layout, op, w, state, inputs):
+        prev = state["out"]
+        pre = activate(op.activation, self.preactivation(layout, w, prev, inputs))
+        f = pre.reshape(prev.shape)
+        return {"out": (1 - self.LR) * prev + self.LR * f}
+
+
+@register(Blend)
+class Exact(BlendKernel):
+    step = Blend._step
+    LR = 0.3
+
+
+class Loose(Reservoir):
+    _step = Blend._step
+
+
+@register(Loose)
+class Declared(BlendKernel):
+    step = Blend._step
+    LR = 0.3
+    tolerance = Tolerance(rtol=1e-12, atol=1e-12)
+"""
+
+
+def test_a_declared_tolerance_is_what_the_probe_allows(
+    module, caplog: pytest.LogCaptureFixture
+) -> None:
+    name = module(REORDERED)
+    exact = [trained_from(config(name, "Blend", lr=0.3), k) for k in range(2)]
+    loose = [trained_from(config(name, "Loose", lr=0.3), k) for k in range(2)]
+    with caplog.at_level(logging.WARNING):
+        caplog.clear()
+        assert compile_batched(exact) is None  # claims bit-identity, is off by a rounding
+    (line,) = warnings_of(caplog)
+    assert "kernel Exact" in line
+    err = float(re.search(r"differs from Model\.step by (\S+) on a probe", line).group(1))
+    assert 0 < err < 1e-12
+    policy = compile_batched(loose)  # declares 1e-12: within it
+    assert policy is not None
+    u = generator(1, "test", "u").random((T, len(ASSIGNMENT), N_IN))
+    two = ASSIGNMENT % 2
+    np.testing.assert_allclose(batched(policy, two, u), reference(loose, two, u), rtol=0, atol=1e-9)
+
+
+MISDECLARED = """
+from reservoirpy.nodes import Reservoir
+
+from tmaze.models.kernels import register
+from tmaze.models.kernels.reservoir import ReservoirKernel
+
+
+class Plain(Reservoir):
+    def _step(self, state, x):
+        return super()._step(state, x)
+
+
+@register(Plain)
+class Misdeclared(ReservoirKernel):
+    step = Plain._step
+
+    def state_sizes(self, node):
+        return {"out": node.output_dim, "memory": 3}
+"""
+
+
+def test_a_kernel_declaring_state_its_node_does_not_carry_is_a_one_line_error(module) -> None:
+    cfg = config(module(MISDECLARED), "Plain")
+    x, y = demos(0)
+    model = build_model(cfg, seed=0, key=("c", 0))
+    with pytest.raises(KernelError, match="kernel Misdeclared of node reservoir") as err:
+        fit_controller(model, x, y, warmup=5, output_scale=SCALE)
+    assert "\n" not in str(err.value) and "'memory': (3,)" in str(err.value)
+
+
+def test_adaptive_esn_in_float32_agrees_to_its_precision() -> None:
+    controllers = [trained_from(model_config("adaptive_esn", units=30), k) for k in range(2)]
+    u = generator(1, "test", "u").random((T, len(ASSIGNMENT), N_IN))
+    assignment = ASSIGNMENT % 2
+    policy = compile_batched(controllers, dtype=np.float32)
+    assert policy is not None and policy.dtype == np.float32
+    out = batched(policy, assignment, u)
+    ref = reference(controllers, assignment, u)
+    np.testing.assert_allclose(out / SCALE, ref / SCALE, rtol=0, atol=1e-4)

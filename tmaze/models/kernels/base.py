@@ -156,6 +156,17 @@ class Kernel:
         raise NotImplementedError
 
 
+class PassThrough(Kernel):
+    """An ``input`` kernel: the node's one input is its output (``Input``, ``Output``)."""
+
+    kind = "input"
+
+    def forward(
+        self, layout: Any, op: Any, weights: Any, state: dict, inputs: list[np.ndarray]
+    ) -> dict[str, np.ndarray]:
+        return {"out": inputs[0]}
+
+
 _REGISTRY: dict[type, Kernel] = {}
 _entry_points_loaded = False
 
