@@ -9,6 +9,12 @@ batch in either memory layout (:meth:`Kernel.forward`).  It is declared next to 
 with :func:`register`; the shipped ``Input``, ``Output``, ``Reservoir`` and ``Ridge`` use the
 same decorator (``tmaze/models/kernels/{input,output,reservoir,ridge}.py``).
 
+State collection for training needs nothing more: the train stage runs the same kernels up
+to the graph's output readout and collects that readout's concatenated inputs
+(:func:`tmaze.models.batched.collect_states`), so a kernel's ``forward`` serves training,
+evaluation and serving alike; a ``readout`` kernel's :meth:`Kernel.check` is told whether its
+weights must be trained yet (``with_readout``).
+
 Which kernel runs a node (:func:`kernel_for`): the first class of the node's MRO that has a
 registered kernel *whose* ``step`` *is the node's resolved* ``_step``.  A ``Reservoir`` subclass
 that does not override ``_step`` (it changes only elementwise terms: ``lr``, ``bias``,
@@ -105,10 +111,6 @@ class Kernel:
         """Per-robot state carried between steps, ``{key of node.state: size}`` (``out``
         first); ``reservoir`` kernels only."""
         return {"out": int(node.output_dim)}
-
-    def trainable_output(self, node: Node) -> bool:
-        """Whether the node is fitted by the train stage (its ``reads`` may be unset then)."""
-        return False
 
     def activation(self, node: Node) -> Callable[..., Any] | None:
         """A function that is part of the compiled graph's identity (two controllers of one

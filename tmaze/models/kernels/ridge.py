@@ -29,9 +29,6 @@ class RidgeKernel(Kernel):
     step = Ridge._step
     reads = ("Wout", "bias")
 
-    def trainable_output(self, node: Node) -> bool:
-        return True
-
     def check(self, node: Node, with_readout: bool) -> str | None:
         if not with_readout:
             return None
