@@ -29,7 +29,7 @@ from tmaze.config import (
 from tmaze.demonstrator import Demonstrations, collect_demonstration_sets
 from tmaze.evaluate import EpisodeResults, evaluate_closed_loop
 from tmaze.models.controller import Controller
-from tmaze.models.graph import build_model
+from tmaze.models.graph import build_model, readout_teacher
 from tmaze.models.spectra import spectrum_cache
 from tmaze.report import wilson_interval
 from tmaze.train import fit_controllers
@@ -120,7 +120,7 @@ def _controller_setups(
         if spectra is not None:  # the same weights, the spectral radius from the cache
             spectra.attach(model)
         # draws the weights (uncached, the spectral radius is most of a controller's set-up)
-        model.initialize(demos[r].inputs[0], demos[r].targets[0])
+        model.initialize(demos[r].inputs[0], readout_teacher(model, demos[r].targets[0]))
         setups.append((demos[r], model))
         if bar is not None:
             bar.update()

@@ -11,6 +11,7 @@ from reservoirpy.nodes import Ridge
 
 from tmaze.models.batched import Engine, UnsupportedGraph, collect_states
 from tmaze.models.controller import Controller
+from tmaze.models.graph import readout_teacher, unsupervised
 
 logger = logging.getLogger(__name__)
 
@@ -60,12 +61,15 @@ def fit_controllers(
 
     Every episode starts from zero states (the paper's x(0) = 0); the first ``warmup`` steps
     of every episode (the robot standing still) are run but dropped from the regression.
+    Unsupervised nodes (``IPReservoir``) are fitted first, on the sensor sequences
+    (:func:`fit_unsupervised`); their readout's features are then collected on the batched
+    engine (whatever ``batched`` says: reservoirpy's ``Model.fit`` would refit them).
 
     Parameters
     ----------
     models : sequence of reservoirpy.Model
-        From :func:`tmaze.models.graph.build_model`, one graph; exactly one trainable node
-        each (the readout).  Trained in place.
+        From :func:`tmaze.models.graph.build_model`, one graph; exactly one supervised
+        trainable node each (the readout), besides unsupervised ones.  Trained in place.
     inputs : sequence of np.ndarray, each shape (N, T, I)
         Sensor readings [1] of each model's N demonstrations of T steps (same N, T, I).
     targets : sequence of np.ndarray, each shape (N, T, 2)
@@ -104,16 +108,27 @@ def fit_controllers(
     controllers, readouts, ys = [], [], []
     for model, (u, y) in zip(models, data, strict=True):
         controller = Controller(model, scale)
-        trainable = model.trainable_nodes
+        trainable = [n for n in model.trainable_nodes if not unsupervised(type(n))]
         if len(trainable) != 1:
-            raise ValueError(f"model {controller.name} must have exactly one trainable node")
+            raise ValueError(
+                f"model {controller.name} must have exactly one supervised trainable node"
+            )
         controllers.append(controller)
         readouts.append(trainable[0])
         ys.append(y / scale)
         if not model.initialized:  # draws the reservoir weights (spectral radius)
-            model.initialize(u[0], ys[-1][0])
+            model.initialize(u[0], readout_teacher(model, ys[-1][0]))
+        fit_unsupervised(model, u)
 
-    width = _feature_width(controllers, readouts) if batched else None
+    adapted = [n.name for n in models[0].trainable_nodes if unsupervised(type(n))]
+    width = _feature_width(controllers, readouts) if batched or adapted else None
+    if adapted and not width:
+        # reservoirpy's Model.fit would fit the unsupervised nodes again, on its own terms
+        raise ValueError(
+            f"model {controllers[0].name}: unsupervised node {adapted[0]} is fitted, but the "
+            "readout's features of a graph with unsupervised nodes are collected only on the "
+            "batched engine, which cannot run this graph (see the warning above)"
+        )
     results: list[tuple[Controller, dict[str, float]] | None] = [None] * len(models)
     chunks = _batches(data, warmup, width) if width else [[i] for i in range(len(models))]
     for chunk in chunks:
@@ -131,6 +146,49 @@ def fit_controllers(
                 None if feats is None else feats[j],
             )
     return results
+
+
+def fit_unsupervised(model: Model, inputs: np.ndarray) -> list[str]:
+    """Fit every unsupervised node of ``model`` on the demonstrations' sensor sequences, in
+    graph order, before its readout is fitted.
+
+    Such a node (reservoirpy ``fit`` without targets, :func:`tmaze.models.graph.unsupervised`)
+    reads the sensor input only (:func:`tmaze.models.graph.check_trainable`), so what it sees
+    is ``inputs`` itself.  A node with reservoirpy's ``partial_fit(x)`` (``IPReservoir``) is
+    run for ``node.epochs`` passes over the episodes in order, each episode from the zero
+    state (x(0) = 0, as everywhere in the pipeline) and from its first step (the stand-still
+    included: the same sequences the reservoir sees in closed loop); ``IPReservoir`` updates
+    its gains ``a`` and biases ``b`` at every step.  Any other is fitted by its own ``fit``
+    on the list of episodes after a reset (its epochs and state carry-over are its own).
+    Nothing is random: the result follows from the node's weights, i.e. the run seed.
+
+    Parameters
+    ----------
+    model : reservoirpy.Model
+        Initialised; its unsupervised nodes are fitted in place and left reset.
+    inputs : np.ndarray, shape (N, T, I)
+        Sensor readings [1] of N demonstration episodes of T steps.
+
+    Returns
+    -------
+    list of str
+        The names of the nodes fitted (empty for a graph without unsupervised nodes).
+    """
+    fitted = []
+    for node in model.execution_order:
+        if not unsupervised(type(node)):
+            continue
+        if callable(getattr(node, "partial_fit", None)):
+            for _ in range(int(node.epochs)):
+                for episode in inputs:
+                    node.reset()
+                    node.partial_fit(episode)
+        else:
+            node.reset()
+            node.fit(list(inputs))
+        node.reset()
+        fitted.append(str(node.name))
+    return fitted
 
 
 #: [bytes] readout features held at once by the batched path (episodes x steps x features

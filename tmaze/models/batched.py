@@ -60,6 +60,7 @@ from reservoirpy import activationsfunc as act
 from reservoirpy.node import Node, TrainableNode
 
 from tmaze.models.controller import Controller
+from tmaze.models.graph import readout_teacher, unsupervised
 from tmaze.models.kernels import Kernel, KernelError, NotTrained, Tolerance, kernel_for
 from tmaze.models.kernels.reservoir import ReservoirWeights  # noqa: F401 (re-exported)
 from tmaze.models.kernels.ridge import ReadoutWeights  # noqa: F401 (re-exported)
@@ -223,10 +224,11 @@ def _compile_graph(model: Model, model_name: str, with_readout: bool) -> tuple[l
             )
         )
     if not with_readout:
-        # Training features are the readout's inputs.  Anything that reads a trainable
-        # node's output is teacher-forced by reservoirpy's fit, which needs the targets.
+        # Training features are the readout's inputs.  Anything that reads a supervised
+        # trainable node's output is teacher-forced by reservoirpy's fit, which needs the
+        # targets; an unsupervised node (IPReservoir) is fitted before, and then just runs.
         for p, _d, _c in model.edges:
-            if isinstance(p, TrainableNode):
+            if isinstance(p, TrainableNode) and not unsupervised(type(p)):
                 raise UnsupportedGraph(
                     model_name, _node_label(p, index[p]), "feedback from a readout"
                 )
@@ -1141,7 +1143,9 @@ def collect_states(
         raise ValueError(f"start must be in [0, {t_len}), got {start}")
     for c, x in zip(group, x_all, strict=True):
         if not c.model.initialized:
-            c.model.initialize(x[0], np.zeros((t_len, len(c.output_scale))))
+            c.model.initialize(
+                x[0], readout_teacher(c.model, np.zeros((t_len, len(c.output_scale))))
+            )
     engine = Engine([c.model for c in group], [str(c.name) for c in group], dtype, False, layout)
     weights = engine.weights(np.arange(len(group)))
     state = engine.zeros(len(group), n)

@@ -115,6 +115,9 @@ ARGUMENT_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "lr_max": (_in_unit_interval, "a float in (0, 1]"),
     "scale_rate": (_in_unit_interval, "a float in (0, 1]"),
     "sensitivity": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
+    "mu": (_is_real, "a finite float (mean of the target distribution)"),
+    "sigma": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
+    "epochs": (lambda v: _is_int(v) and v >= 1, "an int >= 1"),
     "dtype": (lambda v: v == "float64", "float64 (the test precision is evaluator.dtype)"),
 }
 
@@ -437,15 +440,41 @@ def unsupervised(cls: type) -> bool:
 
 #: What the train stage can train, for the errors of :func:`check_trainable`.
 TRAINABLE_ALLOWED = (
-    "untrained nodes (e.g. Reservoir, NVAR, ES2N) and exactly one supervised trainable node "
-    "(e.g. Ridge), the readout, as the graph's only output"
+    "untrained nodes (e.g. Reservoir, NVAR, ES2N), unsupervised nodes (e.g. IPReservoir) fed "
+    "by the sensor input only, and exactly one supervised trainable node (e.g. Ridge), the "
+    "readout, as the graph's only output"
 )
 
 
+def unsupervised_nodes(spec: GraphSpec) -> list[str]:
+    """The nodes the train stage fits without targets (:func:`unsupervised`), config order."""
+    return [n for n, cls in spec.classes.items() if unsupervised(cls)]
+
+
+def readout_teacher(model: Model, y: Any) -> dict[str, Any]:
+    """``y`` as the teacher of the graph's output node only, for ``Model.initialize``.
+
+    reservoirpy maps an array teacher to *every* trainable node, an unsupervised one
+    (``IPReservoir``) included, whose output size it would then take for the target's; named,
+    it reaches the readout alone (the same for a graph whose one trainable node is the readout).
+
+    Parameters
+    ----------
+    model : reservoirpy.Model
+        With one output node (:func:`check_trainable`).
+    y : array-like
+        A target timestep or series (``(2,)`` or ``(T, 2)``).
+    """
+    return {model.outputs[0].name: y}
+
+
 def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") -> None:
-    """The one check of what the pipeline's train stage can train: one readout, fitted
-    supervised (:func:`tmaze.train.fit_controller` fits only the graph's output node, by
-    least squares or its own ``fit`` on the expert's commands), and no other trainable node.
+    """The one check of what the pipeline's train stage can train: unsupervised nodes
+    (reservoirpy ``fit`` without targets, e.g. ``IPReservoir``) that read the sensor input
+    only, fitted first on the demonstrations' sensor sequences
+    (:func:`tmaze.train.fit_unsupervised`); then one readout, fitted supervised
+    (:func:`tmaze.train.fit_controller` fits the graph's output node, by least squares or its
+    own ``fit`` on the expert's commands); and no other trainable node.
 
     Parameters
     ----------
@@ -459,9 +488,10 @@ def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") 
     Raises
     ------
     ConfigError
-        Naming the node: one trained unsupervised (``IPReservoir``: reservoirpy ``fit``
-        without targets, which the train stage does not run), a trainable node that is not
-        the readout, an output that is not trainable; or ``edges`` for more than one output.
+        Naming the node: an unsupervised one that is the output or reads anything but the
+        sensor input (another node's output, a delayed edge: the train stage feeds it the
+        demonstrations' sensor sequences only), a supervised trainable node that is not the
+        readout, an output that is not trainable; or ``edges`` for more than one output.
     """
     if len(outputs) != 1:
         raise ConfigError(
@@ -473,12 +503,27 @@ def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") 
     for n, cls in spec.classes.items():
         key = f"{prefix}.nodes.{n}._target_"
         if unsupervised(cls):
-            raise ConfigError(
-                key,
-                f"{cls.__name__} is trained unsupervised (reservoirpy fit without targets), "
-                "which the pipeline's train stage does not run",
-                TRAINABLE_ALLOWED,
-            )
+            if n == readout:
+                raise ConfigError(
+                    key,
+                    f"{cls.__name__} is the graph's output but is trained unsupervised "
+                    "(reservoirpy fit without targets): it cannot be the readout",
+                    TRAINABLE_ALLOWED,
+                )
+            sources = [(s, d) for s, d, t in spec.edges if t == n]
+            if sources != [(INPUT, 0)]:
+                shown_sources = ", ".join(
+                    f"{s}" + (f" (delay {d})" if d else "") for s, d in sources
+                )
+                raise ConfigError(
+                    key,
+                    f"{cls.__name__} is trained unsupervised on the sensor input, but node "
+                    f"{shown(n)} reads {shown_sources or 'nothing'}; the train stage feeds "
+                    "unsupervised nodes only the demonstrations' sensor sequences (one "
+                    "undelayed edge from input)",
+                    TRAINABLE_ALLOWED,
+                )
+            continue
         if spec.trainable[n] and n != readout:
             raise ConfigError(
                 key,
@@ -578,6 +623,7 @@ def build_model(model_cfg: DictConfig | Mapping[str, Any], seed: int, key: tuple
         argument the class does not take, a missing one, a nested mapping or a value outside
         :data:`ARGUMENT_RULES`; an edge to an unknown node; a bad or duplicate edge or delay;
         a cycle without delay; or a graph that does not have exactly one supervised trainable
-        node as its one output (:func:`check_trainable`).
+        node as its one output, or an unsupervised node not fed by the sensor input only
+        (:func:`check_trainable`).
     """
     return _build(model_cfg, seed, key, "model")

@@ -50,6 +50,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from tmaze.errors import ConfigError, shown
 from tmaze.models.controller import BEST_BY, INDEX_PATTERN, Controller, ControllerSet
+from tmaze.models.graph import readout_teacher
 from tmaze.models.sparse import INDEX_DTYPES, compressed_problem
 from tmaze.products import (
     MANIFEST,
@@ -298,7 +299,9 @@ def _reference_weights(
     model = build(model_cfg)
     outputs = model.outputs[0].name
     try:
-        model.initialize(np.zeros(dims["input"][0]), np.zeros(dims[outputs][1]))
+        model.initialize(
+            np.zeros(dims["input"][0]), readout_teacher(model, np.zeros(dims[outputs][1]))
+        )
     except (MemoryError, ValueError, TypeError) as err:
         problem = " ".join(str(err).split()) or type(err).__name__
         raise ProductError(
@@ -586,7 +589,7 @@ def load_controller_set(
         # readout feeds back
         x0, y0 = np.zeros(model.inputs[0].input_dim), np.zeros(model.outputs[0].output_dim)
         try:
-            model.initialize(x0, y0)
+            model.initialize(x0, readout_teacher(model, y0))
         except (ValueError, TypeError) as err:
             raise ProductError(
                 f"{directory}: weights of controller {i} do not fit ({err})"

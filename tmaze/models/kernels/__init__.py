@@ -3,7 +3,7 @@ its registry, and one module per shipped kind (``input``, ``output``, ``reservoi
 ``ridge``), each registering its kernel with the same :func:`register` a user's node uses.
 See ``docs/engine.md`` ("Kernels: giving a node the fast path")."""
 
-from tmaze.models.kernels import input, output, reservoir, ridge  # noqa: F401 (registers)
+from tmaze.models.kernels import input, ip_reservoir, output, reservoir, ridge  # noqa: F401
 from tmaze.models.kernels.base import (
     ENTRY_POINT_GROUP,
     Kernel,
