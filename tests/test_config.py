@@ -135,8 +135,10 @@ def demonstrate(cwd: Path, *args: str) -> subprocess.CompletedProcess:
         ("env.arm_width=15", "env.arm_width: got 15.0; allowed: > the robot's"),
         # a node the train stage cannot train is named for what it is, not as a graph error
         (
-            "model.nodes.reservoir._target_=reservoirpy.nodes.IPReservoir",
-            "model.nodes.reservoir._target_: IPReservoir is trained unsupervised",
+            "model.nodes.reservoir._target_=reservoirpy.nodes.LocalPlasticityReservoir",
+            "model.nodes.reservoir._target_: LocalPlasticityReservoir is trained unsupervised, "
+            "and the readout's features behind an unsupervised node are collected on the "
+            "batched engine only, where it cannot run (type LocalPlasticityReservoir",
         ),
         # a misspelt class offers the closest ones
         (

@@ -12,7 +12,7 @@ from reservoirpy import Model
 from reservoirpy.node import TrainableNode
 from reservoirpy.nodes import Reservoir, Ridge
 
-from tmaze.models.graph import build_model
+from tmaze.models.graph import build_model, unsupervised
 
 CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
 MODEL_NAMES = sorted(p.stem for p in (CONF_DIR / "model").glob("*.yaml"))
@@ -72,8 +72,14 @@ def test_every_model_config_builds_a_steppable_reservoirpy_model(name: str) -> N
     assert isinstance(model, Model)
     assert model.name == name
     assert [n.name for n in model.outputs] == ["readout"]
-    assert [type(n) for n in model.trainable_nodes] == [Ridge]
-    assert all(isinstance(n, TrainableNode) == (n.name == "readout") for n in model.nodes)
+    # one supervised trainable node, the readout; any other trainable one is unsupervised
+    # (ip_esn's IPReservoir), fitted first by the train stage
+    supervised = [n for n in model.trainable_nodes if not unsupervised(type(n))]
+    assert [type(n) for n in supervised] == [Ridge]
+    assert all(
+        (isinstance(n, TrainableNode) and not unsupervised(type(n))) == (n.name == "readout")
+        for n in model.nodes
+    )
     # every configured node is in the graph exactly once, under its config name
     assert set(model.named_nodes) == set(cfg.nodes) | {"input"}
     assert len(model.nodes) == len(cfg.nodes) + 1

@@ -410,12 +410,42 @@ def test_nodes_reservoirpy_trains_unsupervised_are_told_apart() -> None:
 
 
 def test_a_node_the_train_stage_cannot_train_is_named_as_such() -> None:
-    message = rejected("train", "model.nodes.reservoir._target_=reservoirpy.nodes.IPReservoir")
+    # unsupervised without a batched kernel: named, with why
+    message = rejected(
+        "train", "model.nodes.reservoir._target_=reservoirpy.nodes.LocalPlasticityReservoir"
+    )
     assert message.startswith(
-        "model.nodes.reservoir._target_: IPReservoir is trained unsupervised (reservoirpy fit "
-        "without targets), which the pipeline's train stage does not run; allowed: "
+        "model.nodes.reservoir._target_: LocalPlasticityReservoir is trained unsupervised, and "
+        "the readout's features behind an unsupervised node are collected on the batched "
+        "engine only, where it cannot run (type LocalPlasticityReservoir has no kernel: "
+        "declare one, docs/engine.md); allowed: "
     ), message
     assert "Reservoir" in message.split("allowed: ")[1] and "model.edges" not in message
+    # unsupervised after another node (here a reservoir): it is fed the sensor input only
+    cfg = _model()
+    cfg["nodes"] = {
+        "pre": {"_target_": "reservoirpy.nodes.Reservoir", "units": 10},
+        **cfg["nodes"],
+    }
+    cfg["nodes"]["reservoir"]["_target_"] = "reservoirpy.nodes.IPReservoir"
+    cfg["edges"] = [["input", "pre"], ["pre", "reservoir"], ["reservoir", "readout"]]
+    with pytest.raises(ConfigError) as err:
+        validate_model(cfg)
+    assert str(err.value).startswith(
+        "model.nodes.reservoir._target_: IPReservoir is trained unsupervised on the sensor "
+        "input, but node 'reservoir' reads pre; the train stage feeds unsupervised nodes only "
+        "the demonstrations' sensor sequences (one undelayed edge from input); allowed: "
+    ), str(err.value)
+    # unsupervised as the output: it cannot be the readout
+    cfg = _model()
+    cfg["nodes"] = {"reservoir": {"_target_": "reservoirpy.nodes.IPReservoir", "units": 10}}
+    cfg["edges"] = [["input", "reservoir"]]
+    with pytest.raises(
+        ConfigError,
+        match=r"^model\.nodes\.reservoir\._target_: IPReservoir "
+        r"is the graph's output but is trained unsupervised",
+    ):
+        validate_model(cfg)
     # a supervised trainable node before the readout: named too, not a graph-shape error
     cfg = _model()
     cfg["nodes"] = {"pre": {"_target_": "reservoirpy.nodes.Ridge"}, **cfg["nodes"]}

@@ -440,7 +440,8 @@ def unsupervised(cls: type) -> bool:
 
 #: What the train stage can train, for the errors of :func:`check_trainable`.
 TRAINABLE_ALLOWED = (
-    "untrained nodes (e.g. Reservoir, NVAR, ES2N), unsupervised nodes (e.g. IPReservoir) fed "
+    "untrained nodes (e.g. Reservoir, NVAR, ES2N), unsupervised nodes with a batched kernel "
+    "(e.g. IPReservoir) fed "
     "by the sensor input only, and exactly one supervised trainable node (e.g. Ridge), the "
     "readout, as the graph's only output"
 )
@@ -508,6 +509,17 @@ def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") 
                     key,
                     f"{cls.__name__} is the graph's output but is trained unsupervised "
                     "(reservoirpy fit without targets): it cannot be the readout",
+                    TRAINABLE_ALLOWED,
+                )
+            from tmaze.models.kernels import kernel_for_class  # imports the shipped kernels
+
+            kernel = kernel_for_class(cls)
+            if isinstance(kernel, str):
+                raise ConfigError(
+                    key,
+                    f"{cls.__name__} is trained unsupervised, and the readout's features "
+                    "behind an unsupervised node are collected on the batched engine only, "
+                    f"where it cannot run ({kernel}: declare one, docs/engine.md)",
                     TRAINABLE_ALLOWED,
                 )
             sources = [(s, d) for s, d, t in spec.edges if t == n]

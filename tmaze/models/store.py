@@ -6,7 +6,8 @@ A controllers product is a folder (see :mod:`tmaze.products`)::
                     and metadata: controller names, output scales, node dimensions
     model.yaml      the model graph config (conf/model/*.yaml, resolved)
     weights.npz     every array-valued attribute of every node of every controller
-                    (reservoirpy's W, Win, Wout, bias, ...), dense or scipy-sparse by parts
+                    (reservoirpy's W, Win, Wout, bias, ...; IPReservoir's adapted gains a
+                    and biases b), dense or scipy-sparse by parts
 
 The controllers of a product are a *set*: those of one (env, sensors) pair, controller ``i``
 being reservoir ``i``. A product that records each controller's training metrics (metadata
@@ -251,13 +252,25 @@ def _known_weights(
 ) -> dict[str, tuple[tuple[int, ...], bool]] | None:
     """``attr -> (shape, may be sparse)`` of the node classes whose weights are known, for a
     node of ``dims`` = (input_dim, output_dim); None for any other class."""
-    from reservoirpy.nodes import Input, Reservoir, Ridge
+    from reservoirpy.nodes import Input, IPReservoir, Reservoir, Ridge
 
     n_in, n_out = dims
     if type(node) is Input:
         return {}
     if type(node) is Reservoir:  # bias is a number (graph.ARGUMENT_RULES), never an array
         return {"W": ((n_out, n_out), True), "Win": ((n_out, n_in), True)}
+    if type(node) is IPReservoir:
+        # a, b: the gains and biases its unsupervised fit adapted (tmaze.train); bias is a
+        # number when the config gives one, else reservoirpy's drawn (units,) array
+        known = {
+            "W": ((n_out, n_out), True),
+            "Win": ((n_out, n_in), True),
+            "a": ((n_out,), False),
+            "b": ((n_out,), False),
+        }
+        if not isinstance(node.bias, (int, float)):
+            known["bias"] = ((n_out,), False)
+        return known
     if type(node) is Ridge:
         return {"Wout": ((n_in, n_out), False), "bias": ((n_out,), False)}
     return None
@@ -267,7 +280,7 @@ def _expected_dims(model: Any, dims: Mapping[str, list[int]]) -> dict[str, list[
     """Every node's [input_dim, output_dim] as the graph gives them for the product's sensor
     count, with reservoirpy's rule: a node reads the concatenated outputs of its parents (over
     delayed edges too) and the sensor vector if it is the input."""
-    from reservoirpy.nodes import Input, Reservoir, Ridge
+    from reservoirpy.nodes import Input, IPReservoir, Reservoir, Ridge
     from reservoirpy.utils.graphflow import find_indirect_parents
 
     n_in = dims["input"][0]
@@ -275,7 +288,7 @@ def _expected_dims(model: Any, dims: Mapping[str, list[int]]) -> dict[str, list[
     for node in model.nodes:
         if type(node) is Input:
             out[node.name] = n_in
-        elif type(node) is Reservoir:
+        elif type(node) in (Reservoir, IPReservoir):
             out[node.name] = int(node.units)
         elif type(node) is Ridge or node in model.outputs:
             out[node.name] = N_COMMANDS if node in model.outputs else dims[node.name][1]

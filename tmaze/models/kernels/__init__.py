@@ -11,6 +11,7 @@ from tmaze.models.kernels.base import (
     NotTrained,
     Tolerance,
     kernel_for,
+    kernel_for_class,
     register,
     registered,
 )
@@ -22,6 +23,7 @@ __all__ = [
     "NotTrained",
     "Tolerance",
     "kernel_for",
+    "kernel_for_class",
     "register",
     "registered",
 ]

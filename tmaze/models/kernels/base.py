@@ -226,17 +226,23 @@ def registered() -> dict[type, Kernel]:
 
 def kernel_for(node: Node) -> Kernel | str:
     """The kernel that runs ``node``, or why there is none (a short phrase)."""
-    _load_entry_points()
     if "_step" in vars(node):
         return "an instance-level _step"
-    step = type(node)._step
-    for cls in type(node).__mro__:
+    return kernel_for_class(type(node))
+
+
+def kernel_for_class(node_class: type) -> Kernel | str:
+    """The kernel that runs instances of ``node_class`` (:func:`kernel_for`, before any
+    instance exists), or why there is none (a short phrase)."""
+    _load_entry_points()
+    step = node_class._step
+    for cls in node_class.__mro__:
         kernel = _REGISTRY.get(cls)
         if kernel is not None and kernel.step is step:
             return kernel
-    if any(cls in _REGISTRY for cls in type(node).__mro__):
-        return f"type {type(node).__name__} overrides _step and declares no kernel"
-    return f"type {type(node).__name__} has no kernel"
+    if any(cls in _REGISTRY for cls in node_class.__mro__):
+        return f"type {node_class.__name__} overrides _step and declares no kernel"
+    return f"type {node_class.__name__} has no kernel"
 
 
 # --- helpers shared by the kernels ------------------------------------------------------------
