@@ -133,3 +133,23 @@ def test_a_planted_gain_is_refused_before_any_kernel_sees_it(
         load_controllers(d)
     assert "\n" not in str(err.value) and str(err.value).startswith(str(d / "weights.npz"))
     assert seen == []
+
+
+def test_trainer_batched_false_trains_the_same_adapted_controller(trained) -> None:
+    # reservoirpy's Model.fit would refit the IPReservoir on its own terms (its state carried
+    # across episodes): with an unsupervised node the features come from the engine anyway
+    _, controllers = trained
+    _, unbatched = adapted(0, 0, "trainer.batched=false")
+    for x, y in zip(gains(unbatched), gains(controllers[0]), strict=True):
+        assert np.array_equal(x, y)
+    readouts = [c.model.named_nodes["readout"] for c in (unbatched, controllers[0])]
+    assert np.array_equal(readouts[0].Wout, readouts[1].Wout)
+
+
+def test_the_cost_estimate_counts_an_ip_reservoir_as_a_reservoir() -> None:
+    from tmaze.budget import _network
+
+    esn = _network(compose_config("paper", ["model=esn"]).model, 7)
+    ip = _network(compose_config("paper", ["model=ip_esn"]).model, 7)
+    assert ip.state_size == esn.state_size and ip.features == esn.features
+    assert ip.ops_per_step == esn.ops_per_step

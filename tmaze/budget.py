@@ -51,9 +51,11 @@ class _Network:
 
 
 def _network(model_cfg: Any, n_inputs: int) -> _Network:
-    from tmaze.models.graph import INPUT, graph_spec
+    from tmaze.models.graph import INPUT, graph_spec, unsupervised
 
     spec = graph_spec(model_cfg)
+    # an unsupervised node (IPReservoir) is trained, but costs what a reservoir does
+    readout = {n: spec.trainable[n] and not unsupervised(c) for n, c in spec.classes.items()}
     sources: dict[str, list[str]] = {n: [] for n in spec.settings}
     for src, _, dst in spec.edges:
         sources[dst].append(src)
@@ -62,14 +64,14 @@ def _network(model_cfg: Any, n_inputs: int) -> _Network:
         for n, args in spec.settings.items():
             if isinstance(args.get("units"), int):
                 dims[n] = float(args["units"])
-            elif spec.trainable[n]:
+            elif readout[n]:
                 dims[n] = float(_COMMAND_DIM)
             else:  # activation-like nodes keep their input's size
                 dims[n] = sum(dims[s] for s in sources[n])
     ops = state = weight_bytes = init_ops = features = 0.0
     for n, args in spec.settings.items():
         fan_in = sum(dims[s] for s in sources[n])
-        if spec.trainable[n]:
+        if readout[n]:
             features = fan_in + 1
             ops += features * dims[n]
             weight_bytes += features * dims[n] * _FLOAT
