@@ -153,3 +153,62 @@ def test_the_cost_estimate_counts_an_ip_reservoir_as_a_reservoir() -> None:
     ip = _network(compose_config("paper", ["model=ip_esn"]).model, 7)
     assert ip.state_size == esn.state_size and ip.features == esn.features
     assert ip.ops_per_step == esn.ops_per_step
+
+
+def test_a_node_behind_a_reservoir_is_fitted_on_what_reaches_it(caplog) -> None:
+    from reservoirpy import Model
+
+    from tests.test_batched import SCALE, demos
+    from tmaze.models.graph import build_model
+    from tmaze.train import fit_controller, node_inputs
+
+    units = 60  # > its 20 + 6 inputs, with every input connected: Win has full column rank
+    cfg = {
+        "name": "deep_ip",
+        "nodes": {
+            "pre": {"_target_": "reservoirpy.nodes.Reservoir", "units": 20, "sr": 0.9},
+            "late": {"_target_": "reservoirpy.nodes.Reservoir", "units": 6, "sr": 0.9},
+            "ip": {
+                "_target_": "reservoirpy.nodes.IPReservoir",
+                "units": units,
+                "sr": 0.9,
+                "input_connectivity": 1.0,
+                "bias": 0.0,
+                "sigma": 0.1,
+                "epochs": 2,
+            },
+            "readout": {"_target_": "reservoirpy.nodes.Ridge", "ridge": 1e-4},
+        },
+        # pre's output and late's of 2 steps ago (reservoirpy joins each source once)
+        "edges": [
+            ["input", "pre"],
+            ["input", "late"],
+            ["pre", "ip"],
+            ["late", "ip", 2],
+            ["ip", "readout"],
+            ["late", "readout"],  # a graph has one output
+        ],
+    }
+    x, y = demos(0)
+    model = build_model(cfg, seed=0)
+    assert isinstance(model, Model)
+    with caplog.at_level(logging.WARNING):
+        fit_controller(model, x, y, warmup=5, output_scale=SCALE)
+    assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []
+    ip = model.named_nodes["ip"]
+    assert np.all(ip.a != 1.0) and np.all(ip.b != 0.0)
+    # what reservoirpy's own Model.step feeds the node, recovered from its update
+    # r(t) = W x(t-1) + Win u(t) + bias (lr = 1) by least squares on the full-rank Win
+    model.reset()
+    win, w = (ip.Win.toarray() if hasattr(ip.Win, "toarray") else ip.Win), ip.W
+    fed = node_inputs(model, ip, x[0])
+    prev = np.zeros(units)
+    for t, u in enumerate(x[0]):
+        model.step(u)
+        got = np.linalg.lstsq(win, ip.state["internal"] - w @ prev - ip.bias, rcond=None)[0]
+        np.testing.assert_allclose(got, fed[t], atol=1e-9)
+        prev = ip.state["out"].copy()
+    assert fed.shape == (len(x[0]), 26)
+    late = model.named_nodes["late"]
+    late.reset()
+    assert np.all(fed[:2, 20:] == 0) and np.array_equal(fed[2:, 20:], late.run(x[0])[:-2])

@@ -421,21 +421,22 @@ def test_a_node_the_train_stage_cannot_train_is_named_as_such() -> None:
         "declare one, docs/engine.md); allowed: "
     ), message
     assert "Reservoir" in message.split("allowed: ")[1] and "model.edges" not in message
-    # unsupervised after another node (here a reservoir): it is fed the sensor input only
+    # unsupervised behind a supervised trainable node, or behind a cycle: named, with why
     cfg = _model()
-    cfg["nodes"] = {
-        "pre": {"_target_": "reservoirpy.nodes.Reservoir", "units": 10},
-        **cfg["nodes"],
-    }
     cfg["nodes"]["reservoir"]["_target_"] = "reservoirpy.nodes.IPReservoir"
-    cfg["edges"] = [["input", "pre"], ["pre", "reservoir"], ["reservoir", "readout"]]
+    cfg["edges"] = [["input", "reservoir"], ["readout", "reservoir", 1], ["reservoir", "readout"]]
     with pytest.raises(ConfigError) as err:
         validate_model(cfg)
     assert str(err.value).startswith(
-        "model.nodes.reservoir._target_: IPReservoir is trained unsupervised on the sensor "
-        "input, but node 'reservoir' reads pre; the train stage feeds unsupervised nodes only "
-        "the demonstrations' sensor sequences (one undelayed edge from input); allowed: "
+        "model.nodes.reservoir._target_: IPReservoir is trained unsupervised on what its "
+        "upstream nodes give on the demonstrations, but node 'reservoir' reads trainable node "
+        "'readout' (Ridge), which is fitted only after the unsupervised nodes; allowed: "
     ), str(err.value)
+    cfg = _model()
+    cfg["nodes"]["reservoir"]["_target_"] = "reservoirpy.nodes.IPReservoir"
+    cfg["edges"] = [["input", "reservoir"], ["reservoir", "reservoir", 1], ["reservoir", "readout"]]
+    with pytest.raises(ConfigError, match=r"has a cycle upstream \(reservoir -> reservoir\)"):
+        validate_model(cfg)
     # unsupervised as the output: it cannot be the readout
     cfg = _model()
     cfg["nodes"] = {"reservoir": {"_target_": "reservoirpy.nodes.IPReservoir", "units": 10}}

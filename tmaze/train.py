@@ -7,6 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from reservoirpy import Model
+from reservoirpy.node import Node
 from reservoirpy.nodes import Ridge
 
 from tmaze.models.batched import Engine, UnsupportedGraph, collect_states
@@ -149,46 +150,105 @@ def fit_controllers(
 
 
 def fit_unsupervised(model: Model, inputs: np.ndarray) -> list[str]:
-    """Fit every unsupervised node of ``model`` on the demonstrations' sensor sequences, in
-    graph order, before its readout is fitted.
+    """Fit every unsupervised node of ``model`` on the demonstrations, in graph order, before
+    its readout is fitted.
 
     Such a node (reservoirpy ``fit`` without targets, :func:`tmaze.models.graph.unsupervised`)
-    reads the sensor input only (:func:`tmaze.models.graph.check_trainable`), so what it sees
-    is ``inputs`` itself.  A node with reservoirpy's ``partial_fit(x)`` (``IPReservoir``) is
-    run for ``node.epochs`` passes over the episodes in order, each episode from the zero
-    state (x(0) = 0, as everywhere in the pipeline) and from its first step (the stand-still
-    included: the same sequences the reservoir sees in closed loop); ``IPReservoir`` updates
-    its gains ``a`` and biases ``b`` at every step.  Any other is fitted by its own ``fit``
-    on the list of episodes after a reset (its epochs and state carry-over are its own).
-    Nothing is random: the result follows from the node's weights, i.e. the run seed.
+    is fitted on what reaches it on each demonstration episode: the outputs of its upstream
+    nodes (untrained ones, or unsupervised ones fitted before it), computed episode by episode
+    from the zero state, in reservoirpy's concatenation order (:func:`node_inputs`); for a node
+    right after ``input``, the sensor sequences themselves.  A node with reservoirpy's
+    ``partial_fit(x)`` (``IPReservoir``) is run for ``node.epochs`` passes over the episodes in
+    order, each episode from the zero state (x(0) = 0, as everywhere in the pipeline) and
+    from its first step (the stand-still included: the sequence the node sees in closed
+    loop); ``IPReservoir`` updates its gains ``a`` and biases ``b`` at every step.  Any other
+    is fitted by its own ``fit`` on the list of episodes after a reset (its epochs and state
+    carry-over are its own).  Nothing is random: the result follows from the nodes' weights,
+    i.e. the run seed.
 
     Parameters
     ----------
     model : reservoirpy.Model
-        Initialised; its unsupervised nodes are fitted in place and left reset.
+        Initialised, checked by :func:`tmaze.models.graph.check_trainable`; its unsupervised
+        nodes are fitted in place, and every node it ran is left reset.
     inputs : np.ndarray, shape (N, T, I)
         Sensor readings [1] of N demonstration episodes of T steps.
 
     Returns
     -------
     list of str
-        The names of the nodes fitted (empty for a graph without unsupervised nodes).
+        The names of the nodes fitted, in the order fitted (empty without unsupervised nodes).
     """
     fitted = []
     for node in model.execution_order:
         if not unsupervised(type(node)):
             continue
+        seen = [node_inputs(model, node, episode) for episode in inputs]
         if callable(getattr(node, "partial_fit", None)):
             for _ in range(int(node.epochs)):
-                for episode in inputs:
+                for episode in seen:
                     node.reset()
                     node.partial_fit(episode)
         else:
             node.reset()
-            node.fit(list(inputs))
+            node.fit(seen)
         node.reset()
         fitted.append(str(node.name))
     return fitted
+
+
+def node_inputs(model: Model, target: Node, episode: np.ndarray) -> np.ndarray:
+    """What ``target`` receives at each step of one episode from the zero state: its
+    upstream nodes run on ``episode`` (each by reservoirpy's own ``run``, from a reset), their
+    outputs joined as ``Model.step`` joins them (the model input if ``target`` is an input
+    node, then its undelayed parents, then its delayed edges, zeros before the delay).
+
+    Parameters
+    ----------
+    model : reservoirpy.Model
+        Initialised; ``target``'s upstream nodes are untrained or already fitted, and have no
+        cycle (:func:`tmaze.models.graph.check_trainable`).
+    target : reservoirpy.Node
+        A node of ``model``.
+    episode : np.ndarray, shape (T, I)
+        Sensor readings [1].
+
+    Returns
+    -------
+    np.ndarray, shape (T, target.input_dim)
+    """
+    delayed = [(p, d, c) for p, d, c in model.edges if d > 0]
+
+    def sources(node: Node) -> list[Node]:
+        return [*model.parents[node], *(p for p, _, c in delayed if c is node)]
+
+    # upstream nodes, each after its sources (a post-order: the upstream graph is acyclic)
+    order: list[Node] = []
+
+    def visit(node: Node) -> None:
+        for p in sources(node):
+            if p not in order:
+                visit(p)
+                order.append(p)
+
+    visit(target)
+    outputs: dict[Node, np.ndarray] = {}
+
+    def joined(node: Node) -> np.ndarray:
+        pieces = [episode] if node in model.inputs else []
+        pieces += [outputs[p] for p in model.parents[node]]
+        for p, d, c in delayed:
+            if c is node:  # reservoirpy's buffer: the source's output d steps ago, zeros first
+                late = np.zeros_like(outputs[p])
+                late[d:] = outputs[p][: len(late) - d]
+                pieces.append(late)
+        return pieces[0] if len(pieces) == 1 else np.concatenate(pieces, axis=1)
+
+    for node in order:
+        node.reset()
+        outputs[node] = np.asarray(node.run(joined(node)))
+        node.reset()
+    return joined(target)
 
 
 #: [bytes] readout features held at once by the batched path (episodes x steps x features

@@ -441,9 +441,8 @@ def unsupervised(cls: type) -> bool:
 #: What the train stage can train, for the errors of :func:`check_trainable`.
 TRAINABLE_ALLOWED = (
     "untrained nodes (e.g. Reservoir, NVAR, ES2N), unsupervised nodes with a batched kernel "
-    "(e.g. IPReservoir) fed "
-    "by the sensor input only, and exactly one supervised trainable node (e.g. Ridge), the "
-    "readout, as the graph's only output"
+    "(e.g. IPReservoir) behind no cycle and no supervised trainable node, and exactly one "
+    "supervised trainable node (e.g. Ridge), the readout, as the graph's only output"
 )
 
 
@@ -469,10 +468,43 @@ def readout_teacher(model: Model, y: Any) -> dict[str, Any]:
     return {model.outputs[0].name: y}
 
 
+def _upstream_problem(spec: GraphSpec, node: str) -> str | None:
+    """Why the train stage cannot compute what ``node`` receives on the demonstrations
+    before the readout is fitted (None: it can): a supervised trainable node upstream (fitted
+    only after it) or a cycle upstream (the upstream nodes are run one after another)."""
+    sources: dict[str, list[str]] = {}
+    for s, _, t in spec.edges:
+        sources.setdefault(t, []).append(s)
+    done: set[str] = set()
+    path: list[str] = []
+
+    def visit(n: str) -> str | None:
+        path.append(n)
+        for s in sources.get(n, []):
+            if s in path:
+                cycle = " -> ".join([*path[path.index(s) :], s])
+                return f"has a cycle upstream ({cycle}), which it cannot be fitted behind"
+            if s in done or s == INPUT:
+                continue
+            if spec.trainable[s] and not unsupervised(spec.classes[s]):
+                return (
+                    f"reads trainable node {shown(s)} ({spec.classes[s].__name__}), which is "
+                    "fitted only after the unsupervised nodes"
+                )
+            why = visit(s)
+            if why is not None:
+                return why
+            done.add(s)
+        path.pop()
+        return None
+
+    return visit(node)
+
+
 def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") -> None:
     """The one check of what the pipeline's train stage can train: unsupervised nodes
-    (reservoirpy ``fit`` without targets, e.g. ``IPReservoir``) that read the sensor input
-    only, fitted first on the demonstrations' sensor sequences
+    (reservoirpy ``fit`` without targets, e.g. ``IPReservoir``) with a batched kernel, fitted
+    first, in graph order, on what their upstream nodes give on the demonstrations
     (:func:`tmaze.train.fit_unsupervised`); then one readout, fitted supervised
     (:func:`tmaze.train.fit_controller` fits the graph's output node, by least squares or its
     own ``fit`` on the expert's commands); and no other trainable node.
@@ -489,10 +521,9 @@ def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") 
     Raises
     ------
     ConfigError
-        Naming the node: an unsupervised one that is the output or reads anything but the
-        sensor input (another node's output, a delayed edge: the train stage feeds it the
-        demonstrations' sensor sequences only), a supervised trainable node that is not the
-        readout, an output that is not trainable; or ``edges`` for more than one output.
+        Naming the node: an unsupervised one that is the output, has no batched kernel, or
+        has a supervised trainable node or a cycle upstream; a supervised trainable node that
+        is not the readout, an output that is not trainable; or ``edges`` for more than one output.
     """
     if len(outputs) != 1:
         raise ConfigError(
@@ -522,17 +553,12 @@ def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") 
                     f"where it cannot run ({kernel}: declare one, docs/engine.md)",
                     TRAINABLE_ALLOWED,
                 )
-            sources = [(s, d) for s, d, t in spec.edges if t == n]
-            if sources != [(INPUT, 0)]:
-                shown_sources = ", ".join(
-                    f"{s}" + (f" (delay {d})" if d else "") for s, d in sources
-                )
+            why = _upstream_problem(spec, n)
+            if why is not None:
                 raise ConfigError(
                     key,
-                    f"{cls.__name__} is trained unsupervised on the sensor input, but node "
-                    f"{shown(n)} reads {shown_sources or 'nothing'}; the train stage feeds "
-                    "unsupervised nodes only the demonstrations' sensor sequences (one "
-                    "undelayed edge from input)",
+                    f"{cls.__name__} is trained unsupervised on what its upstream nodes give "
+                    f"on the demonstrations, but node {shown(n)} {why}",
                     TRAINABLE_ALLOWED,
                 )
             continue
@@ -635,7 +661,7 @@ def build_model(model_cfg: DictConfig | Mapping[str, Any], seed: int, key: tuple
         argument the class does not take, a missing one, a nested mapping or a value outside
         :data:`ARGUMENT_RULES`; an edge to an unknown node; a bad or duplicate edge or delay;
         a cycle without delay; or a graph that does not have exactly one supervised trainable
-        node as its one output, or an unsupervised node not fed by the sensor input only
+        node as its one output, or an unsupervised node it cannot fit first
         (:func:`check_trainable`).
     """
     return _build(model_cfg, seed, key, "model")
