@@ -74,18 +74,20 @@ def test_ip_reservoir_adapts_in_the_train_stage_deterministically(trained, caplo
     assert np.abs(gains(longer)[0] - 1).mean() > np.abs(a - 1).mean()
 
 
-def test_the_adapted_node_runs_on_the_batched_engine_bit_for_bit(trained) -> None:
+@pytest.mark.parametrize("layout", ["sparse", "dense"])
+def test_the_adapted_node_runs_on_the_batched_engine_bit_for_bit(trained, layout: str) -> None:
     _, controllers = trained
     node = controllers[0].model.named_nodes["reservoir"]
     assert isinstance(kernel_for(node), IPReservoirKernel)
-    # the probe steps IPReservoir's own _step beside the kernel: exact on the sparse layout
-    engine = Engine([c.model for c in controllers], ["a", "b", "c"], with_readout=True)
+    # the probe steps IPReservoir's own _step beside the kernel
+    names = ["a", "b", "c"]
+    engine = Engine([c.model for c in controllers], names, with_readout=True, layout=layout)
     engine.verify([c.model for c in controllers])
-    assert engine.exact
+    assert engine.exact == (layout == "sparse")  # dense: one GEMM, equal to rounding
     u = generator(1, "test", "u").random((T, len(ASSIGNMENT), controllers[0].n_inputs))
-    policy = compile_batched(controllers, layout="sparse")
-    assert policy is not None and policy.layout == "sparse"
-    assert_agree(batched(policy, ASSIGNMENT, u), reference(controllers, ASSIGNMENT, u), "sparse")
+    policy = compile_batched(controllers, layout=layout)
+    assert policy is not None and policy.layout == layout
+    assert_agree(batched(policy, ASSIGNMENT, u), reference(controllers, ASSIGNMENT, u), layout)
 
 
 def test_saved_and_reloaded_controllers_reproduce_the_adapted_node(trained, tmp_path) -> None:
