@@ -21,6 +21,7 @@ from tmaze.models.store import load_controllers, save_controllers
 from tmaze.products import ProductError, sha256_file
 from tmaze.protocol import train_one
 from tmaze.rng import generator
+from tmaze.serve.engine import ENGINES, make_engine
 
 UNITS = 40
 
@@ -214,3 +215,17 @@ def test_a_node_behind_a_reservoir_is_fitted_on_what_reaches_it(caplog) -> None:
     late = model.named_nodes["late"]
     late.reset()
     assert np.all(fed[:2, 20:] == 0) and np.array_equal(fed[2:, 20:], late.run(x[0])[:-2])
+
+
+@pytest.mark.parametrize("kind", ENGINES)
+def test_the_serve_engines_step_the_adapted_node_exactly(trained, kind) -> None:
+    from tests.test_serve import reference_commands
+
+    _, controllers = trained
+    engine = make_engine(controllers[:2], kind)
+    assert engine.name == kind  # the sessions engine compiled the IPReservoir kernel
+    handles = np.array([engine.open(c) for c in (0, 1)])
+    u = generator(2, "test", "serve").random((2, 20, controllers[0].n_inputs))
+    got = np.stack([engine.step(handles, u[:, t]) for t in range(u.shape[1])], axis=1)
+    for j in range(2):
+        assert np.array_equal(got[j], reference_commands(controllers[j], u[j]))
