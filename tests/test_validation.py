@@ -410,12 +410,43 @@ def test_nodes_reservoirpy_trains_unsupervised_are_told_apart() -> None:
 
 
 def test_a_node_the_train_stage_cannot_train_is_named_as_such() -> None:
-    message = rejected("train", "model.nodes.reservoir._target_=reservoirpy.nodes.IPReservoir")
+    # unsupervised without a batched kernel: named, with why
+    message = rejected(
+        "train", "model.nodes.reservoir._target_=reservoirpy.nodes.LocalPlasticityReservoir"
+    )
     assert message.startswith(
-        "model.nodes.reservoir._target_: IPReservoir is trained unsupervised (reservoirpy fit "
-        "without targets), which the pipeline's train stage does not run; allowed: "
+        "model.nodes.reservoir._target_: LocalPlasticityReservoir is trained unsupervised, and "
+        "the readout's features behind an unsupervised node are collected on the batched "
+        "engine only, where it cannot run (type LocalPlasticityReservoir has no kernel: "
+        "declare one, docs/engine.md); allowed: "
     ), message
     assert "Reservoir" in message.split("allowed: ")[1] and "model.edges" not in message
+    # unsupervised behind a supervised trainable node, or behind a cycle: named, with why
+    cfg = _model()
+    cfg["nodes"]["reservoir"]["_target_"] = "reservoirpy.nodes.IPReservoir"
+    cfg["edges"] = [["input", "reservoir"], ["readout", "reservoir", 1], ["reservoir", "readout"]]
+    with pytest.raises(ConfigError) as err:
+        validate_model(cfg)
+    assert str(err.value).startswith(
+        "model.nodes.reservoir._target_: IPReservoir is trained unsupervised on what its "
+        "upstream nodes give on the demonstrations, but node 'reservoir' reads trainable node "
+        "'readout' (Ridge), which is fitted only after the unsupervised nodes; allowed: "
+    ), str(err.value)
+    cfg = _model()
+    cfg["nodes"]["reservoir"]["_target_"] = "reservoirpy.nodes.IPReservoir"
+    cfg["edges"] = [["input", "reservoir"], ["reservoir", "reservoir", 1], ["reservoir", "readout"]]
+    with pytest.raises(ConfigError, match=r"has a cycle upstream \(reservoir -> reservoir\)"):
+        validate_model(cfg)
+    # unsupervised as the output: it cannot be the readout
+    cfg = _model()
+    cfg["nodes"] = {"reservoir": {"_target_": "reservoirpy.nodes.IPReservoir", "units": 10}}
+    cfg["edges"] = [["input", "reservoir"]]
+    with pytest.raises(
+        ConfigError,
+        match=r"^model\.nodes\.reservoir\._target_: IPReservoir "
+        r"is the graph's output but is trained unsupervised",
+    ):
+        validate_model(cfg)
     # a supervised trainable node before the readout: named too, not a graph-shape error
     cfg = _model()
     cfg["nodes"] = {"pre": {"_target_": "reservoirpy.nodes.Ridge"}, **cfg["nodes"]}

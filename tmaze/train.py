@@ -7,10 +7,12 @@ from collections.abc import Sequence
 
 import numpy as np
 from reservoirpy import Model
+from reservoirpy.node import Node
 from reservoirpy.nodes import Ridge
 
 from tmaze.models.batched import Engine, UnsupportedGraph, collect_states
 from tmaze.models.controller import Controller
+from tmaze.models.graph import readout_teacher, unsupervised
 
 logger = logging.getLogger(__name__)
 
@@ -60,12 +62,15 @@ def fit_controllers(
 
     Every episode starts from zero states (the paper's x(0) = 0); the first ``warmup`` steps
     of every episode (the robot standing still) are run but dropped from the regression.
+    Unsupervised nodes (``IPReservoir``) are fitted first, on the sensor sequences
+    (:func:`fit_unsupervised`); their readout's features are then collected on the batched
+    engine (whatever ``batched`` says: reservoirpy's ``Model.fit`` would refit them).
 
     Parameters
     ----------
     models : sequence of reservoirpy.Model
-        From :func:`tmaze.models.graph.build_model`, one graph; exactly one trainable node
-        each (the readout).  Trained in place.
+        From :func:`tmaze.models.graph.build_model`, one graph; exactly one supervised
+        trainable node each (the readout), besides unsupervised ones.  Trained in place.
     inputs : sequence of np.ndarray, each shape (N, T, I)
         Sensor readings [1] of each model's N demonstrations of T steps (same N, T, I).
     targets : sequence of np.ndarray, each shape (N, T, 2)
@@ -104,16 +109,27 @@ def fit_controllers(
     controllers, readouts, ys = [], [], []
     for model, (u, y) in zip(models, data, strict=True):
         controller = Controller(model, scale)
-        trainable = model.trainable_nodes
+        trainable = [n for n in model.trainable_nodes if not unsupervised(type(n))]
         if len(trainable) != 1:
-            raise ValueError(f"model {controller.name} must have exactly one trainable node")
+            raise ValueError(
+                f"model {controller.name} must have exactly one supervised trainable node"
+            )
         controllers.append(controller)
         readouts.append(trainable[0])
         ys.append(y / scale)
         if not model.initialized:  # draws the reservoir weights (spectral radius)
-            model.initialize(u[0], ys[-1][0])
+            model.initialize(u[0], readout_teacher(model, ys[-1][0]))
+        fit_unsupervised(model, u)
 
-    width = _feature_width(controllers, readouts) if batched else None
+    adapted = [n.name for n in models[0].trainable_nodes if unsupervised(type(n))]
+    width = _feature_width(controllers, readouts) if batched or adapted else None
+    if adapted and not width:
+        # reservoirpy's Model.fit would fit the unsupervised nodes again, on its own terms
+        raise ValueError(
+            f"model {controllers[0].name}: unsupervised node {adapted[0]} is fitted, but the "
+            "readout's features of a graph with unsupervised nodes are collected only on the "
+            "batched engine, which cannot run this graph (see the warning above)"
+        )
     results: list[tuple[Controller, dict[str, float]] | None] = [None] * len(models)
     chunks = _batches(data, warmup, width) if width else [[i] for i in range(len(models))]
     for chunk in chunks:
@@ -133,6 +149,108 @@ def fit_controllers(
     return results
 
 
+def fit_unsupervised(model: Model, inputs: np.ndarray) -> list[str]:
+    """Fit every unsupervised node of ``model`` on the demonstrations, in graph order, before
+    its readout is fitted.
+
+    Such a node (reservoirpy ``fit`` without targets, :func:`tmaze.models.graph.unsupervised`)
+    is fitted on what reaches it on each demonstration episode: the outputs of its upstream
+    nodes (untrained ones, or unsupervised ones fitted before it), computed episode by episode
+    from the zero state, in reservoirpy's concatenation order (:func:`node_inputs`); for a node
+    right after ``input``, the sensor sequences themselves.  A node with reservoirpy's
+    ``partial_fit(x)`` (``IPReservoir``) is run for ``node.epochs`` passes over the episodes in
+    order, each episode from the zero state (x(0) = 0, as everywhere in the pipeline) and
+    from its first step (the stand-still included: the sequence the node sees in closed
+    loop); ``IPReservoir`` updates its gains ``a`` and biases ``b`` at every step.  Any other
+    is fitted by its own ``fit`` on the list of episodes after a reset (its epochs and state
+    carry-over are its own).  Nothing is random: the result follows from the nodes' weights,
+    i.e. the run seed.
+
+    Parameters
+    ----------
+    model : reservoirpy.Model
+        Initialised, checked by :func:`tmaze.models.graph.check_trainable`; its unsupervised
+        nodes are fitted in place, and every node it ran is left reset.
+    inputs : np.ndarray, shape (N, T, I)
+        Sensor readings [1] of N demonstration episodes of T steps.
+
+    Returns
+    -------
+    list of str
+        The names of the nodes fitted, in the order fitted (empty without unsupervised nodes).
+    """
+    fitted = []
+    for node in model.execution_order:
+        if not unsupervised(type(node)):
+            continue
+        seen = [node_inputs(model, node, episode) for episode in inputs]
+        if callable(getattr(node, "partial_fit", None)):
+            for _ in range(int(node.epochs)):
+                for episode in seen:
+                    node.reset()
+                    node.partial_fit(episode)
+        else:
+            node.reset()
+            node.fit(seen)
+        node.reset()
+        fitted.append(str(node.name))
+    return fitted
+
+
+def node_inputs(model: Model, target: Node, episode: np.ndarray) -> np.ndarray:
+    """What ``target`` receives at each step of one episode from the zero state: its
+    upstream nodes run on ``episode`` (each by reservoirpy's own ``run``, from a reset), their
+    outputs joined as ``Model.step`` joins them (the model input if ``target`` is an input
+    node, then its undelayed parents, then its delayed edges, zeros before the delay).
+
+    Parameters
+    ----------
+    model : reservoirpy.Model
+        Initialised; ``target``'s upstream nodes are untrained or already fitted, and have no
+        cycle (:func:`tmaze.models.graph.check_trainable`).
+    target : reservoirpy.Node
+        A node of ``model``.
+    episode : np.ndarray, shape (T, I)
+        Sensor readings [1].
+
+    Returns
+    -------
+    np.ndarray, shape (T, target.input_dim)
+    """
+    delayed = [(p, d, c) for p, d, c in model.edges if d > 0]
+
+    def sources(node: Node) -> list[Node]:
+        return [*model.parents[node], *(p for p, _, c in delayed if c is node)]
+
+    # upstream nodes, each after its sources (a post-order: the upstream graph is acyclic)
+    order: list[Node] = []
+
+    def visit(node: Node) -> None:
+        for p in sources(node):
+            if p not in order:
+                visit(p)
+                order.append(p)
+
+    visit(target)
+    outputs: dict[Node, np.ndarray] = {}
+
+    def joined(node: Node) -> np.ndarray:
+        pieces = [episode] if node in model.inputs else []
+        pieces += [outputs[p] for p in model.parents[node]]
+        for p, d, c in delayed:
+            if c is node:  # reservoirpy's buffer: the source's output d steps ago, zeros first
+                late = np.zeros_like(outputs[p])
+                late[d:] = outputs[p][: len(late) - d]
+                pieces.append(late)
+        return pieces[0] if len(pieces) == 1 else np.concatenate(pieces, axis=1)
+
+    for node in order:
+        node.reset()
+        outputs[node] = np.asarray(node.run(joined(node)))
+        node.reset()
+    return joined(target)
+
+
 #: [bytes] readout features held at once by the batched path (episodes x steps x features
 #: of several models)
 FEATURE_BUDGET = 64 * 2**20
@@ -149,7 +267,9 @@ def _feature_width(controllers: list[Controller], readouts: list) -> int | None:
             return None
     first = controllers[0]
     try:  # compiling the graph checks it; the weights are copied again for each batch
-        return Engine([first.model], [str(first.name)], with_readout=False).out_op.input_dim
+        engine = Engine([first.model], [str(first.name)], with_readout=False)
+        engine.verify([first.model])  # every kernel against the nodes' own _step
+        return engine.out_op.input_dim
     except UnsupportedGraph as err:
         logger.warning("%s", err)
         return None

@@ -51,8 +51,9 @@ from tmaze.errors import NAME_ALLOWED, ConfigError, is_safe_name, shown
 #: Reserved source name for the sensor vector in ``edges``.
 INPUT = "input"
 
-#: Modules whose node classes every model config may use.
-NODE_MODULES = ("reservoirpy.nodes",)
+#: Modules whose node classes every model config may use (tmaze's own nodes: the adaptive
+#: reservoir of ``model=adaptive_esn``).
+NODE_MODULES = ("reservoirpy.nodes", "tmaze.models.nodes")
 
 #: Keys of a model config.
 MODEL_KEYS = ("name", "nodes", "edges", "allowed_modules")
@@ -110,6 +111,13 @@ ARGUMENT_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "learning_rate": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
     "alpha": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
     "forgetting": (_in_unit_interval, "a float in (0, 1]"),
+    "lr_min": (_in_unit_interval, "a float in (0, 1]"),
+    "lr_max": (_in_unit_interval, "a float in (0, 1]"),
+    "scale_rate": (_in_unit_interval, "a float in (0, 1]"),
+    "sensitivity": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
+    "mu": (_is_real, "a finite float (mean of the target distribution)"),
+    "sigma": (lambda v: _is_real(v) and v > 0, "a finite float > 0"),
+    "epochs": (lambda v: _is_int(v) and v >= 1, "an int >= 1"),
     "dtype": (lambda v: v == "float64", "float64 (the test precision is evaluator.dtype)"),
 }
 
@@ -432,15 +440,74 @@ def unsupervised(cls: type) -> bool:
 
 #: What the train stage can train, for the errors of :func:`check_trainable`.
 TRAINABLE_ALLOWED = (
-    "untrained nodes (e.g. Reservoir, NVAR, ES2N) and exactly one supervised trainable node "
-    "(e.g. Ridge), the readout, as the graph's only output"
+    "untrained nodes (e.g. Reservoir, NVAR, ES2N), unsupervised nodes with a batched kernel "
+    "(e.g. IPReservoir) behind no cycle and no supervised trainable node, and exactly one "
+    "supervised trainable node (e.g. Ridge), the readout, as the graph's only output"
 )
 
 
+def unsupervised_nodes(spec: GraphSpec) -> list[str]:
+    """The nodes the train stage fits without targets (:func:`unsupervised`), config order."""
+    return [n for n, cls in spec.classes.items() if unsupervised(cls)]
+
+
+def readout_teacher(model: Model, y: Any) -> dict[str, Any]:
+    """``y`` as the teacher of the graph's output node only, for ``Model.initialize``.
+
+    reservoirpy maps an array teacher to *every* trainable node, an unsupervised one
+    (``IPReservoir``) included, whose output size it would then take for the target's; named,
+    it reaches the readout alone (the same for a graph whose one trainable node is the readout).
+
+    Parameters
+    ----------
+    model : reservoirpy.Model
+        With one output node (:func:`check_trainable`).
+    y : array-like
+        A target timestep or series (``(2,)`` or ``(T, 2)``).
+    """
+    return {model.outputs[0].name: y}
+
+
+def _upstream_problem(spec: GraphSpec, node: str) -> str | None:
+    """Why the train stage cannot compute what ``node`` receives on the demonstrations
+    before the readout is fitted (None: it can): a supervised trainable node upstream (fitted
+    only after it) or a cycle upstream (the upstream nodes are run one after another)."""
+    sources: dict[str, list[str]] = {}
+    for s, _, t in spec.edges:
+        sources.setdefault(t, []).append(s)
+    done: set[str] = set()
+    path: list[str] = []
+
+    def visit(n: str) -> str | None:
+        path.append(n)
+        for s in sources.get(n, []):
+            if s in path:
+                cycle = " -> ".join([*path[path.index(s) :], s])
+                return f"has a cycle upstream ({cycle}), which it cannot be fitted behind"
+            if s in done or s == INPUT:
+                continue
+            if spec.trainable[s] and not unsupervised(spec.classes[s]):
+                return (
+                    f"reads trainable node {shown(s)} ({spec.classes[s].__name__}), which is "
+                    "fitted only after the unsupervised nodes"
+                )
+            why = visit(s)
+            if why is not None:
+                return why
+            done.add(s)
+        path.pop()
+        return None
+
+    return visit(node)
+
+
 def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") -> None:
-    """The one check of what the pipeline's train stage can train: one readout, fitted
-    supervised (:func:`tmaze.train.fit_controller` fits only the graph's output node, by
-    least squares or its own ``fit`` on the expert's commands), and no other trainable node.
+    """The one check of what the pipeline's train stage can train: unsupervised nodes
+    (reservoirpy ``fit`` without targets, e.g. ``IPReservoir``) with a batched kernel, fitted
+    first, in graph order, on what their upstream nodes give on the demonstrations
+    (:func:`tmaze.train.fit_unsupervised`); then one readout, fitted supervised
+    (:func:`tmaze.train.fit_controller` fits the graph's output node, by least squares or its
+    own ``fit`` on the expert's commands); and no other trainable node.
 
     Parameters
     ----------
@@ -454,9 +521,9 @@ def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") 
     Raises
     ------
     ConfigError
-        Naming the node: one trained unsupervised (``IPReservoir``: reservoirpy ``fit``
-        without targets, which the train stage does not run), a trainable node that is not
-        the readout, an output that is not trainable; or ``edges`` for more than one output.
+        Naming the node: an unsupervised one that is the output, has no batched kernel, or
+        has a supervised trainable node or a cycle upstream; a supervised trainable node that
+        is not the readout, an output that is not trainable; or ``edges`` for more than one output.
     """
     if len(outputs) != 1:
         raise ConfigError(
@@ -468,12 +535,33 @@ def check_trainable(spec: GraphSpec, outputs: list[str], prefix: str = "model") 
     for n, cls in spec.classes.items():
         key = f"{prefix}.nodes.{n}._target_"
         if unsupervised(cls):
-            raise ConfigError(
-                key,
-                f"{cls.__name__} is trained unsupervised (reservoirpy fit without targets), "
-                "which the pipeline's train stage does not run",
-                TRAINABLE_ALLOWED,
-            )
+            if n == readout:
+                raise ConfigError(
+                    key,
+                    f"{cls.__name__} is the graph's output but is trained unsupervised "
+                    "(reservoirpy fit without targets): it cannot be the readout",
+                    TRAINABLE_ALLOWED,
+                )
+            from tmaze.models.kernels import kernel_for_class  # imports the shipped kernels
+
+            kernel = kernel_for_class(cls)
+            if isinstance(kernel, str):
+                raise ConfigError(
+                    key,
+                    f"{cls.__name__} is trained unsupervised, and the readout's features "
+                    "behind an unsupervised node are collected on the batched engine only, "
+                    f"where it cannot run ({kernel}: declare one, docs/engine.md)",
+                    TRAINABLE_ALLOWED,
+                )
+            why = _upstream_problem(spec, n)
+            if why is not None:
+                raise ConfigError(
+                    key,
+                    f"{cls.__name__} is trained unsupervised on what its upstream nodes give "
+                    f"on the demonstrations, but node {shown(n)} {why}",
+                    TRAINABLE_ALLOWED,
+                )
+            continue
         if spec.trainable[n] and n != readout:
             raise ConfigError(
                 key,
@@ -573,6 +661,7 @@ def build_model(model_cfg: DictConfig | Mapping[str, Any], seed: int, key: tuple
         argument the class does not take, a missing one, a nested mapping or a value outside
         :data:`ARGUMENT_RULES`; an edge to an unknown node; a bad or duplicate edge or delay;
         a cycle without delay; or a graph that does not have exactly one supervised trainable
-        node as its one output (:func:`check_trainable`).
+        node as its one output, or an unsupervised node it cannot fit first
+        (:func:`check_trainable`).
     """
     return _build(model_cfg, seed, key, "model")
