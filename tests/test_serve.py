@@ -620,6 +620,35 @@ def test_idle_sessions_expire(serve, sensors) -> None:
     assert served.server.stats.sessions_expired == 1
 
 
+def test_a_client_that_spoke_while_the_server_was_held_up_is_not_idle(serve, sensors) -> None:
+    """In CI a fuzz case's flood kept the server from reading for longer than the idle
+    timeout, and it expired the sessions of a client whose STEP was waiting unread."""
+    served = serve("serve.idle_timeout_s=0.4")
+    server = served.server
+    held_up = threading.Event()
+    process = server._process
+
+    def slow_round() -> None:  # one round that takes twice the idle timeout, once
+        if held_up.is_set():
+            held_up.clear()
+            time.sleep(0.8)
+        process()
+
+    server._process = slow_round
+    with connect(served.endpoint) as client:
+        session = client.open(0)
+        session.step(sensors[0, 0])
+        held_up.set()
+        time.sleep(0.2)  # the server is inside the long round when the STEP arrives
+        session.step(sensors[0, 0])  # UNKNOWN_SESSION if its sessions were expired
+        session.step(sensors[0, 0])
+    assert server.stats.sessions_expired == 0
+    # a client that really goes quiet still expires
+    with connect(served.endpoint) as client:
+        client.open(1)
+        assert wait_for(lambda: server.stats.sessions_expired == 1, timeout=3)
+
+
 def test_a_silent_connection_without_sessions_is_closed(serve) -> None:
     served = serve("serve.idle_timeout_s=0.3")
     raw = Raw(served.endpoint, hello=False)

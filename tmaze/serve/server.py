@@ -515,13 +515,28 @@ class ControllerServer:
     def _watch(self, conn: _Connection) -> None:
         """Select writability while output is queued; stop reading from a client that does
         not read its replies (its queued output is then bounded by a few messages)."""
-        reading = conn.reading and len(conn.outbuf) < 4 * self.settings.max_message_bytes
-        events = (selectors.EVENT_READ if reading else 0) | (
+        events = (selectors.EVENT_READ if self._reads_from(conn) else 0) | (
             selectors.EVENT_WRITE if conn.outbuf else 0
         )
         key = self._selector.get_key(conn.sock)
         if key.events != events:
             self._selector.modify(conn.sock, events, conn)
+
+    def _reads_from(self, conn: _Connection) -> bool:
+        """Whether the server takes input from ``conn`` now: not after its EOF, nor while
+        more than a few messages of its replies wait unread by it."""
+        return conn.reading and len(conn.outbuf) < 4 * self.settings.max_message_bytes
+
+    def _has_unread_input(self, conn: _Connection) -> bool:
+        """Whether ``conn`` sent bytes this server takes but has not read yet."""
+        if conn.pending:
+            return True
+        if not self._reads_from(conn):
+            return False
+        try:
+            return bool(conn.sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT))
+        except OSError:  # nothing waiting (EAGAIN), or the next read finds the error
+            return False
 
     def _drop(self, conn: _Connection, why: str) -> None:
         if self._conns.pop(conn.sock, None) is None:
@@ -751,8 +766,16 @@ class ControllerServer:
 
     def _expire(self, now: float, idle: float) -> None:
         """Close sessions unused for ``idle`` seconds, then connections left with none that
-        have been silent that long (e.g. never said HELLO)."""
+        have been silent that long (e.g. never said HELLO).
+
+        A connection whose input waits unread is judged after it is read: a server kept
+        from reading (another client's flood taking a long round, or the process
+        descheduled on a loaded machine) must not call a client idle that spoke meanwhile.
+        One that does not read its replies is not read from, so this does not keep it.
+        """
         for conn in list(self._conns.values()):
+            if self._has_unread_input(conn):
+                continue
             stale = [sid for sid, s in conn.sessions.items() if now - s.last_used > idle]
             for sid in stale:
                 self.engine.close(conn.sessions.pop(sid).handle)
