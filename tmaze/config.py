@@ -739,9 +739,65 @@ class Config:
     debug: Any = None
 
 
+#: Name of the OmegaConf resolver of :func:`corridor_horizon` (``${tmaze.horizon:...}``).
+HORIZON_RESOLVER = "tmaze.horizon"
+
+
+def corridor_horizon(
+    base: float, scale: float, length: float, speed: float, slack: float = 1.0
+) -> int:
+    """The driving horizon of a stretched corridor: env A's horizon plus the time the extra
+    corridor takes at cruise speed, with slack for a controller slower than the expert.
+
+    ``ceil(base + slack * length * (scale - 1) / speed)``; ``conf/env/long.yaml`` sets
+    ``env.horizon`` to it (``${tmaze.horizon:38,${.corridor_scale},...}``), so a sweep over
+    ``env.corridor_scale`` gets a horizon that follows each corridor instead of one fixed
+    horizon that leaves the short corridors tens of steps after the goal.
+
+    Parameters
+    ----------
+    base : float
+        [steps] horizon of the unstretched corridor (env A: 38, the paper's).
+    scale : float
+        [1] ``env.corridor_scale``, >= 1 (the junction at ``length * scale``).
+    length : float
+        [d.u.] ``env.corridor_length``, the unstretched corridor.
+    speed : float
+        [d.u. per step] cruise speed the extra corridor is driven at, > 0.
+    slack : float
+        [1] factor on the extra corridor's time, >= 1.
+
+    Returns
+    -------
+    int
+        [steps] the horizon.
+
+    Raises
+    ------
+    ConfigError
+        For a scale below 1, a speed <= 0 or a slack below 1 (one line, naming the key).
+    """
+    for value, key, ok, allowed in (
+        (scale, "env.corridor_scale", scale >= 1, ">= 1 (a horizon that follows the corridor)"),
+        (speed, "tmaze.horizon speed", speed > 0, "> 0 [d.u. per step]"),
+        (slack, "tmaze.horizon slack", slack >= 1, ">= 1"),
+        (base, "tmaze.horizon base", base >= 1, ">= 1 [steps]"),
+    ):
+        _require(ok, key, value, allowed)
+    return math.ceil(float(base) + float(slack) * float(length) * (float(scale) - 1.0) / speed)
+
+
+def register_resolvers() -> None:
+    """Register the config resolvers (:data:`HORIZON_RESOLVER`); idempotent, never on import."""
+    OmegaConf.register_new_resolver(HORIZON_RESOLVER, corridor_horizon, replace=True)
+
+
 def register_configs() -> None:
-    """Register the schemas in Hydra's ``ConfigStore``; called by the pipelines, never on import."""
+    """Register the schemas in Hydra's ``ConfigStore`` and the config resolvers
+    (:func:`register_resolvers`); called by the pipelines, never on import."""
     from hydra.core.config_store import ConfigStore
+
+    register_resolvers()
 
     # Only the root schema: it types every group through its fields. Group schemas stored as
     # group options would be listed by --help as choices (env=env_schema crashes).
