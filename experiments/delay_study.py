@@ -390,9 +390,10 @@ def plot_study(entries: Sequence[Mapping[str, Any]], path: Path) -> Path:
                 continue
             x = [e["gap_mean"] for e in mine]
             y = [e["success"] for e in mine]
+            # clipped at 0: a rate of 1.0 and its interval's 1.0 differ by a rounding error
             err = [
-                [e["success"] - e["ci_low"] for e in mine],
-                [e["ci_high"] - e["success"] for e in mine],
+                [max(0.0, e["success"] - e["ci_low"]) for e in mine],
+                [max(0.0, e["ci_high"] - e["success"]) for e in mine],
             ]
             ax.errorbar(
                 x, y, yerr=err, color=row.colour, marker="o", ms=4, capsize=3, label=row.label

@@ -184,7 +184,7 @@ def test_the_figure_is_written(tmp_path) -> None:
     from experiments.delay_study import plot_study, report_entry
 
     entries = [
-        report_entry(_job(row, s, (), "test", 0, 0.9 - 0.04 * s), n)
+        report_entry(_job(row, s, (), "test", 0, 1.0 if s == 1.0 else 0.7), n)
         for row in ("esn", "leak", "adaptive", "ip")
         for s in (1.0, 5.0)
         for n in (0.01, 0.05)
