@@ -567,15 +567,26 @@ def rerun_commands(chosen: Mapping[tuple[str, float], dict]) -> list[str]:
     return out
 
 
-def log_report(store: Any, files: Sequence[Path], targets: Sequence[Mapping[str, Any]]) -> str:
-    """An MLflow run (``tmaze.kind=report``) holding the table, figure and record; returns
-    its id."""
+def log_report(
+    store: Any,
+    files: Sequence[Path],
+    entries: Sequence[Mapping[str, Any]],
+    targets: Sequence[Mapping[str, Any]],
+) -> str:
+    """An MLflow run (``tmaze.kind=report``) holding the table, figure and record, each entry's
+    success, interval and gap as metrics (``adaptive.5x.1pct.success``, ...), and whether each
+    target holds (``target_<i>_holds``); returns its id."""
     from mlflow.tracking import MlflowClient
 
     from tmaze.tracking.provenance import TAG_KIND
 
     client = MlflowClient()
     run = client.create_run(store.experiment_id, run_name="delay_study", tags={TAG_KIND: "report"})
+    for e in entries:
+        prefix = f"{e['row']}.{e['scale']:g}x.{e['noise'] * 100:g}pct"
+        for key in ("success", "ci_low", "ci_high", "gap_mean"):
+            if math.isfinite(e[key]):
+                client.log_metric(run.info.run_id, f"{prefix}.{key}", float(e[key]))
     for i, t in enumerate(targets):
         if t["value"] is not None:
             client.log_metric(run.info.run_id, f"target_{i}_holds", float(t["holds"]))
@@ -673,7 +684,7 @@ def run_command(args: argparse.Namespace) -> None:
         with tempfile.TemporaryDirectory() as tmp:
             table = Path(tmp) / "delay_study.md"
             table.write_text(text + "\n")
-            run_id = log_report(store, [table, args.figure, args.record], targets)
+            run_id = log_report(store, [table, args.figure, args.record], entries, targets)
         print(f"\nMLflow run: {run_id} ({store.run_url(run_id)})")
 
 
