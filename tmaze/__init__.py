@@ -17,7 +17,7 @@ config."""
 ENV_IDS: dict[str, tuple[str, int]] = {
     ENV_ID: ("A", DEFAULT_EPISODE_STEPS),
     "tmaze/TMaze-B-v0": ("B", 66),
-    "tmaze/TMaze-long-v0": ("long", 76),
+    "tmaze/TMaze-long-v0": ("long", 79),  # 20 + 59: its horizon follows corridor_scale 3
 }
 """Every registered id → (``env_name`` it builds, its ``max_episode_steps`` [steps]). One id per
 env, as gymnasium registers variants, so each ``TimeLimit`` ends where that env does (a

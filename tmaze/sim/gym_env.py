@@ -10,7 +10,7 @@ same physics, sensors and noise model as the evaluator; nothing here is simulate
 
 Each env has an id of its own (:data:`tmaze.ENV_IDS`: ``TMaze-v0`` is A, ``TMaze-B-v0`` B,
 ``TMaze-long-v0`` ``long``) whose ``max_episode_steps`` is that env's episode length (58, 66,
-76), so ``gymnasium.make`` wraps it in a ``TimeLimit`` that ends where the env itself does.
+79), so ``gymnasium.make`` wraps it in a ``TimeLimit`` that ends where the env itself does.
 Another horizon (``overrides=["env.horizon=..."]``) runs ``TMazeEnv.max_episode_steps`` steps:
 pass that as ``max_episode_steps`` (a smaller value cuts episodes before they are scored;
 ``-1`` drops the wrapper, the env still ends itself).
