@@ -1182,49 +1182,66 @@ def test_a_sweep_whose_jobs_never_start_fails(store: Path) -> None:
 #: How long one worker of the parallel test may take [s] (about 50 s for all 8 on two cores).
 _PARALLEL_WORKER_TIMEOUT_S = 400
 
-
-def _parallel_worker(args: tuple[str, int]) -> tuple[str, list[str]]:
-    """One process of the parallel test: log a run with many params and metrics."""
-    import faulthandler
-    import logging
-
-    workdir, seed = args
-    # A worker stuck this long prints where it is and exits, so the pool breaks and the test
-    # fails with that stack instead of waiting for CI's time limit (one did, once, in CI).
-    faulthandler.dump_traceback_later(_PARALLEL_WORKER_TIMEOUT_S, exit=True)
-    os.chdir(workdir)
-    messages: list[str] = []
-
-    class Grab(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            messages.append(record.getMessage())
-
-    logging.getLogger().addHandler(Grab(level=logging.WARNING))
-    cfg = make_cfg(f"seed={seed}", "tracking=sqlite")
-    with tracking.stage_run(cfg, "demonstrate", None) as run:
-        for step in range(10):
-            run.log_metrics({f"m{i}": float(i * step) for i in range(30)}, step=step)
-        run.log_table([{"seed": seed}], "t.json")
-    faulthandler.cancel_dump_traceback_later()
-    return run.run_id, [m for m in messages if "locked" in m.lower()]
+#: One process of the parallel test: log a run with many params and metrics to the store of
+#: its working directory; print its run id and the "database is locked" warnings it saw.
+_PARALLEL_WORKER = """
+import faulthandler, json, logging, sys
+# A worker stuck this long prints where it is and exits, so the test fails with that stack.
+faulthandler.dump_traceback_later(float(sys.argv[2]), exit=True)
+from tmaze import tracking
+from tmaze.app import compose_config
+messages = []
+class Grab(logging.Handler):
+    def emit(self, record):
+        messages.append(record.getMessage())
+logging.getLogger().addHandler(Grab(level=logging.WARNING))
+cfg = compose_config("demonstrate", [f"seed={sys.argv[1]}", "tracking=sqlite"])
+with tracking.stage_run(cfg, "demonstrate", None) as run:
+    for step in range(10):
+        run.log_metrics({f"m{i}": float(i * step) for i in range(30)}, step=step)
+    run.log_table([{"seed": int(sys.argv[1])}], "t.json")
+print(json.dumps([run.run_id, [m for m in messages if "locked" in m.lower()]]))
+"""
 
 
 @pytest.mark.slow
 def test_eight_parallel_processes_lose_no_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import concurrent.futures
-    import multiprocessing
+    import json
 
     # A fresh store: the eight processes are also the first to touch the database.
     monkeypatch.chdir(tmp_path)
-    # An executor, not multiprocessing.Pool: a worker that dies (or exits on its timeout)
-    # breaks it and the results raise, where a Pool waits forever for the lost task.
-    with concurrent.futures.ProcessPoolExecutor(
-        8, mp_context=multiprocessing.get_context("spawn")
-    ) as pool:
-        futures = [pool.submit(_parallel_worker, (str(tmp_path), seed)) for seed in range(8)]
-        results = [f.result(timeout=_PARALLEL_WORKER_TIMEOUT_S + 60) for f in futures]
+    # Eight interpreters of their own, not workers spawned from this pytest process: in CI
+    # the spawned workers of a long session, sent this module by reference, once found no
+    # tmaze.models.user_code, once no config, and once hung; what they inherit from the
+    # session is not what this test is about.
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in (tracking.PARENT_RUN_ENV, "MLFLOW_TRACKING_URI")
+    }
+    env["PYTHONPATH"] = str(ROOT)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _PARALLEL_WORKER, str(seed), str(_PARALLEL_WORKER_TIMEOUT_S)],
+            cwd=tmp_path,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for seed in range(8)
+    ]
+    results = []
+    try:
+        for proc in procs:
+            out, err = proc.communicate(timeout=_PARALLEL_WORKER_TIMEOUT_S + 60)
+            assert proc.returncode == 0, err[-3000:]
+            results.append(json.loads(out.strip().splitlines()[-1]))
+    finally:
+        for proc in procs:
+            proc.kill()
     run_ids = {run_id for run_id, _ in results}
     assert len(run_ids) == 8
     assert [locked for _, locked in results] == [[]] * 8
