@@ -10,12 +10,11 @@
 # 1e-5 / 1e-4, on the driving world. The winner meets every target on validation episodes
 # (every entry >= the paper's, 7-sensor entries >= 0.95 / 0.90, no robot leaves the arm it
 # reached) with the highest mean of 16 (0.986; DART 15 deg: 0.986 too, by 0.0002 less).
-# Re-found by a search (docs/search.md § Re-finding experiment=best): search=best, Optuna
-# study `tmaze-best` (TPE, seed 1000, the same four levers over a box holding the grid,
-# validation episodes of seed 1000), trial 9 -- DART 17.35 deg, lr 0.406, 400 demos, ridge
-# 2.31e-5 -- scores 0.9858 / 0.9875 on seeds 1000 / 1001 against this file's 0.9854 / 0.9867.
-# The values below stay the grid's: 0.07 points of a mean of 16 is a seventh of that mean's
-# own 95 % half-interval (+-0.47 points over 2400 runs), and the reported tables were measured with them.
+# A search of the same levers (search=best, docs/search.md § Re-finding experiment=best): its first
+# study, `tmaze-best`, ran on seed 0's validation episodes by a config-precedence bug (fixed;
+# the study is now `tmaze-best-seed1000`, not yet run), so its trial 9 (DART 17.35 deg,
+# lr 0.406, 400 demos, ridge 2.31e-5; 0.9858 there against this file's 0.9817, and 0.9875
+# against 0.9867 on seed 1001) cannot replace these values, which stay the grid's.
 #   python -m pipelines.paper experiment=best
 experiment: best
 defaults:

@@ -11,16 +11,21 @@ defaults:
   - override /experiment: best
   - override /hydra/sweeper: optuna
 
-seed: 1000
-
 hydra:
   mode: MULTIRUN
   sweeper:
+    # The study of seed 1000. A top-level `seed: 1000` here lost to the stage config's own
+    # `seed: 0` (conf/paper.yaml lists _self_ last), so study `tmaze-best` ran on seed 0's
+    # validation episodes (docs/search.md, correction): the seed is a fixed value of every
+    # trial now, and the study has a new name so the two never mix.
+    study_name: tmaze-best-seed1000
+    seed: 1000               # the sampler's
     sampler: tpe
     pruner: none
     n_trials: 60
     n_jobs: 2
     params:
+      seed: choice(1000)     # every trial's (a one-value choice; seed=choice(1001) replaces it)
       demonstrator.perturb_turn_deg: interval(5.0, 25.0)
       model.nodes.reservoir.lr: interval(0.1, 0.6)
       demonstrator.n_demos: choice(200, 400)
